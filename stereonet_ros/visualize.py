@@ -1,0 +1,33 @@
+"""Colourised disparity and confidence images for people to look at (PNG output of the tools)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def colorize_disparity(disparity: np.ndarray, *, max_disparity: float | None = None) -> np.ndarray:
+    """(H, W) float disparity in pixels -> (H, W, 3) uint8 BGR (turbo colour map, near = warm).
+
+    Scaled to 0..max_disparity, or to the 99th percentile of finite values when not given, so a
+    few outliers do not wash out the picture. Non-finite pixels are black.
+    """
+    finite = np.isfinite(disparity)
+    if max_disparity is None:
+        max_disparity = float(np.percentile(disparity[finite], 99)) if finite.any() else 1.0
+    scale = 255.0 / max(max_disparity, 1e-6)
+    levels = np.clip(np.where(finite, disparity, 0.0) * scale, 0, 255).astype(np.uint8)
+    colour = cv2.applyColorMap(levels, cv2.COLORMAP_TURBO)
+    colour[~finite] = 0
+    return colour
+
+
+def colorize_confidence(confidence: np.ndarray) -> np.ndarray:
+    """(H, W) confidence in 0..1 -> (H, W, 3) uint8 BGR grey ramp (white = confident)."""
+    grey = np.clip(np.nan_to_num(confidence) * 255.0, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+
+
+def side_by_side(*images_bgr: np.ndarray) -> np.ndarray:
+    """Concatenate same-height images horizontally (grey ones converted to BGR)."""
+    return np.hstack([cv2.cvtColor(i, cv2.COLOR_GRAY2BGR) if i.ndim == 2 else i for i in images_bgr])

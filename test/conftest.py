@@ -1,0 +1,26 @@
+"""Shared fixtures. ROS traffic never leaves this machine: discovery is limited to localhost and
+each test session gets its own domain id and log folder (set before rclpy is imported)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import tempfile
+
+import pytest
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="stereonet_ros_log_"))
+os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+SHARED_STEREO = REPO_ROOT.parent / "shared" / "data" / "stereo"
+
+
+@pytest.fixture
+def shared_stereo() -> pathlib.Path:
+    """The shared real benchmark samples; tests using it skip cleanly where it is absent."""
+    if not SHARED_STEREO.is_dir():
+        pytest.skip(f"shared stereo data not present at {SHARED_STEREO}")
+    return SHARED_STEREO
