@@ -1,0 +1,127 @@
+"""Helpers for tests that talk to real nodes over loopback DDS."""
+
+from __future__ import annotations
+
+import array
+import threading
+import time
+
+import numpy as np
+import torch
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image
+
+from stereonet_ros.checkpoint import save_checkpoint
+from stereonet_ros.model import build_stereonet
+
+FX, BASELINE, CX_LEFT, CX_RIGHT, CY = 400.0, 0.12, 50.0, 46.0, 30.0
+CONSTANT_K, CONSTANT_LEVELS, CONSTANT_D, CONSTANT_CHANNELS = 3, 1, 63, 8
+# Zero cost -> soft argmin at the mean candidate ((N-1)/2 = 3.5 of 8) -> 28 px at full resolution.
+CONSTANT_DISPARITY = 28.0
+
+RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
+BEST_EFFORT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+def write_constant_checkpoint(path, *, k=CONSTANT_K, levels=CONSTANT_LEVELS):
+    """A real checkpoint whose network outputs a known constant disparity: the cost filter's last
+    layer and the refinement heads are zero, so every level passes the mean candidate through."""
+    torch.manual_seed(0)
+    model = build_stereonet(k=k, refinement_levels=levels, max_disparity=CONSTANT_D, channels=CONSTANT_CHANNELS)
+    with torch.no_grad():
+        model.cost_filter.layers[-1].weight.zero_()
+        model.cost_filter.layers[-1].bias.zero_()
+        for refinement in model.refinements:
+            refinement.output.weight.zero_()
+            refinement.output.bias.zero_()
+    return save_checkpoint(path, model.eval(), metadata={"data": "test: constant output"})
+
+
+def make_image(stamp_ns, *, width=96, height=64, encoding="mono8", frame_id="left_optical", seed=0, data=None):
+    msg = Image()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    msg.header.frame_id = frame_id
+    msg.height, msg.width, msg.encoding = height, width, encoding
+    channels = {"mono8": 1, "rgb8": 3, "bgr8": 3}.get(encoding, 1)
+    msg.step = width * channels
+    if data is None:
+        data = np.random.default_rng(seed).integers(0, 256, height * width * channels, dtype=np.uint8).tobytes()
+    msg.data = array.array("B", data)
+    return msg
+
+
+def make_info(stamp_ns, *, side, width=96, height=64, baseline=BASELINE, frame_id="left_optical"):
+    msg = CameraInfo()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    msg.header.frame_id = frame_id
+    msg.width, msg.height = width, height
+    msg.distortion_model = "plumb_bob"
+    msg.d = [0.0] * 5
+    cx = CX_LEFT if side == "left" else CX_RIGHT
+    msg.k = [FX, 0.0, cx, 0.0, FX, CY, 0.0, 0.0, 1.0]
+    msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    tx = 0.0 if side == "left" else -FX * baseline
+    msg.p = [FX, 0.0, cx, tx, 0.0, FX, CY, 0.0, 0.0, 0.0, 1.0, 0.0]
+    return msg
+
+
+class Spinner:
+    """Spins nodes on a background executor; stop() joins it."""
+
+    def __init__(self, *nodes, context=None):
+        self.executor = MultiThreadedExecutor(num_threads=2, context=context)
+        for node in nodes:
+            self.executor.add_node(node)
+        self.thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self.thread.start()
+
+    def stop(self):
+        self.executor.shutdown(timeout_sec=5.0)
+        self.thread.join(timeout=5.0)
+
+
+class Collector:
+    """Subscribes to the node's outputs and records what arrives."""
+
+    def __init__(self, node, *, prefix=""):
+        from std_msgs.msg import String
+        from stereo_msgs.msg import DisparityImage
+
+        self.lock = threading.Lock()
+        self.messages = {"disparity": [], "depth/image": [], "depth/camera_info": [], "confidence": []}
+        types = {"disparity": DisparityImage, "depth/image": Image, "depth/camera_info": CameraInfo,
+                 "confidence": Image}
+        self.subscriptions = [node.create_subscription(types[t], prefix + t, self._store(t), RELIABLE)
+                              for t in self.messages]
+
+    def _store(self, topic):
+        def callback(msg):
+            with self.lock:
+                self.messages[topic].append(msg)
+        return callback
+
+    def count(self, topic="disparity"):
+        with self.lock:
+            return len(self.messages[topic])
+
+    def wait_for(self, count, topic="disparity", timeout=20.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.count(topic) >= count:
+                return True
+            time.sleep(0.02)
+        return False
+
+
+def wait_until(predicate, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False
+
+
+def stamp_ns(msg):
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
