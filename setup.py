@@ -11,6 +11,7 @@ HERE = pathlib.Path(__file__).resolve().parent
 CONSOLE_SCRIPTS = {
     "stereonet_node": "stereonet_ros.node:main",
     "stereonet_demo": "stereonet_ros.demo:main",
+    "stereonet_node_bench": "stereonet_ros.node_bench:main",
 }
 
 
