@@ -62,6 +62,5 @@ setup(
     maintainer_email="maintainers@stereonet-ros.invalid",
     description="StereoNet disparity and depth for ROS 2: node, rosbag replay, training and evaluation",
     license="Apache-2.0",
-    tests_require=["pytest"],
     entry_points={"console_scripts": [f"{name} = {target}" for name, target in CONSOLE_SCRIPTS.items()]},
 )

@@ -234,7 +234,8 @@ def test_entry_point_with_params_file_across_processes(tmp_path, context):
         out = Collector(peer, prefix="/cam/")
         spinner = Spinner(peer, context=context)
         try:
-            assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in pubs.values()), timeout=60)
+            assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in pubs.values())
+                              and all(s.get_publisher_count() > 0 for s in out.subscriptions), timeout=60)
             for index in range(3):
                 stamp = (70 + index) * 1_000_000_000
                 pubs["left/camera_info"].publish(make_info(stamp, side="left"))
