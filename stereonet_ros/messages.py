@@ -46,6 +46,11 @@ class ImageFields:
     data: bytes
 
 
+def stamp_to_ns(stamp: Any) -> int:
+    """builtin_interfaces/Time (either library) -> integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 def image_to_numpy(msg: Any) -> tuple[np.ndarray, str]:
     """A sensor_msgs/Image (rclpy or rosbags) -> (array, colour order).
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import array
-import dataclasses
 import json
 import statistics
 import sys
@@ -31,65 +30,14 @@ from sensor_msgs.msg import CameraInfo, Image, RegionOfInterest
 from std_msgs.msg import String
 from stereo_msgs.msg import DisparityImage
 
-from stereonet_ros.camera import CameraInfoError
 from stereonet_ros.checkpoint import CheckpointError, resolve_weights
-from stereonet_ros.messages import (ImageConversionError, disparity_fields, float_image_fields, image_to_numpy,
-                                    stereo_geometry)
+from stereonet_ros.messages import float_image_fields, stamp_to_ns
+from stereonet_ros.parameters import PARAMETERS, check_consistency
+from stereonet_ros.pipeline import FrameSkipped, StereoPipeline
 from stereonet_ros.predictor import StereoPredictor
 from stereonet_ros.sync import StereoSynchronizer
 
 
-@dataclasses.dataclass(frozen=True)
-class ParameterSpec:
-    """One node parameter: default, description, allowed values; all declared in one place."""
-
-    name: str
-    default: Any
-    description: str
-    choices: tuple[str, ...] = ()
-    integer_range: tuple[int, int] | None = None
-    float_range: tuple[float, float] | None = None
-    runtime_changeable: bool = False
-
-    @property
-    def constraints(self) -> str:
-        if self.choices:
-            return "one of: " + ", ".join(self.choices)
-        if self.integer_range:
-            return f"integer in [{self.integer_range[0]}, {self.integer_range[1]}]"
-        if self.float_range:
-            return f"number in [{self.float_range[0]}, {self.float_range[1]}]"
-        return ""
-
-
-PARAMETERS = (
-    ParameterSpec("k", 3, "downsampling convolutions K: cost volume at 1/2^K", integer_range=(3, 4)),
-    ParameterSpec("refinement_levels", 3, "refinement networks, 0..k (k = the paper's multi, 1 = single)",
-                  integer_range=(0, 4)),
-    ParameterSpec("max_disparity", 192, "search range D in pixels", integer_range=(15, 1024)),
-    ParameterSpec("weights", "", "checkpoint path; empty = the shipped checkpoint for (k, refinement_levels)"),
-    ParameterSpec("device", "auto", "inference device: auto, cpu, cuda or cuda:N"),
-    ParameterSpec("precision", "fp32", "inference precision (fp16 needs CUDA)", choices=("fp32", "fp16", "bf16")),
-    ParameterSpec("sync", "exact", "stereo pairing: exact stamps or approximate within slop",
-                  choices=("exact", "approximate")),
-    ParameterSpec("slop", 0.01, "approximate sync: largest left/right stamp gap in seconds", float_range=(0.0, 1.0)),
-    ParameterSpec("queue_size", 5, "unpaired images kept per side", integer_range=(1, 100)),
-    ParameterSpec("qos_reliability", "best_effort", "input QoS reliability (sensor data default: best_effort)",
-                  choices=("best_effort", "reliable")),
-    ParameterSpec("qos_depth", 5, "input and output QoS history depth", integer_range=(1, 100)),
-    ParameterSpec("publish_disparity", True, "publish stereo_msgs/DisparityImage on 'disparity'",
-                  runtime_changeable=True),
-    ParameterSpec("publish_depth", True, "publish 'depth/image' (32FC1 metres) and 'depth/camera_info'",
-                  runtime_changeable=True),
-    ParameterSpec("publish_confidence", True, "publish 'confidence' (32FC1, 0..1)", runtime_changeable=True),
-    ParameterSpec("min_depth", 0.0, "depth below this (m) becomes NaN; 0 = no limit", float_range=(0.0, 1000.0),
-                  runtime_changeable=True),
-    ParameterSpec("max_depth", 0.0, "depth beyond this (m) becomes NaN; 0 = no limit", float_range=(0.0, 1000.0),
-                  runtime_changeable=True),
-    ParameterSpec("status_period", 5.0, "seconds between status summaries (log + '~/status')",
-                  float_range=(0.1, 3600.0)),
-)
-DEVICE_PATTERN_HELP = "auto, cpu, cuda or cuda:N"
 ERROR_THROTTLE_S = 2.0
 INFO_WAIT_S = 0.1
 
@@ -146,8 +94,7 @@ class StereoNetNode(Node):
         except (InvalidParameterValueException, ValueError) as error:
             raise StartupError(str(error)) from error
         self.predictor = self._load_predictor()
-        self.delta_d = float(self.predictor.metadata.get("metrics", {}).get("subpixel_precision_px", 0.25)
-                             if isinstance(self.predictor.metadata.get("metrics"), dict) else 0.25)
+        self.pipeline = StereoPipeline(self.predictor)
         self.get_logger().info(self.predictor.describe())
 
         slop_ns = int(self.params["slop"] * 1e9) if self.params["sync"] == "approximate" else 0
@@ -179,21 +126,10 @@ class StereoNetNode(Node):
             if spec.float_range:
                 descriptor.floating_point_range = [FloatingPointRange(from_value=spec.float_range[0],
                                                                       to_value=spec.float_range[1], step=0.0)]
-            values[spec.name] = self.declare_parameter(spec.name, spec.default, descriptor).value
-            self._validate(spec, values[spec.name])
-        if values["refinement_levels"] > values["k"]:
-            raise ValueError(f"refinement_levels={values['refinement_levels']} exceeds k={values['k']} "
-                             "(refinement_levels must be in 0..k)")
+            # ROS enforces types and ranges on declaration; validate() adds choices and devices.
+            values[spec.name] = spec.validate(self.declare_parameter(spec.name, spec.default, descriptor).value)
+        check_consistency(values)
         return values
-
-    @staticmethod
-    def _validate(spec: ParameterSpec, value: Any) -> None:
-        if spec.choices and value not in spec.choices:
-            raise ValueError(f"parameter '{spec.name}' = {value!r} is invalid: {spec.constraints}")
-        if spec.name == "device":
-            valid = value in ("auto", "cpu", "cuda") or (value.startswith("cuda:") and value[5:].isdigit())
-            if not valid:
-                raise ValueError(f"parameter 'device' = {value!r} is invalid: {DEVICE_PATTERN_HELP}")
 
     def _load_predictor(self):
         p = self.params
@@ -243,12 +179,12 @@ class StereoNetNode(Node):
     def _image_callback(self, side: str):
         def callback(msg) -> None:
             self.stats.received[side] += 1
-            self._offer(self.sync.add_image(side, _stamp_ns(msg.header.stamp), msg))
+            self._offer(self.sync.add_image(side, stamp_to_ns(msg.header.stamp), msg))
         return callback
 
     def _info_callback(self, side: str):
         def callback(msg) -> None:
-            self._offer(self.sync.add_info(side, _stamp_ns(msg.header.stamp), msg))
+            self._offer(self.sync.add_info(side, stamp_to_ns(msg.header.stamp), msg))
         return callback
 
     def _flush_waiting_pair(self) -> None:
@@ -292,26 +228,14 @@ class StereoNetNode(Node):
     def _process(self, frame, queued_at: float) -> None:
         started = time.perf_counter()
         try:
-            left, order = image_to_numpy(frame.left_image)
-            right, right_order = image_to_numpy(frame.right_image)
-        except ImageConversionError as error:
-            self._error("bad_image", f"frame at stamp {frame.stamp_ns} ns skipped: {error}")
+            prepared = self.pipeline.prepare(frame)
+        except FrameSkipped as skipped:
+            self._error(skipped.kind, str(skipped))
             return
-        if left.shape[:2] != right.shape[:2]:
-            self._error("size_mismatch", f"frame at stamp {frame.stamp_ns} ns skipped: left is "
-                        f"{left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")
-            return
-        if left.ndim != right.ndim or order != right_order:
-            self._error("encoding_mismatch", f"frame at stamp {frame.stamp_ns} ns skipped: left is "
-                        f"{frame.left_image.encoding}, right is {frame.right_image.encoding}")
-            return
-        try:
-            geometry = stereo_geometry(frame.left_info, frame.right_info, image_size=left.shape[:2])
-        except CameraInfoError as error:
-            geometry = None  # disparity is still meaningful in pixels; depth would have a wrong scale
-            self._error("camera_info", f"CameraInfo unusable, publishing disparity without f/T and no depth: {error}")
+        if prepared.calibration_error:
+            self._error("camera_info", prepared.calibration_error)
         want_disparity = self.params["publish_disparity"] and self.pub_disparity.get_subscription_count() > 0
-        want_depth = (self.params["publish_depth"] and geometry is not None
+        want_depth = (self.params["publish_depth"] and prepared.geometry is not None
                       and (self.pub_depth.get_subscription_count() > 0
                            or self.pub_depth_info.get_subscription_count() > 0))
         want_confidence = self.params["publish_confidence"] and self.pub_confidence.get_subscription_count() > 0
@@ -319,7 +243,7 @@ class StereoNetNode(Node):
             self.stats.skipped_no_subscriber += 1
             return
         try:
-            prediction = self.predictor.predict(left, right, color_order=order)
+            (prediction,), _ = self.pipeline.infer([prepared])
         except ValueError as error:
             self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}")
             return
@@ -328,32 +252,19 @@ class StereoNetNode(Node):
             _release_cuda_memory()
             return
         model_s = time.perf_counter() - started
+        outputs = self.pipeline.outputs(prepared, prediction, depth=want_depth, min_depth=self.params["min_depth"],
+                                        max_depth=self.params["max_depth"])
         header = frame.left_image.header
         if want_disparity:
-            self.pub_disparity.publish(self._disparity_msg(header, prediction.disparity, geometry))
+            self.pub_disparity.publish(_disparity_msg(header, outputs.disparity))
         if want_depth:
-            depth = geometry.disparity_to_depth(prediction.disparity - geometry.cx_offset,
-                                                min_depth=self.params["min_depth"], max_depth=self.params["max_depth"])
-            self.pub_depth.publish(_image_msg(header, depth))
+            self.pub_depth.publish(_image_msg(header, outputs.depth))
             info = _copy_camera_info(frame.left_info)
             info.header = header
             self.pub_depth_info.publish(info)
         if want_confidence:
-            self.pub_confidence.publish(_image_msg(header, prediction.confidence))
+            self.pub_confidence.publish(_image_msg(header, outputs.confidence))
         self.stats.record(model_s, time.monotonic() - queued_at, _stamp_age_s(self, header.stamp))
-
-    def _disparity_msg(self, header, disparity, geometry):
-        fields = disparity_fields(disparity, geometry=geometry, max_search=float(self.predictor.config.max_disparity),
-                                  delta_d=self.delta_d)
-        msg = DisparityImage()
-        msg.header = header
-        msg.image = _image_from_fields(header, fields.image)
-        msg.f, msg.t = float(fields.f), float(fields.t)
-        x, y, width, height = fields.valid_window
-        msg.valid_window = RegionOfInterest(x_offset=x, y_offset=y, width=width, height=height, do_rectify=False)
-        msg.min_disparity, msg.max_disparity = fields.min_disparity, fields.max_disparity
-        msg.delta_d = fields.delta_d
-        return msg
 
     # ---- reporting ----------------------------------------------------------------------------
     def _error(self, kind: str, message: str) -> None:
@@ -428,13 +339,9 @@ class _Stats:
             }
 
 
-def _stamp_ns(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def _stamp_age_s(node, stamp) -> float:
     """Camera stamp to now, on the node's clock (sim time aware)."""
-    return (node.get_clock().now().nanoseconds - _stamp_ns(stamp)) * 1e-9
+    return (node.get_clock().now().nanoseconds - stamp_to_ns(stamp)) * 1e-9
 
 
 def _image_from_fields(header, fields):
@@ -442,6 +349,18 @@ def _image_from_fields(header, fields):
                 is_bigendian=fields.is_bigendian, step=fields.step)
     msg.header = header
     msg.data = array.array("B", fields.data)  # array.array skips rclpy's per-element check
+    return msg
+
+
+def _disparity_msg(header, fields):
+    msg = DisparityImage()
+    msg.header = header
+    msg.image = _image_from_fields(header, fields.image)
+    msg.f, msg.t = float(fields.f), float(fields.t)
+    x, y, width, height = fields.valid_window
+    msg.valid_window = RegionOfInterest(x_offset=x, y_offset=y, width=width, height=height, do_rectify=False)
+    msg.min_disparity, msg.max_disparity = fields.min_disparity, fields.max_disparity
+    msg.delta_d = fields.delta_d
     return msg
 
 
