@@ -12,6 +12,9 @@ CONSOLE_SCRIPTS = {
     "stereonet_node": "stereonet_ros.node:main",
     "stereonet_demo": "stereonet_ros.demo:main",
     "stereonet_node_bench": "stereonet_ros.node_bench:main",
+    "stereonet_replay": "stereonet_ros.replay:main",
+    "stereonet_play": "stereonet_ros.play:main",
+    "stereonet_make_sample_bag": "stereonet_ros.make_sample_bag:main",
 }
 
 
@@ -41,7 +44,8 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test", "test.*"]),
-    package_data={PACKAGE: ["weights/*.pt", "weights/*.md", "weights/*.csv", "sample_data/*"]},
+    package_data={PACKAGE: ["weights/*.pt", "weights/*.md", "weights/*.csv", "sample_data/*.png", "sample_data/*.json",
+                            "sample_data/*.txt", "sample_data/sample_bag/*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),

@@ -1,0 +1,192 @@
+"""rosbag2 reading and writing with `rosbags` (no ROS needed), shared by replay, play and the
+sample-bag writer: opening with clear errors, finding the stereo topics, building messages."""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+from typing import Any
+
+import cv2
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from stereonet_ros.messages import DisparityFields, ImageConversionError, ImageFields, image_to_numpy
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+# The node's relative input names; a bag holds them under some namespace, e.g. /stereo/left/image_rect.
+DEFAULT_SUFFIXES = {"left_image": "left/image_rect", "right_image": "right/image_rect",
+                    "left_info": "left/camera_info", "right_info": "right/camera_info"}
+OUTPUT_TOPICS = {"disparity": "stereo_msgs/msg/DisparityImage", "depth/image": "sensor_msgs/msg/Image",
+                 "depth/camera_info": INFO_TYPE, "confidence": "sensor_msgs/msg/Image"}
+
+
+class BagError(RuntimeError):
+    """A bag that cannot be used: missing, corrupt, truncated, or without the topics asked for."""
+
+
+def jazzy_typestore():
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def open_reader(path: str | pathlib.Path) -> AnyReader:
+    """An opened AnyReader. Types come from the bag's stored definitions where it has them, else
+    from ROS 2 Jazzy's, so bags recorded with other message versions still decode."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise BagError(f"input bag not found: {path}")
+    reader = AnyReader([path], default_typestore=jazzy_typestore())
+    try:
+        reader.open()
+    except Exception as error:  # rosbags raises several kinds for corrupt metadata or storage
+        raise BagError(f"cannot open bag {path}: {type(error).__name__}: {error}") from error
+    return reader
+
+
+@dataclasses.dataclass(frozen=True)
+class StereoTopics:
+    left_image: str
+    right_image: str
+    left_info: str
+    right_info: str
+
+    @property
+    def namespace(self) -> str:
+        """Where the outputs go: the part of the left image topic before its 'left...' segment."""
+        parts = self.left_image.strip("/").split("/")
+        for index in range(len(parts) - 1, -1, -1):
+            if "left" in parts[index]:
+                return "/" + "/".join(parts[:index]) if index else ""
+        return ""
+
+    def output(self, name: str) -> str:
+        return f"{self.namespace}/{name}"
+
+
+def resolve_topics(topics: dict[str, str], *, left_image: str | None = None, right_image: str | None = None,
+                   left_info: str | None = None, right_info: str | None = None) -> StereoTopics:
+    """Pick the four input topics from ``topics`` (name -> message type).
+
+    Given names must exist with the right type. Missing ones default to the node's names under
+    one namespace: a topic ending in e.g. 'left/image_rect' (or '.../compressed'). When that fails,
+    BagError lists the bag's image and camera_info topics and the flags to pass.
+    """
+    given = {"left_image": left_image, "right_image": right_image, "left_info": left_info, "right_info": right_info}
+    chosen: dict[str, str] = {}
+    for role, name in given.items():
+        wanted = IMAGE_TYPES if role.endswith("image") else (INFO_TYPE,)
+        if name is not None:
+            if name not in topics:
+                raise BagError(f"topic {name} (--{role.replace('_', '-')}) is not in the bag\n" + _listing(topics))
+            if topics[name] not in wanted:
+                raise BagError(f"topic {name} has type {topics[name]}, expected {' or '.join(wanted)}")
+            chosen[role] = name
+            continue
+        suffix = DEFAULT_SUFFIXES[role]
+        candidates = sorted(t for t, kind in topics.items() if kind in wanted
+                            and (t.endswith("/" + suffix) or t.endswith("/" + suffix + "/compressed")
+                                 or t == suffix))
+        if role.endswith("info") and "left_image" in chosen:
+            # Prefer the info beside the chosen image (same namespace).
+            namespace = chosen["left_image" if role == "left_info" else "right_image"].rsplit("/", 2)[0]
+            near = [c for c in candidates if c.startswith(namespace + "/")]
+            candidates = near or candidates
+        if len(candidates) != 1:
+            problem = "no topic" if not candidates else f"several topics ({', '.join(candidates)})"
+            raise BagError(f"{problem} ending in '{suffix}' for --{role.replace('_', '-')}\n" + _listing(topics))
+        chosen[role] = candidates[0]
+    return StereoTopics(**chosen)
+
+
+def _listing(topics: dict[str, str]) -> str:
+    images = sorted(t for t, kind in topics.items() if kind in IMAGE_TYPES)
+    infos = sorted(t for t, kind in topics.items() if kind == INFO_TYPE)
+    lines = ["image topics in the bag: " + (", ".join(images) or "none"),
+             "camera_info topics in the bag: " + (", ".join(infos) or "none")]
+    if images and infos:
+        left = next((t for t in images if "left" in t), images[0])
+        right = next((t for t in images if "right" in t), images[-1])
+        left_info = next((t for t in infos if "left" in t), infos[0])
+        right_info = next((t for t in infos if "right" in t), infos[-1])
+        lines.append(f"try: --left-image {left} --right-image {right} --left-info {left_info} "
+                     f"--right-info {right_info}")
+    return "\n".join(lines)
+
+
+def decode_image(msg: Any) -> tuple[np.ndarray, str]:
+    """sensor_msgs/Image (any supported encoding) or CompressedImage (jpeg/png) -> (array, order)."""
+    if not hasattr(msg, "format"):
+        return image_to_numpy(msg)
+    form = str(msg.format).lower()
+    if "compresseddepth" in form:
+        raise ImageConversionError(f"compressedDepth images are not stereo inputs (format '{msg.format}')")
+    if "jpeg" not in form and "jpg" not in form and "png" not in form and form.strip():
+        raise ImageConversionError(f"unsupported CompressedImage format '{msg.format}' (jpeg or png expected)")
+    image = cv2.imdecode(np.frombuffer(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ImageConversionError(f"CompressedImage data could not be decoded (format '{msg.format}', "
+                                   f"{len(msg.data)} bytes)")
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[..., :3]
+    # OpenCV decodes colour as BGR; the format string's "rgb8" describes the source, not the decode.
+    return image, "bgr"
+
+
+class MessageFactory:
+    """Builds rosbags messages (Jazzy definitions) from the shared field values."""
+
+    def __init__(self, typestore=None) -> None:
+        self.typestore = typestore or jazzy_typestore()
+        self.types = self.typestore.types
+
+    def header(self, stamp_ns: int, frame_id: str):
+        sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        return self.types["std_msgs/msg/Header"](stamp=self.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
+                                                  frame_id=frame_id)
+
+    def image(self, header, fields: ImageFields):
+        return self.types["sensor_msgs/msg/Image"](header=header, height=fields.height, width=fields.width,
+                                                    encoding=fields.encoding, is_bigendian=fields.is_bigendian,
+                                                    step=fields.step, data=np.frombuffer(fields.data, dtype=np.uint8))
+
+    def compressed_image(self, header, encoded: bytes, fmt: str):
+        return self.types["sensor_msgs/msg/CompressedImage"](header=header, format=fmt,
+                                                              data=np.frombuffer(encoded, dtype=np.uint8))
+
+    def disparity(self, header, fields: DisparityFields):
+        x, y, width, height = fields.valid_window
+        roi = self.types["sensor_msgs/msg/RegionOfInterest"](x_offset=x, y_offset=y, width=width, height=height,
+                                                              do_rectify=False)
+        return self.types["stereo_msgs/msg/DisparityImage"](
+            header=header, image=self.image(header, fields.image), f=float(fields.f), t=float(fields.t),
+            valid_window=roi, min_disparity=float(fields.min_disparity), max_disparity=float(fields.max_disparity),
+            delta_d=float(fields.delta_d))
+
+    def camera_info(self, header, *, width: int, height: int, fx: float, fy: float, cx: float, cy: float,
+                    tx: float = 0.0):
+        """A rectified CameraInfo: no distortion, R = I, P = [fx 0 cx tx; 0 fy cy 0; 0 0 1 0]."""
+        roi = self.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, width=0, height=0,
+                                                              do_rectify=False)
+        return self.types[INFO_TYPE](
+            header=header, height=height, width=width, distortion_model="plumb_bob", d=np.zeros(5),
+            k=np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], dtype=np.float64),
+            r=np.eye(3).reshape(-1), p=np.array([fx, 0, cx, tx, 0, fy, cy, 0, 0, 0, 1, 0], dtype=np.float64),
+            binning_x=0, binning_y=0, roi=roi)
+
+    def with_header(self, msg, header):
+        return dataclasses.replace(msg, header=header)
+
+    def serialize(self, msg) -> memoryview:
+        return self.typestore.serialize_cdr(msg, msg.__msgtype__)
+
+
+def open_writer(path: pathlib.Path, storage: str) -> Writer:
+    if storage not in STORAGES:
+        raise ValueError(f"storage must be one of {sorted(STORAGES)}, got {storage!r}")
+    writer = Writer(path, version=9, storage_plugin=STORAGES[storage])
+    writer.open()
+    return writer
