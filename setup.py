@@ -15,6 +15,7 @@ CONSOLE_SCRIPTS = {
     "stereonet_replay": "stereonet_ros.replay:main",
     "stereonet_play": "stereonet_ros.play:main",
     "stereonet_make_sample_bag": "stereonet_ros.make_sample_bag:main",
+    "stereonet_replay_bench": "stereonet_ros.replay_bench:main",
 }
 
 

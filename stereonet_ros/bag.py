@@ -51,8 +51,8 @@ def open_reader(path: str | pathlib.Path) -> AnyReader:
 class StereoTopics:
     left_image: str
     right_image: str
-    left_info: str
-    right_info: str
+    left_info: str | None
+    right_info: str | None
 
     @property
     def namespace(self) -> str:
@@ -68,38 +68,44 @@ class StereoTopics:
 
 
 def resolve_topics(topics: dict[str, str], *, left_image: str | None = None, right_image: str | None = None,
-                   left_info: str | None = None, right_info: str | None = None) -> StereoTopics:
+                   left_info: str | None = None, right_info: str | None = None,
+                   infos_optional: bool = False) -> StereoTopics:
     """Pick the four input topics from ``topics`` (name -> message type).
 
     Given names must exist with the right type. Missing ones default to the node's names under
     one namespace: a topic ending in e.g. 'left/image_rect' (or '.../compressed'). When that fails,
-    BagError lists the bag's image and camera_info topics and the flags to pass.
+    BagError lists the bag's image and camera_info topics and the flags to pass. With
+    infos_optional, a bag with no camera_info topic at all gives None for both infos.
     """
-    given = {"left_image": left_image, "right_image": right_image, "left_info": left_info, "right_info": right_info}
-    chosen: dict[str, str] = {}
-    for role, name in given.items():
-        wanted = IMAGE_TYPES if role.endswith("image") else (INFO_TYPE,)
-        if name is not None:
-            if name not in topics:
-                raise BagError(f"topic {name} (--{role.replace('_', '-')}) is not in the bag\n" + _listing(topics))
-            if topics[name] not in wanted:
-                raise BagError(f"topic {name} has type {topics[name]}, expected {' or '.join(wanted)}")
-            chosen[role] = name
-            continue
-        suffix = DEFAULT_SUFFIXES[role]
-        candidates = sorted(t for t, kind in topics.items() if kind in wanted
-                            and (t.endswith("/" + suffix) or t.endswith("/" + suffix + "/compressed")
-                                 or t == suffix))
-        if role.endswith("info") and "left_image" in chosen:
-            # Prefer the info beside the chosen image (same namespace).
-            namespace = chosen["left_image" if role == "left_info" else "right_image"].rsplit("/", 2)[0]
-            near = [c for c in candidates if c.startswith(namespace + "/")]
-            candidates = near or candidates
-        if len(candidates) != 1:
-            problem = "no topic" if not candidates else f"several topics ({', '.join(candidates)})"
-            raise BagError(f"{problem} ending in '{suffix}' for --{role.replace('_', '-')}\n" + _listing(topics))
-        chosen[role] = candidates[0]
+    chosen = {"left_image": _pick("left_image", left_image, topics, None),
+              "right_image": _pick("right_image", right_image, topics, None)}
+    no_infos = INFO_TYPE not in topics.values() and left_info is None and right_info is None
+    for role, name, image in (("left_info", left_info, chosen["left_image"]),
+                              ("right_info", right_info, chosen["right_image"])):
+        chosen[role] = None if (infos_optional and no_infos) else _pick(role, name, topics, image)
     return StereoTopics(**chosen)
+
+
+def _pick(role: str, name: str | None, topics: dict[str, str], image_topic: str | None) -> str:
+    flag = "--" + role.replace("_", "-")
+    wanted = IMAGE_TYPES if role.endswith("image") else (INFO_TYPE,)
+    if name is not None:
+        if name not in topics:
+            raise BagError(f"topic {name} ({flag}) is not in the bag\n" + _listing(topics))
+        if topics[name] not in wanted:
+            raise BagError(f"topic {name} has type {topics[name]}, expected {' or '.join(wanted)}")
+        return name
+    suffix = DEFAULT_SUFFIXES[role]
+    candidates = sorted(t for t, kind in topics.items() if kind in wanted
+                        and (t.endswith("/" + suffix) or t.endswith("/" + suffix + "/compressed") or t == suffix))
+    if image_topic is not None:
+        # Prefer the info beside its image (same namespace).
+        namespace = image_topic.removesuffix("/compressed").rsplit("/", 2)[0]
+        candidates = [c for c in candidates if c.startswith(namespace + "/")] or candidates
+    if len(candidates) != 1:
+        problem = "no topic" if not candidates else f"several topics ({', '.join(candidates)})"
+        raise BagError(f"{problem} ending in '{suffix}' for {flag}\n" + _listing(topics))
+    return candidates[0]
 
 
 def _listing(topics: dict[str, str]) -> str:

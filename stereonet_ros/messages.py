@@ -151,6 +151,8 @@ def stereo_geometry(left_info: Any, right_info: Any, *, image_size: tuple[int, i
     zero or negative baseline, left camera with a translation.
     """
     height, width = image_size
+    if left_info is None or right_info is None:
+        raise CameraInfoError("no CameraInfo for this frame")
     for side, info in (("left", left_info), ("right", right_info)):
         if (int(info.height), int(info.width)) not in ((height, width), (0, 0)):
             raise CameraInfoError(f"{side} CameraInfo is {info.width}x{info.height} but the image is {width}x{height}")

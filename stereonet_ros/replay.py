@@ -110,12 +110,15 @@ def main(argv: list[str] | None = None) -> int:
         topics = {c.topic: c.msgtype for c in reader.connections}
         try:
             stereo = resolve_topics(topics, left_image=args.left_image, right_image=args.right_image,
-                                    left_info=args.left_info, right_info=args.right_info)
+                                    left_info=args.left_info, right_info=args.right_info, infos_optional=True)
         except BagError as error:
             return _fail(2, str(error))
         print(f"stereonet_replay: {predictor.describe()}", file=sys.stderr)
         print(f"inputs: {stereo.left_image}, {stereo.right_image}, {stereo.left_info}, {stereo.right_info}; "
               f"outputs under '{stereo.namespace or '/'}'", file=sys.stderr)
+        if stereo.left_info is None:
+            print("stereonet_replay: warning: the bag has no camera_info topic: writing disparity in pixels "
+                  "(f = t = 0) and no depth", file=sys.stderr)
         temporary = output.parent / f".{output.name}.partial-{os.getpid()}"
         shutil.rmtree(temporary, ignore_errors=True)
         output.parent.mkdir(parents=True, exist_ok=True)
@@ -158,7 +161,8 @@ def _replay(reader, writer, stereo: StereoTopics, predictor, params, batch_size,
     factory = MessageFactory()
     pipeline = StereoPipeline(predictor)
     slop_ns = int(params["slop"] * 1e9) if params["sync"] == "approximate" else 0
-    sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=params["queue_size"])
+    sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=params["queue_size"],
+                              require_info=stereo.left_info is not None)
     roles = {stereo.left_image: ("image", "left"), stereo.right_image: ("image", "right"),
              stereo.left_info: ("info", "left"), stereo.right_info: ("info", "right")}
     inputs = [c for c in reader.connections if c.topic in roles]
@@ -200,7 +204,7 @@ def _replay(reader, writer, stereo: StereoTopics, predictor, params, batch_size,
         except FrameSkipped as skipped:
             summary.note(summary.skipped, skipped.kind, str(skipped))
             return
-        if prepared.calibration_error:
+        if prepared.calibration_error and stereo.left_info is not None:
             summary.note(summary.warnings, "camera_info (disparity without f/T, no depth)", prepared.calibration_error)
         if pending and not batchable(pending[0], prepared):
             run_batch()

@@ -44,7 +44,10 @@ class SyncCounters:
 class StereoSynchronizer:
     """slop_ns = 0: exact stamps; > 0: approximate, nearest partner within slop_ns nanoseconds."""
 
-    def __init__(self, *, slop_ns: int = 0, queue_size: int = 5, info_cache: int = 10) -> None:
+    def __init__(self, *, slop_ns: int = 0, queue_size: int = 5, info_cache: int = 10,
+                 require_info: bool = True) -> None:
+        """require_info False: pairs complete without CameraInfo (frames carry None infos), for
+        recordings that have none; the pipeline then publishes disparity without scale."""
         if slop_ns < 0:
             raise ValueError(f"slop must be >= 0, got {slop_ns} ns")
         if queue_size < 1:
@@ -54,6 +57,7 @@ class StereoSynchronizer:
         self._images = {side: collections.deque() for side in SIDES}
         self._infos = {side: collections.OrderedDict() for side in SIDES}
         self._info_cache = info_cache
+        self.require_info = require_info
         self._latest_info: dict[str, Any] = {side: None for side in SIDES}
         self._in_step = {side: False for side in SIDES}
         self._waiting: tuple[int, Any, Any] | None = None
@@ -123,6 +127,9 @@ class StereoSynchronizer:
         return [side for side in SIDES if self._latest_info[side] is None]
 
     def _with_infos(self, stamp_ns: int, left: Any, right: Any) -> StereoFrame | None:
+        if not self.require_info:
+            self.counters.paired += 1
+            return StereoFrame(stamp_ns=stamp_ns, left_image=left, right_image=right, left_info=None, right_info=None)
         infos = []
         for side in SIDES:
             exact = self._infos[side].get(stamp_ns)
