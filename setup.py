@@ -16,6 +16,8 @@ CONSOLE_SCRIPTS = {
     "stereonet_play": "stereonet_ros.play:main",
     "stereonet_make_sample_bag": "stereonet_ros.make_sample_bag:main",
     "stereonet_replay_bench": "stereonet_ros.replay_bench:main",
+    "stereonet_train": "stereonet_ros.train:main",
+    "stereonet_eval": "stereonet_ros.evaluate:main",
 }
 
 
@@ -60,6 +62,7 @@ setup(
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-sensor-msgs", "ros-jazzy-stereo-msgs",
                 "ros-jazzy-std-msgs", "ros-jazzy-ament-index-python"],
+        "train": ["scikit-image"],  # natural-image textures for the synthetic generator (bundled images)
         "test": ["pytest", "hypothesis"],
     },
     zip_safe=False,

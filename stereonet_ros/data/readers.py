@@ -1,0 +1,240 @@
+"""Readers for the stereo benchmarks users have, each in its own layout and format.
+
+Every reader yields StereoSample (numpy, left-image disparity convention x_right = x_left - d,
+NaN = no ground truth). open_dataset() wraps a reader as a torch Dataset for the trainer and
+evaluator.
+
+* Scene Flow (FlyingThings3D, Driving, Monkaa): frames_cleanpass|frames_finalpass/**/left/*.png
+  with disparity/**/left/*.pfm (and right/*.pfm when present). Dense float PFM.
+* KITTI 2012 (colored_0, colored_1, disp_occ|disp_noc) and 2015 (image_2, image_3,
+  disp_occ_0|disp_noc_0): uint16 PNG, d = value / 256, 0 = no ground truth. The non-occluded mask
+  comes from the noc map when the folder has it.
+* Middlebury 2014 (im0.png, im1.png, disp0GT.pfm or disp0.pfm, calib.txt with ndisp): inf = unknown.
+* Middlebury 2001-2006 (imL.png/imR.png or view1/view5, groundtruth.png or disp*.png, 8-bit scaled:
+  d = value / scale with scale from info.txt, 0 = unknown; nonocc.png mask when present).
+* A plain folder: left/, right/, disparity/ with matching names (PNG/PFM/NPY disparity; PNG uint16
+  is read as value / 256 like KITTI, 8-bit PNG as value).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import re
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from stereonet_ros.data.datasets import disparity_tensor, to_network_tensor
+
+
+@dataclasses.dataclass
+class StereoSample:
+    """left, right: (H, W, 3) uint8 RGB; disparity: (H, W) float32 px, NaN = unknown;
+    nonoccluded: (H, W) bool or None; max_disparity: the benchmark's stated range, or None."""
+
+    name: str
+    left: np.ndarray
+    right: np.ndarray
+    disparity: np.ndarray
+    nonoccluded: np.ndarray | None = None
+    max_disparity: float | None = None
+    disparity_right: np.ndarray | None = None
+
+
+def read_pfm(path: str | pathlib.Path) -> np.ndarray:
+    """A PFM file as (H, W) or (H, W, 3) float32, top row first (PFM stores rows bottom-up; a
+    negative scale means little-endian)."""
+    with open(path, "rb") as handle:
+        header = handle.readline().decode("ascii").strip()
+        if header not in ("Pf", "PF"):
+            raise ValueError(f"{path}: not a PFM file (header {header!r})")
+        dimensions = handle.readline().decode("ascii")
+        while dimensions.startswith("#"):
+            dimensions = handle.readline().decode("ascii")
+        width, height = (int(v) for v in dimensions.split())
+        scale = float(handle.readline().decode("ascii").strip())
+        channels = 3 if header == "PF" else 1
+        data = np.fromfile(handle, dtype="<f4" if scale < 0 else ">f4", count=width * height * channels)
+    if data.size != width * height * channels:
+        raise ValueError(f"{path}: truncated PFM ({data.size} of {width * height * channels} values)")
+    shape = (height, width, 3) if channels == 3 else (height, width)
+    return np.flipud(data.reshape(shape)).astype(np.float32)
+
+
+def write_pfm(path: str | pathlib.Path, array: np.ndarray) -> None:
+    array = np.asarray(array, dtype="<f4")
+    header = "PF" if array.ndim == 3 else "Pf"
+    with open(path, "wb") as handle:
+        handle.write(f"{header}\n{array.shape[1]} {array.shape[0]}\n-1.0\n".encode("ascii"))
+        np.flipud(array).tofile(handle)
+
+
+def _rgb(path: pathlib.Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"cannot read image {path}")
+    return image[..., ::-1].copy()
+
+
+def _kitti_disparity(path: pathlib.Path) -> np.ndarray:
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.dtype != np.uint16:
+        raise ValueError(f"{path}: expected a 16-bit KITTI disparity PNG")
+    disparity = raw.astype(np.float32) / 256.0
+    disparity[raw == 0] = np.nan
+    return disparity
+
+
+def read_sceneflow(root: pathlib.Path, *, passes: tuple[str, ...] = ("frames_cleanpass", "frames_finalpass")):
+    for pass_name in passes:
+        for left in sorted((root / pass_name).rglob("left/*.png")):
+            relative = left.relative_to(root / pass_name)
+            disparity_path = (root / "disparity" / relative).with_suffix(".pfm")
+            if not disparity_path.is_file():
+                continue
+            right_disparity = pathlib.Path(str(disparity_path).replace("/left/", "/right/"))
+            yield StereoSample(
+                name=f"sceneflow/{pass_name}/{relative.with_suffix('')}", left=_rgb(left),
+                right=_rgb(pathlib.Path(str(left).replace("/left/", "/right/"))),
+                disparity=read_pfm(disparity_path),
+                disparity_right=read_pfm(right_disparity) if right_disparity.is_file() else None)
+
+
+def read_kitti(root: pathlib.Path, *, year: int):
+    training = root / "training" if (root / "training").is_dir() else root
+    left_dir, right_dir, occ, noc = (("colored_0", "colored_1", "disp_occ", "disp_noc") if year == 2012 else
+                                     ("image_2", "image_3", "disp_occ_0", "disp_noc_0"))
+    for disparity_path in sorted((training / occ).glob("*_10.png")):
+        disparity = _kitti_disparity(disparity_path)
+        noc_path = training / noc / disparity_path.name
+        nonoccluded = np.isfinite(_kitti_disparity(noc_path)) if noc_path.is_file() else None
+        yield StereoSample(name=f"kitti{year}/{disparity_path.stem}", left=_rgb(training / left_dir / disparity_path.name),
+                           right=_rgb(training / right_dir / disparity_path.name), disparity=disparity,
+                           nonoccluded=nonoccluded, max_disparity=None)
+
+
+def read_middlebury2014(root: pathlib.Path):
+    for scene in sorted(p for p in [root, *root.iterdir()] if p.is_dir() and (p / "im0.png").is_file()):
+        ground_truth = next((scene / n for n in ("disp0GT.pfm", "disp0.pfm") if (scene / n).is_file()), None)
+        if ground_truth is None:
+            continue
+        disparity = read_pfm(ground_truth)
+        disparity[~np.isfinite(disparity)] = np.nan
+        max_disparity = None
+        calib = scene / "calib.txt"
+        if calib.is_file():
+            match = re.search(r"ndisp\s*=\s*(\d+)", calib.read_text())
+            max_disparity = float(match.group(1)) if match else None
+        mask_path = scene / "mask0nocc.png"
+        nonoccluded = None
+        if mask_path.is_file():
+            nonoccluded = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) == 255
+        yield StereoSample(name=f"middlebury2014/{scene.name}", left=_rgb(scene / "im0.png"),
+                           right=_rgb(scene / "im1.png"), disparity=disparity, nonoccluded=nonoccluded,
+                           max_disparity=max_disparity)
+
+
+def read_middlebury_scaled(root: pathlib.Path):
+    """Middlebury 2001-2006: 8-bit PNG ground truth scaled by an integer factor."""
+    for scene in sorted(p for p in [root, *root.iterdir()] if p.is_dir()):
+        left = next((scene / n for n in ("imL.png", "view1.png", "im2.png") if (scene / n).is_file()), None)
+        right = next((scene / n for n in ("imR.png", "view5.png", "im6.png") if (scene / n).is_file()), None)
+        ground_truth = next((scene / n for n in ("groundtruth.png", "disp1.png", "disp2.png")
+                             if (scene / n).is_file()), None)
+        if not (left and right and ground_truth):
+            continue
+        info = scene / "info.txt"
+        scale = float(info.read_text().split()[0]) if info.is_file() else 4.0
+        raw = cv2.imread(str(ground_truth), cv2.IMREAD_GRAYSCALE)
+        disparity = raw.astype(np.float32) / scale
+        disparity[raw == 0] = np.nan
+        mask = scene / "nonocc.png"
+        nonoccluded = cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) == 255 if mask.is_file() else None
+        yield StereoSample(name=f"middlebury/{scene.name}", left=_rgb(left), right=_rgb(right), disparity=disparity,
+                           nonoccluded=nonoccluded, max_disparity=255.0 / scale)
+
+
+def read_motorcycle_npz(root: pathlib.Path):
+    """The scikit-image copy of Middlebury 2014 Motorcycle (quarter size): *_left.png, *_right.png,
+    *_disp.npz (key arr_0, inf = unknown)."""
+    for disparity_path in sorted(root.glob("*_disp.npz")):
+        stem = disparity_path.name[: -len("_disp.npz")]
+        disparity = np.load(disparity_path)["arr_0"].astype(np.float32)
+        disparity[~np.isfinite(disparity)] = np.nan
+        yield StereoSample(name=f"middlebury2014/{root.name}", left=_rgb(root / f"{stem}_left.png"),
+                           right=_rgb(root / f"{stem}_right.png"), disparity=disparity)
+
+
+def read_folder(root: pathlib.Path):
+    for left in sorted((root / "left").iterdir()):
+        candidates = [root / "disparity" / (left.stem + suffix) for suffix in (".pfm", ".npy", ".png")]
+        disparity_path = next((c for c in candidates if c.is_file()), None)
+        if disparity_path is None:
+            continue
+        if disparity_path.suffix == ".pfm":
+            disparity = read_pfm(disparity_path)
+        elif disparity_path.suffix == ".npy":
+            disparity = np.load(disparity_path).astype(np.float32)
+        else:
+            raw = cv2.imread(str(disparity_path), cv2.IMREAD_UNCHANGED)
+            disparity = raw.astype(np.float32) / (256.0 if raw.dtype == np.uint16 else 1.0)
+            disparity[raw == 0] = np.nan
+        disparity[~np.isfinite(disparity)] = np.nan
+        yield StereoSample(name=f"folder/{left.stem}", left=_rgb(left), right=_rgb(root / "right" / left.name),
+                           disparity=disparity)
+
+
+READERS = {
+    "sceneflow": read_sceneflow,
+    "kitti2012": lambda root: read_kitti(root, year=2012),
+    "kitti2015": lambda root: read_kitti(root, year=2015),
+    "middlebury2014": lambda root: (list(read_middlebury2014(root)) or list(read_motorcycle_npz(root))),
+    "middlebury2003": read_middlebury_scaled,
+    "folder": read_folder,
+}
+
+
+def read_shared_benchmarks(root: pathlib.Path):
+    """Every scene of ../shared/data/stereo/ (the project's development set), in a fixed order."""
+    yield from read_sceneflow(root / "flyingthings3d")
+    yield from read_kitti(root / "kitti2012", year=2012)
+    yield from read_kitti(root / "kitti2015", year=2015)
+    yield from read_middlebury2014(root / "middlebury2014")
+    for scene in sorted((root / "middlebury2014").iterdir()) if (root / "middlebury2014").is_dir() else []:
+        if scene.is_dir():
+            yield from read_motorcycle_npz(scene)
+    yield from read_middlebury_scaled(root / "middlebury2003")
+
+
+class BenchmarkDataset(Dataset):
+    """A list of StereoSample as training/evaluation tensors (see datasets.py for the keys)."""
+
+    def __init__(self, samples: list[StereoSample]) -> None:
+        if not samples:
+            raise ValueError("no samples found")
+        self.samples = samples
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> dict:
+        sample = self.samples[index]
+        item = {"left": to_network_tensor(sample.left), "right": to_network_tensor(sample.right),
+                "disparity": disparity_tensor(sample.disparity), "name": sample.name}
+        if sample.disparity_right is not None:
+            item["disparity_right"] = disparity_tensor(sample.disparity_right)
+        if sample.nonoccluded is not None:
+            item["valid_noc"] = torch.from_numpy(sample.nonoccluded)[None]
+        return item
+
+
+def open_dataset(name: str, root: pathlib.Path) -> BenchmarkDataset:
+    if name not in READERS:
+        raise ValueError(f"unknown dataset {name!r}; known: {', '.join(READERS)}")
+    samples = list(READERS[name](pathlib.Path(root)))
+    if not samples:
+        raise ValueError(f"no {name} samples under {root}")
+    return BenchmarkDataset(samples)

@@ -1,0 +1,390 @@
+"""`stereonet_train`: the paper's training recipe (section 3.4), resumable, on one or many processes.
+
+Defaults follow the paper: RMSProp, learning rate 1e-3 with exponential decay, inputs in [-1, 1],
+the hierarchical robust loss over every level, batch size 1 at full resolution (no crops), and
+each pair used with both its left and right disparity (the swapped, mirrored pair is a second
+sample in the same step). --crop trains on random crops instead (the cost volume needs the crop
+wider than the largest disparity).
+
+One process:    stereonet_train --out runs/k3_multi --steps 150000
+Many (torchrun, DistributedDataParallel; NCCL on GPUs, gloo on CPU; rank 0 logs and checkpoints):
+                torchrun --nproc_per_node 4 -m stereonet_ros.train --out runs/k3_multi ...
+Resume exactly (model, optimiser, schedule, step, RNG, data position):  --resume runs/k3_multi/train_state.pt
+Fine-tune a trained model on a real set (fresh optimiser, the paper's KITTI step):
+                stereonet_train --finetune runs/k3_multi/model.pt --data kitti2015 --data-root ... --steps 50000
+
+Outputs in --out: train_state.pt (everything needed to resume), model.pt (a stereonet_ros
+checkpoint for the node, replay and evaluator), log.csv (step, loss, lr, validation EPE), and
+TensorBoard events when tensorboard is installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import dataclasses
+import math
+import os
+import pathlib
+import sys
+import time
+
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+
+from stereonet_ros import __version__
+from stereonet_ros.checkpoint import load_checkpoint, save_checkpoint
+from stereonet_ros.data.datasets import SyntheticStereo, swap_and_flip
+from stereonet_ros.data.synthetic import SceneConfig
+from stereonet_ros.loss import hierarchical_loss
+from stereonet_ros.model import StereoNet, StereoNetConfig
+
+STATE_FORMAT = "stereonet_ros.train_state"
+VALIDATION_SEED = 10_000_000  # scenes no training seed reaches (training uses seed + index)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stereonet_train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=pathlib.Path, required=True, help="run folder")
+    parser.add_argument("--k", type=int, default=3)
+    parser.add_argument("--refinement-levels", type=int, default=None, help="default k (multi)")
+    parser.add_argument("--max-disparity", type=int, default=192, help="training search range D")
+    parser.add_argument("--channels", type=int, default=32)
+    parser.add_argument("--steps", type=int, default=150_000, help="total optimisation steps (paper: ~150k)")
+    parser.add_argument("--time-limit", type=float, default=0.0, metavar="MINUTES",
+                        help="stop (and checkpoint) after this long; resume later")
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--lr-half-life", type=int, default=50_000, help="steps for the exponential decay to halve "
+                                                                          "the learning rate")
+    parser.add_argument("--batch-size", type=int, default=1, help="pairs per step per process (paper: 1)")
+    parser.add_argument("--no-both-views", action="store_true", help="do not add the swapped, mirrored pair")
+    parser.add_argument("--crop", default="", metavar="HxW", help="random crops of this size (default: none)")
+    parser.add_argument("--data", default="synthetic", help="synthetic, sceneflow, kitti2012, kitti2015, "
+                                                            "middlebury2014, middlebury2003 or folder")
+    parser.add_argument("--data-root", type=pathlib.Path, help="dataset folder (real data)")
+    parser.add_argument("--synthetic-size", default="160x320", metavar="HxW", help="generated image size")
+    parser.add_argument("--synthetic-max-disparity", type=float, default=None,
+                        help="largest generated disparity (default: 0.9 x --max-disparity)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1, help="data loader processes (generation runs there)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                        help="autocast with fp32 master weights; auto = fp16 on CUDA, bf16 on CPU")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--checkpoint-every", type=int, default=500)
+    parser.add_argument("--validate-every", type=int, default=500)
+    parser.add_argument("--log-every", type=int, default=50, help="steps per CSV row (mean loss)")
+    parser.add_argument("--validation-size", type=int, default=8, help="fixed synthetic validation scenes")
+    parser.add_argument("--resume", type=pathlib.Path, help="train_state.pt to continue from exactly")
+    parser.add_argument("--finetune", type=pathlib.Path, help="model checkpoint to start from (fresh optimiser)")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--report-rank-checksums", action="store_true",
+                        help="at the end, write every rank's weight checksum to rank_checksums.txt (DDP check)")
+    return parser
+
+
+class ResumableDistributedSampler(Sampler):
+    """Endless indices from torch's DistributedSampler, epoch after epoch, starting at any sample
+    position, so a resumed run continues with exactly the samples it would have seen."""
+
+    def __init__(self, dataset: Dataset, *, rank: int, world: int, seed: int, shuffle: bool, start: int) -> None:
+        self.inner = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=shuffle, seed=seed,
+                                        drop_last=True)
+        self.start = start
+
+    def __iter__(self):
+        per_epoch = len(self.inner)
+        epoch, offset = divmod(self.start, per_epoch)
+        while True:
+            self.inner.set_epoch(epoch)
+            indices = list(self.inner)
+            yield from indices[offset:]
+            epoch, offset = epoch + 1, 0
+
+    def __len__(self) -> int:
+        return sys.maxsize
+
+
+@dataclasses.dataclass
+class Runtime:
+    rank: int
+    world: int
+    device: torch.device
+    distributed: bool
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_runtime() -> Runtime:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    cuda = torch.cuda.is_available()
+    device = torch.device(f"cuda:{local_rank}" if cuda else "cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    if world > 1:
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    return Runtime(rank=rank, world=world, device=device, distributed=world > 1)
+
+
+def make_dataset(args, config: StereoNetConfig) -> Dataset:
+    if args.data == "synthetic":
+        height, width = (int(v) for v in args.synthetic_size.split("x"))
+        scene = SceneConfig(height=height, width=width,
+                            max_disparity=args.synthetic_max_disparity or 0.9 * config.max_disparity)
+        return SyntheticStereo(length=10_000_000, seed=args.seed, config=scene)
+    from stereonet_ros.data.readers import open_dataset
+    if args.data_root is None:
+        raise SystemExit(f"--data {args.data} needs --data-root")
+    return open_dataset(args.data, args.data_root)
+
+
+def random_crop(batch: dict, crop: str, generator: torch.Generator) -> dict:
+    height, width = (int(v) for v in crop.split("x"))
+    full_h, full_w = batch["left"].shape[-2:]
+    if height > full_h or width > full_w:
+        raise SystemExit(f"--crop {crop} is larger than the images ({full_w}x{full_h})")
+    y = int(torch.randint(0, full_h - height + 1, (1,), generator=generator))
+    x = int(torch.randint(0, full_w - width + 1, (1,), generator=generator))
+    return {key: value[..., y:y + height, x:x + width] if torch.is_tensor(value) and value.dim() >= 3 else value
+            for key, value in batch.items()}
+
+
+def pad_to_multiple(tensors: list[torch.Tensor], factor: int) -> list[torch.Tensor]:
+    height, width = tensors[0].shape[-2:]
+    pad_h, pad_w = (-height) % factor, (-width) % factor
+    if not (pad_h or pad_w):
+        return tensors
+    # Ground truth is padded with NaN (ignored by the loss); images by edge replication.
+    return [torch.nn.functional.pad(t, (0, pad_w, 0, pad_h), value=float("nan")) if t.shape[1] == 1
+            else torch.nn.functional.pad(t, (0, pad_w, 0, pad_h), mode="replicate") for t in tensors]
+
+
+def autocast_dtype(args, device: torch.device):
+    precision = args.precision
+    if precision == "auto":
+        precision = "fp16" if device.type == "cuda" else "bf16"
+    if precision == "fp16" and device.type != "cuda":
+        raise SystemExit("--precision fp16 needs CUDA; use bf16 on the CPU")
+    return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+
+
+@torch.no_grad()
+def validate(model: StereoNet, dataset: Dataset, device: torch.device, dtype, max_disparity: float) -> float:
+    """Mean EPE (px) over the fixed validation scenes, pixels with ground truth <= D."""
+    model.eval()
+    errors = []
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        left, right, target = pad_to_multiple([sample["left"][None], sample["right"][None],
+                                               sample["disparity"][None]], model.config.downsample_factor)
+        with _autocast(device, dtype):
+            prediction = model(left.to(device), right.to(device))["disparity"].float()
+        target = target.to(device)
+        mask = torch.isfinite(target) & (target > 0) & (target <= max_disparity)
+        errors.append((prediction - target).abs()[mask].mean().item())
+    model.train()
+    return float(sum(errors) / len(errors))
+
+
+def _autocast(device: torch.device, dtype):
+    return torch.autocast(device_type=device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    runtime = setup_runtime()
+    try:
+        return _train(args, runtime)
+    finally:
+        if runtime.distributed:
+            dist.destroy_process_group()
+
+
+def _train(args, runtime: Runtime) -> int:
+    levels = args.k if args.refinement_levels is None else args.refinement_levels
+    config = StereoNetConfig(k=args.k, refinement_levels=levels, max_disparity=args.max_disparity,
+                             channels=args.channels)
+    torch.manual_seed(args.seed)  # identical initial weights on every rank
+    model = StereoNet(config).to(runtime.device)
+    if args.finetune:
+        checkpoint = load_checkpoint(args.finetune, expected={"k": config.k, "refinement_levels": levels,
+                                                              "channels": config.channels})
+        model.load_state_dict(checkpoint.state_dict)
+    if runtime.device.type == "cuda":
+        model = model.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.RMSprop(model.parameters(), lr=args.lr)
+    decay = 0.5 ** (1.0 / args.lr_half_life)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
+    dtype = autocast_dtype(args, runtime.device)
+    scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
+    step = 0
+    crop_generator = torch.Generator().manual_seed(args.seed * 1000 + runtime.rank)
+    if args.resume:
+        state = torch.load(args.resume, map_location="cpu", weights_only=True)
+        if state.get("format") != STATE_FORMAT:
+            raise SystemExit(f"{args.resume} is not a stereonet_train state file")
+        if StereoNetConfig.from_dict(state["config"]) != config:
+            raise SystemExit(f"--resume state has config {state['config']}, the command asks for {config.to_dict()}")
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        scaler.load_state_dict(state["scaler"])
+        step = int(state["step"])
+        torch.set_rng_state(state["torch_rng"])
+        crop_generator.set_state(state["crop_rng"][runtime.rank] if runtime.rank < len(state["crop_rng"])
+                                 else state["crop_rng"][0])
+    network = torch.nn.parallel.DistributedDataParallel(model) if runtime.distributed else model
+
+    dataset = make_dataset(args, config)
+    sampler = ResumableDistributedSampler(dataset, rank=runtime.rank, world=runtime.world, seed=args.seed,
+                                          shuffle=args.data != "synthetic", start=step * args.batch_size)
+    loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers,
+                        persistent_workers=args.workers > 0, prefetch_factor=4 if args.workers > 0 else None)
+    validation = SyntheticStereo(length=args.validation_size, seed=VALIDATION_SEED,
+                                 config=getattr(dataset, "config", SceneConfig()), augment=False)
+    args.out.mkdir(parents=True, exist_ok=True)
+    log = _Log(args.out, enabled=runtime.is_main, resume=bool(args.resume))
+    started, last_report = time.monotonic(), 0.0
+    losses: list[float] = []
+    if runtime.is_main:
+        print(f"stereonet_train: {config.variant_name} ({sum(p.numel() for p in model.parameters())} params), "
+              f"{runtime.world} process(es) on {runtime.device}, autocast {dtype}, data {args.data}, "
+              f"start step {step}, target {args.steps}", flush=True)
+    batches = iter(loader)
+    while step < args.steps:
+        batch = next(batches)
+        if args.crop:
+            batch = random_crop(batch, args.crop, crop_generator)
+        parts = [batch] if args.no_both_views or "disparity_right" not in batch else [batch, swap_and_flip(batch)]
+        left = torch.cat([p["left"] for p in parts])
+        right = torch.cat([p["right"] for p in parts])
+        target = torch.cat([p["disparity"] for p in parts])
+        left, right, target = pad_to_multiple([left, right, target], config.downsample_factor)
+        left, right, target = (t.to(runtime.device, non_blocking=True) for t in (left, right, target))
+        if runtime.device.type == "cuda":
+            left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
+        with _autocast(runtime.device, dtype):
+            output = network(left, right)
+        loss = hierarchical_loss(output["disparities"], target, max_disparity=config.max_disparity)
+        optimizer.zero_grad(set_to_none=True)
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+        scheduler.step()
+        step += 1
+        losses.append(loss.item())
+        elapsed = time.monotonic() - started
+        out_of_time = args.time_limit and elapsed > args.time_limit * 60
+        epe = None
+        if runtime.is_main and (step % args.validate_every == 0 or step == args.steps or out_of_time):
+            epe = validate(model, validation, runtime.device, dtype, config.max_disparity)
+        if runtime.is_main and (step % args.log_every == 0 or epe is not None):
+            log.write(step, sum(losses) / len(losses), scheduler.get_last_lr()[0], epe, elapsed)
+            losses.clear()
+        if runtime.is_main and not args.no_progress and (elapsed - last_report > 10 or epe is not None):
+            last_report = elapsed
+            rate = step / elapsed if not args.resume else None
+            print(f"step {step}/{args.steps} loss {loss.item():.3f} lr {scheduler.get_last_lr()[0]:.2e}"
+                  + (f" val EPE {epe:.3f} px" if epe is not None else "")
+                  + (f" {rate:.2f} steps/s" if rate else "") + f" {elapsed / 60:.1f} min", flush=True)
+        if step % args.checkpoint_every == 0 or step == args.steps or out_of_time:
+            _checkpoint(args, runtime, model, optimizer, scheduler, scaler, step, crop_generator, config, log)
+        if out_of_time:
+            stop = torch.tensor([1.0])
+        else:
+            stop = torch.tensor([0.0])
+        if runtime.distributed:
+            dist.all_reduce(stop)  # every rank stops at the same step
+        if float(stop) > 0:
+            break
+    if args.report_rank_checksums:
+        _report_checksums(args.out, model, runtime)
+    log.close()
+    return 0
+
+
+def _checkpoint(args, runtime, model, optimizer, scheduler, scaler, step, crop_generator, config, log) -> None:
+    crop_states = [crop_generator.get_state()]
+    if runtime.distributed:
+        gathered = [torch.empty_like(crop_states[0]) for _ in range(runtime.world)]
+        dist.all_gather(gathered, crop_states[0])
+        crop_states = gathered
+    if not runtime.is_main:
+        return
+    state = {"format": STATE_FORMAT, "config": config.to_dict(), "model": model.state_dict(),
+             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(), "scaler": scaler.state_dict(),
+             "step": step, "torch_rng": torch.get_rng_state(), "crop_rng": crop_states, "args": _plain_args(args)}
+    temporary = args.out / "train_state.pt.tmp"
+    torch.save(state, temporary)
+    os.replace(temporary, args.out / "train_state.pt")
+    save_checkpoint(args.out / "model.pt", model, metadata={
+        "data": args.data if args.data != "synthetic" else f"stereonet_ros synthetic generator {args.synthetic_size}",
+        "iterations": step, "training_command": "stereonet_train " + " ".join(sys.argv[1:]),
+        "last_validation_epe_px": log.last_epe, "trainer_version": __version__})
+
+
+def _plain_args(args) -> dict:
+    return {key: str(value) if isinstance(value, pathlib.Path) else value for key, value in vars(args).items()}
+
+
+def _report_checksums(out: pathlib.Path, model: StereoNet, runtime: Runtime) -> None:
+    checksum = torch.tensor([sum(float(p.detach().double().sum()) for p in model.parameters()),
+                             sum(float((p.detach().double() ** 2).sum()) for p in model.parameters())],
+                            dtype=torch.float64)
+    gathered = [torch.empty_like(checksum) for _ in range(runtime.world)]
+    if runtime.distributed:
+        dist.all_gather(gathered, checksum)
+    else:
+        gathered = [checksum]
+    if runtime.is_main:
+        (out / "rank_checksums.txt").write_text("\n".join(f"{g[0].item():.17g} {g[1].item():.17g}" for g in gathered))
+
+
+class _Log:
+    """CSV log (and TensorBoard when installed), rank 0 only."""
+
+    def __init__(self, out: pathlib.Path, *, enabled: bool, resume: bool) -> None:
+        self.enabled, self.last_epe, self.writer, self.file = enabled, None, None, None
+        if not enabled:
+            return
+        path = out / "log.csv"
+        new = not (resume and path.exists())
+        self.file = open(path, "w" if new else "a", newline="")
+        self.csv = csv.writer(self.file)
+        if new:
+            self.csv.writerow(["step", "loss", "lr", "val_epe_px", "minutes"])
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            self.writer = SummaryWriter(str(out / "tensorboard"))
+        except Exception:  # tensorboard not installed: CSV only
+            self.writer = None
+
+    def write(self, step: int, loss: float, lr: float, epe: float | None, elapsed: float) -> None:
+        if not self.enabled:
+            return
+        if epe is not None:
+            self.last_epe = epe
+        self.csv.writerow([step, f"{loss:.5f}", f"{lr:.3e}", "" if epe is None else f"{epe:.4f}", f"{elapsed / 60:.2f}"])
+        self.file.flush()
+        if self.writer:
+            self.writer.add_scalar("loss", loss, step)
+            if epe is not None:
+                self.writer.add_scalar("val_epe", epe, step)
+
+    def close(self) -> None:
+        if self.file:
+            self.file.close()
+        if self.writer:
+            self.writer.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

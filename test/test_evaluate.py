@@ -1,0 +1,70 @@
+import json
+
+import numpy as np
+import pytest
+
+from ros_helpers import write_constant_checkpoint
+from stereonet_ros import evaluate
+from stereonet_ros.evaluate import Accumulator, SGBMBaseline, fill_from_left
+
+
+def test_metrics_on_hand_made_inputs():
+    target = np.array([[10.0, 10.0, 100.0, np.nan], [20.0, 0.0, 4.0, 50.0]], np.float32)
+    prediction = np.array([[10.5, 12.5, 104.0, 7.0], [20.2, 9.0, 8.0, 50.9]], np.float32)
+    # errors over valid pixels (6 of them): 0.5, 2.5, 4.0, 0.2, 4.0, 0.9
+    accumulator = Accumulator()
+    nonoccluded = np.array([[True, False, True, True], [True, True, False, True]])
+    accumulator.add(prediction, target, nonoccluded)
+    m = accumulator.metrics()
+    assert m["pixels"] == 6
+    assert m["epe"] == pytest.approx((0.5 + 2.5 + 4.0 + 0.2 + 4.0 + 0.9) / 6, rel=1e-5)
+    assert m["epe_noc"] == pytest.approx((0.5 + 4.0 + 0.2 + 0.9) / 4, rel=1e-5)
+    assert m["bad1"] == pytest.approx(100 * 3 / 6)
+    assert m["bad2"] == pytest.approx(100 * 3 / 6)
+    assert m["bad3"] == pytest.approx(100 * 2 / 6)
+    # D1: > 3 px and > 5 %: 4.0 on 100 (4 %) no; 4.0 on 4 (100 %) yes.
+    assert m["d1"] == pytest.approx(100 * 1 / 6)
+    assert m["subpixel"] == pytest.approx((0.5 + 0.2 + 0.9) / 3, rel=1e-5)
+    merged = Accumulator()
+    merged.merge(accumulator)
+    merged.merge(accumulator)
+    assert merged.metrics()["epe"] == pytest.approx(m["epe"]) and merged.metrics()["pixels"] == 12
+
+
+def test_fill_from_left():
+    disparity = np.array([[0, 5, 0, 0, 7, 0], [0, 0, 0, 0, 0, 0], [0, 0, 3, 0, 0, 0]], np.float32)
+    filled = fill_from_left(disparity, disparity > 0)
+    np.testing.assert_array_equal(filled, [[5, 5, 5, 5, 7, 7], [0, 0, 0, 0, 0, 0], [3, 3, 3, 3, 3, 3]])
+
+
+def test_sgbm_recovers_a_shift():
+    rng = np.random.default_rng(0)
+    texture = (rng.random((60, 140)) * 255).astype(np.uint8)
+    left, right = texture[:, 20:120], texture[:, 28:128]  # a point at x in the left view is at x - 8 in the right
+    filled, valid = SGBMBaseline()(left, right, 32)
+    assert valid.mean() > 0.5
+    assert np.median(filled[:, 40:]) == pytest.approx(8.0, abs=0.5)
+
+
+def test_cli_on_synthetic_split_with_sgbm_and_json(tmp_path, capsys):
+    weights = write_constant_checkpoint(tmp_path / "c.pt", levels=3)
+    out = tmp_path / "r.json"
+    assert evaluate.main(["--weights", str(weights), "--data", "synthetic", "--count", "2", "--synthetic-size",
+                          "64x128", "--synthetic-max-disparity", "30", "--baseline", "sgbm", "--device", "cpu",
+                          "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "OVERALL (pixel-weighted)" in printed and "sgbm" in printed and "density" in printed
+    result = json.loads(out.read_text())
+    assert len(result["scenes"]) == 2 and result["variant"] == "k3_multi"
+    assert set(result["overall"]) == {"stereonet", "sgbm"}
+    assert 0 < result["overall"]["sgbm"]["density"] <= 1
+    # The constant network predicts 92 px everywhere on scenes below 30 px: its EPE must show it.
+    assert result["overall"]["stereonet"]["epe"] > 50
+    assert result["overall"]["sgbm"]["epe"] < result["overall"]["stereonet"]["epe"]
+
+
+def test_cli_on_shared_scenes(tmp_path, shared_stereo, capsys):
+    weights = write_constant_checkpoint(tmp_path / "c.pt", levels=3)
+    assert evaluate.main(["--weights", str(weights), "--data", "kitti2015", "--data-root",
+                          str(shared_stereo / "kitti2015"), "--device", "cpu", "--precision", "bf16"]) == 0
+    assert "kitti2015/000000_10" in capsys.readouterr().out

@@ -1,0 +1,95 @@
+"""Benchmark readers on the real shared samples (skipped where ../shared is absent) and on files
+written here in each format."""
+
+import cv2
+import numpy as np
+import pytest
+
+from stereonet_ros.data import readers
+
+
+def photometric_error(sample, sign=-1):
+    height, width = sample.disparity.shape
+    valid = np.isfinite(sample.disparity)
+    map_x = (np.arange(width)[None, :] + sign * np.nan_to_num(sample.disparity)).astype(np.float32)
+    map_y = np.repeat(np.arange(height, dtype=np.float32)[:, None], width, axis=1)
+    warped = cv2.remap(sample.right.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR)
+    inside = valid & (map_x >= 0)
+    return np.abs(warped - sample.left.astype(np.float32)).mean(axis=2)[inside].mean()
+
+
+EXPECTED = {  # name: (shape, valid fraction range, disparity range)
+    "sceneflow/frames_cleanpass/TEST/A/0000/left/0006": ((540, 960), (0.99, 1.0), (1.0, 100.0)),
+    "kitti2012/000000_10": ((370, 1226), (0.3, 0.45), (4.0, 71.0)),
+    "kitti2015/000000_10": ((375, 1242), (0.15, 0.25), (4.0, 66.0)),
+    "middlebury2014/TeddyH": ((750, 900), (0.95, 1.0), (29.0, 107.0)),
+    "middlebury2014/MotorcycleQ": ((500, 741), (0.85, 1.0), (7.0, 61.0)),
+    "middlebury/cones": ((375, 450), (0.95, 1.0), (5.0, 56.0)),
+    "middlebury/teddy": ((375, 450), (0.95, 1.0), (12.0, 53.0)),
+}
+
+
+def test_shared_samples_values_scales_and_invalid_markers(shared_stereo):
+    samples = {s.name: s for s in readers.read_shared_benchmarks(shared_stereo)}
+    assert set(samples) == set(EXPECTED)
+    for name, (shape, (lo_valid, hi_valid), (lo, hi)) in EXPECTED.items():
+        sample = samples[name]
+        assert sample.left.shape == shape + (3,) and sample.right.shape == shape + (3,), name
+        valid = np.isfinite(sample.disparity)
+        assert lo_valid <= valid.mean() <= hi_valid, (name, valid.mean())
+        assert lo <= np.nanmin(sample.disparity) and np.nanmax(sample.disparity) <= hi, name
+        assert not (sample.disparity[valid] <= 0).any(), name  # 0 / inf markers became NaN
+        # Direction and scale: warping the right view by the ground truth matches the left view
+        # much better than the opposite direction.
+        assert photometric_error(sample) < 0.6 * photometric_error(sample, sign=+1), name
+    assert samples["middlebury/cones"].nonoccluded is not None
+    assert samples["middlebury/cones"].max_disparity == pytest.approx(63.75)
+
+
+def test_pfm_round_trip_and_orientation(tmp_path):
+    array = np.arange(12, dtype=np.float32).reshape(3, 4)
+    readers.write_pfm(tmp_path / "a.pfm", array)
+    np.testing.assert_array_equal(readers.read_pfm(tmp_path / "a.pfm"), array)
+    raw = (tmp_path / "a.pfm").read_bytes()
+    (tmp_path / "b.pfm").write_bytes(raw[:-8])
+    with pytest.raises(ValueError, match="truncated"):
+        readers.read_pfm(tmp_path / "b.pfm")
+    (tmp_path / "c.pfm").write_bytes(b"P6\n1 1\n255\n\x00\x00\x00")
+    with pytest.raises(ValueError, match="not a PFM"):
+        readers.read_pfm(tmp_path / "c.pfm")
+
+
+def test_kitti_layout_written_here(tmp_path):
+    training = tmp_path / "training"
+    for folder in ("image_2", "image_3", "disp_occ_0", "disp_noc_0"):
+        (training / folder).mkdir(parents=True)
+    image = np.zeros((4, 6, 3), np.uint8)
+    for folder in ("image_2", "image_3"):
+        cv2.imwrite(str(training / folder / "000001_10.png"), image)
+    occ = np.zeros((4, 6), np.uint16)
+    occ[1, 2] = 256 * 10 + 128  # 10.5 px
+    occ[2, 3] = 256 * 3
+    noc = occ.copy()
+    noc[2, 3] = 0  # occluded: only in the occ map
+    cv2.imwrite(str(training / "disp_occ_0" / "000001_10.png"), occ)
+    cv2.imwrite(str(training / "disp_noc_0" / "000001_10.png"), noc)
+    (sample,) = readers.read_kitti(tmp_path, year=2015)
+    assert sample.disparity[1, 2] == 10.5 and sample.disparity[2, 3] == 3.0
+    assert np.isnan(sample.disparity[0, 0])
+    assert sample.nonoccluded[1, 2] and not sample.nonoccluded[2, 3]
+
+
+def test_folder_layout_and_dataset(tmp_path):
+    for folder in ("left", "right", "disparity"):
+        (tmp_path / folder).mkdir()
+    cv2.imwrite(str(tmp_path / "left" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    cv2.imwrite(str(tmp_path / "right" / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    disparity = np.full((8, 8), 2.5, np.float32)
+    disparity[0, 0] = np.inf
+    np.save(tmp_path / "disparity" / "a.npy", disparity)
+    dataset = readers.open_dataset("folder", tmp_path)
+    item = dataset[0]
+    assert item["left"].shape == (3, 8, 8) and float(item["disparity"][0, 1, 1]) == 2.5
+    assert np.isnan(float(item["disparity"][0, 0, 0]))
+    with pytest.raises(ValueError, match="unknown dataset"):
+        readers.open_dataset("nope", tmp_path)
