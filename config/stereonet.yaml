@@ -8,4 +8,5 @@
     max_disparity: 192      # search range D in pixels
     weights: ""             # "" = the shipped checkpoint for (k, refinement_levels); or a path
     device: auto            # auto | cpu | cuda | cuda:N
-    precision: fp32         # fp32 | fp16 (CUDA) | bf16
+    precision: auto         # auto (bf16 on CPUs with native bf16, fp16 on CUDA) | fp32 | fp16 | bf16
+    compile: true           # torch.compile for the camera's size; the first frame waits ~10-40 s on a CPU

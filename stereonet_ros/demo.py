@@ -82,9 +82,9 @@ def main(argv: list[str] | None = None) -> int:
     if weights is None:
         return 2
     params["weights"] = str(weights)
-    predictor = StereoPredictor.from_checkpoint(weights, max_disparity=params["max_disparity"], device="cpu"
-                                                if params["device"] == "auto" and not torch.cuda.is_available()
-                                                else params["device"], precision=params["precision"])
+    predictor = StereoPredictor.from_checkpoint(weights, max_disparity=params["max_disparity"],
+                                                device=params["device"], precision=params["precision"],
+                                                compile_model=params["compile"])
     model_ms = _single_pair(predictor, args.output, trained)
     if args.pair_only:
         return 0
@@ -160,6 +160,8 @@ def _live_and_offline(args, params_file, params, model_ms: float, predictor) -> 
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
     writer = open_writer(live_bag, "mcap")
     lock = threading.Lock()
+    recording = threading.Event()  # off during the warm-up frame
+    warm_outputs: list = []
     received: dict[str, list] = {}
     arrival_s: list[float] = []
     topics = {"disparity": (DisparityImage, "stereo_msgs/msg/DisparityImage"),
@@ -174,6 +176,9 @@ def _live_and_offline(args, params_file, params, model_ms: float, predictor) -> 
     def record(name):
         def callback(msg):
             with lock:
+                if not recording.is_set():
+                    warm_outputs.append(name)
+                    return
                 writer.write(connections[name], stamp_to_ns(msg.header.stamp), serialize_message(msg))
                 received.setdefault(name, []).append(msg)
                 if name == "disparity":
@@ -194,8 +199,16 @@ def _live_and_offline(args, params_file, params, model_ms: float, predictor) -> 
     node_log: list[str] = []
     threading.Thread(target=lambda: node_log.extend(node.stdout), daemon=True).start()
     try:
-        print(f"[live] started stereonet_node (pid {node.pid}) with {params_file}; playing {args.bag.name} "
-              f"({frames} pairs) at rate {rate:.2f} with stereonet_play")
+        # Warm-up: one pair, so the node compiles (torch.compile) and allocates before the real run.
+        started = time.monotonic()
+        subprocess.run([sys.executable, "-m", "stereonet_ros.play", str(args.bag), "--max-messages", "4",
+                        "--wait-for-subscribers", "60"], capture_output=True, text=True, timeout=600)
+        while not warm_outputs and time.monotonic() - started < 600 and node.poll() is None:
+            time.sleep(0.1)
+        time.sleep(1.0)
+        recording.set()
+        print(f"[live] stereonet_node (pid {node.pid}, {params_file}) ready after {time.monotonic() - started:.0f} s "
+              f"warm-up; playing {args.bag.name} ({frames} pairs) at rate {rate:.2f} with stereonet_play")
         played = subprocess.run([sys.executable, "-m", "stereonet_ros.play", str(args.bag), "--rate", f"{rate:.4f}",
                                  "--wait-for-subscribers", "60"], capture_output=True, text=True, timeout=600)
         if played.returncode != 0:

@@ -161,16 +161,18 @@ def difference_cost_volume(left: torch.Tensor, right: torch.Tensor, num_candidat
 
     left, right: (B, C, h, w) features. Returns (B, C, N, h, w) where entry [:, :, d, y, x] is
     left[..., y, x] - right[..., y, x - d], and zero where x - d < 0 (see the module docstring).
+    Built from N shifted views of the zero-padded right features and one broadcast mask: no
+    in-place writes and no shape-dependent Python, so it exports to ONNX with dynamic sizes.
     """
     if left.shape != right.shape:
         raise ValueError(f"left and right features differ in shape: {tuple(left.shape)} vs {tuple(right.shape)}")
-    batch, channels, height, width = left.shape
-    volume = left.new_zeros(batch, channels, num_candidates, height, width)
-    for disparity in range(min(num_candidates, width)):
-        # Loop of N <= 24 slice assignments: each is one vectorised kernel and no candidate copy of
-        # the right features is made, which keeps peak memory at one volume.
-        volume[:, :, disparity, :, disparity:] = left[..., disparity:] - right[..., : width - disparity]
-    return volume
+    width = left.shape[-1]
+    padded = F.pad(right, (num_candidates - 1, 0))
+    shifted = torch.stack([padded[..., num_candidates - 1 - d: num_candidates - 1 - d + width]
+                           for d in range(num_candidates)], dim=2)
+    columns = torch.arange(width, device=left.device)
+    exists = (columns.view(1, -1) >= torch.arange(num_candidates, device=left.device).view(-1, 1))
+    return (left.unsqueeze(2) - shifted) * exists.view(1, 1, num_candidates, 1, width).to(left.dtype)
 
 
 class CostFilter(nn.Module):
@@ -239,8 +241,10 @@ class RefinementNetwork(nn.Module):
     def forward(self, disparity: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
         if disparity.shape[-2:] != guide.shape[-2:]:
             raise ValueError(f"disparity {tuple(disparity.shape)} and guide {tuple(guide.shape)} differ in size")
-        features = self.residual(self.input(torch.cat([disparity, guide], dim=1)))
-        return F.relu(disparity + self.output(features))
+        # The disparity itself stays in its own (fp32) precision: a bf16 or fp16 network computes
+        # only the residual, so subpixel values are not rounded to the half-precision grid.
+        features = self.residual(self.input(torch.cat([disparity.to(guide.dtype), guide], dim=1)))
+        return F.relu(disparity + self.output(features).to(disparity.dtype))
 
 
 class StereoNet(nn.Module):
@@ -279,7 +283,7 @@ class StereoNet(nn.Module):
         disparity = coarse
         for scale, refine in zip(self.refinement_scales(), self.refinements):
             size = (height // scale, width // scale)
-            guide = left if scale == 1 else F.interpolate(left, size=size, mode="area")
+            guide = left if scale == 1 else F.avg_pool2d(left, scale)  # = area resize: H, W are multiples of 2^K
             disparity = refine(upsample_disparity(disparity, size), guide)
             disparities.append(disparity)
         full = disparity if disparity.shape[-2:] == (height, width) else upsample_disparity(disparity, (height, width))

@@ -137,7 +137,8 @@ class StereoNetNode(Node):
             path = resolve_weights(p["weights"], k=p["k"], refinement_levels=p["refinement_levels"])
             return StereoPredictor.from_checkpoint(
                 path, expected={"k": p["k"], "refinement_levels": p["refinement_levels"]},
-                max_disparity=p["max_disparity"], device=p["device"], precision=p["precision"])
+                max_disparity=p["max_disparity"], device=p["device"], precision=p["precision"],
+                compile_model=p["compile"])
         except (CheckpointError, ValueError) as error:
             raise StartupError(f"{error} (parameters: k={p['k']}, refinement_levels={p['refinement_levels']}, "
                                f"weights={p['weights']!r})") from error

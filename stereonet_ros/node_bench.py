@@ -43,7 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--refinement-levels", type=int, default=3)
     parser.add_argument("--weights", default="", help="checkpoint (default: shipped, else random weights: speed "
                                                        "does not depend on their values)")
-    parser.add_argument("--precision", default="fp32")
+    parser.add_argument("--precision", default="auto")
+    parser.add_argument("--no-compile", action="store_true", help="node and model-only timing without torch.compile")
     parser.add_argument("--rate", type=float, default=15.0, help="publish rate in Hz")
     parser.add_argument("--seconds", type=float, default=10.0, help="measurement time per size")
     parser.add_argument("--soak", type=float, default=0.0, metavar="MINUTES",
@@ -62,7 +63,8 @@ def _weights(args, workdir: pathlib.Path) -> tuple[str, str]:
 
 
 def _model_only_ms(weights: str, args, left: np.ndarray, right: np.ndarray, repeats: int = 5) -> float:
-    predictor = StereoPredictor.from_checkpoint(weights, device="cpu", precision=args.precision)
+    predictor = StereoPredictor.from_checkpoint(weights, device="cpu", precision=args.precision,
+                                                compile_model=not args.no_compile)
     predictor.predict(left, right)
     times = []
     for _ in range(repeats):
@@ -115,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     spin.start()
     node = subprocess.Popen([sys.executable, "-m", "stereonet_ros.node", "--ros-args", "-p", f"k:={args.k}",
                              "-p", f"refinement_levels:={args.refinement_levels}", "-p", f"weights:={weights}",
-                             "-p", f"precision:={args.precision}", "-p", "device:=cpu", "-p", "status_period:=60.0"],
+                             "-p", f"precision:={args.precision}", "-p", "device:=cpu", "-p", "status_period:=60.0",
+                             "-p", f"compile:={'false' if args.no_compile else 'true'}"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     rows = []
     try:
@@ -124,7 +127,8 @@ def main(argv: list[str] | None = None) -> int:
             if time.monotonic() > deadline or node.poll() is not None:
                 raise RuntimeError("the node did not come up (run stereonet_node by hand to see why)")
             time.sleep(0.1)
-        print(f"stereonet_node_bench: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}, "
+        print(f"stereonet_node_bench: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}"
+              f"{'' if args.no_compile else ' compiled'}, "
               f"weights {weights_note}, publishing at {args.rate:g} Hz, Fast DDS profile "
               f"{os.environ['FASTRTPS_DEFAULT_PROFILES_FILE']}", flush=True)
         for width, height in sizes[:1] if args.soak else sizes:
@@ -135,12 +139,16 @@ def main(argv: list[str] | None = None) -> int:
             seconds = args.soak * 60 if args.soak else args.seconds
             with lock:
                 arrivals.clear()
+            # The node compiles on its first frame of a new size: publish until it answers, then measure.
+            _publish_until_output(pubs, messages, args.rate, arrivals, lock, timeout=240.0)
             sent = _publish(pubs, messages, args.rate, seconds + 3.0, soak_report=(node.pid, arrivals, lock)
                             if args.soak else None)
             time.sleep(2.0)
             with lock:
-                # Skip the first 3 s: warm-up (allocation, kernel selection) is not steady state.
-                steady = [a for a in arrivals if a[0] >= sent[0] + 3_000_000_000]
+                # Skip the first 3 s after the first output: warm-up (compilation, allocation, kernel
+                # selection) is not steady state.
+                first = arrivals[0][1] if arrivals else 0
+                steady = [a for a in arrivals if a[1] >= first + 3_000_000_000]
             rows.append(_row(width, height, steady, seconds, model_ms, len(sent)))
     finally:
         node.send_signal(2)
@@ -177,6 +185,17 @@ def _input_messages(left, right, sample, Image, CameraInfo):
         info.p = [fx, 0.0, cx, tx, 0.0, fx, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
         result[side] = (msg, info)
     return result
+
+
+def _publish_until_output(pubs, messages, rate, arrivals, lock, *, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        _publish(pubs, messages, rate, 1.0)
+        with lock:
+            if arrivals:
+                arrivals.clear()
+                return
+    raise RuntimeError("the node produced no disparity (compilation or start-up failed?)")
 
 
 def _publish(pubs, messages, rate, seconds, *, soak_report=None):

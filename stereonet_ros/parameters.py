@@ -62,7 +62,10 @@ PARAMETERS = (
     ParameterSpec("max_disparity", 192, "search range D in pixels", integer_range=(15, 1024)),
     ParameterSpec("weights", "", "checkpoint path; empty = the shipped checkpoint for (k, refinement_levels)"),
     ParameterSpec("device", "auto", "inference device: auto, cpu, cuda or cuda:N"),
-    ParameterSpec("precision", "fp32", "inference precision (fp16 needs CUDA)", choices=("fp32", "fp16", "bf16")),
+    ParameterSpec("precision", "auto", "inference precision: auto = bf16 on CPUs with native bf16 (AVX512-BF16/AMX), "
+                  "fp16 on CUDA, else fp32", choices=("auto", "fp32", "fp16", "bf16")),
+    ParameterSpec("compile", True, "torch.compile the network for the camera's image size (the first frame "
+                  "waits for the compilation, ~10-40 s on a CPU; falls back to eager if it fails)"),
     ParameterSpec("sync", "exact", "stereo pairing: exact stamps or approximate within slop",
                   choices=("exact", "approximate")),
     ParameterSpec("slop", 0.01, "approximate sync: largest left/right stamp gap in seconds", float_range=(0.0, 1.0)),

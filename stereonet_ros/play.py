@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                                 "as the node subscribes by default)")
     parser.add_argument("--qos-depth", type=int, default=5)
     parser.add_argument("--keep-compressed", action="store_true", help="publish CompressedImage as recorded")
+    parser.add_argument("--max-messages", type=int, default=0, help="stop after this many messages (0 = all)")
     parser.add_argument("--wait-for-subscribers", type=float, default=10.0, metavar="SECONDS",
                         help="wait up to this long for a subscriber on every topic before starting")
     return parser
@@ -91,7 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         while True:
             played += _play_once(reader, connections, publishers, classes, decompress, args.rate,
-                                 deserialize_message, node)
+                                 deserialize_message, node, limit=args.max_messages - played if args.max_messages else 0)
+            if args.max_messages and played >= args.max_messages:
+                break
             if not args.loop:
                 break
     except KeyboardInterrupt:
@@ -110,12 +113,15 @@ def _message_class(msgtype: str):
     return getattr(importlib.import_module(f"{package}.msg"), name)
 
 
-def _play_once(reader, connections, publishers, classes, decompress, rate, deserialize_message, node) -> int:
+def _play_once(reader, connections, publishers, classes, decompress, rate, deserialize_message, node, *,
+               limit: int = 0) -> int:
     from sensor_msgs.msg import Image
 
     count = 0
     wall_start = first = None
     for connection, timestamp, raw in reader.messages(connections=connections):
+        if limit and count >= limit:
+            break
         if first is None:
             first, wall_start = timestamp, time.monotonic()
         delay = wall_start + (timestamp - first) / 1e9 / rate - time.monotonic()

@@ -17,10 +17,11 @@ import torch
 import torch.nn.functional as F
 
 from stereonet_ros.checkpoint import Checkpoint, load_checkpoint
+from stereonet_ros.fast import input_transform, prepare_for_inference
 from stereonet_ros.model import StereoNet
 
 LOGGER = logging.getLogger("stereonet_ros.predictor")
-PRECISIONS = ("fp32", "fp16", "bf16")
+PRECISIONS = ("auto", "fp32", "fp16", "bf16")
 COLOR_ORDERS = ("rgb", "bgr")
 
 
@@ -52,6 +53,23 @@ def resolve_device(device: str) -> torch.device:
         if chosen.index is not None and chosen.index >= torch.cuda.device_count():
             raise ValueError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
     return chosen
+
+
+def native_bf16_cpu() -> bool:
+    """Whether this CPU computes bf16 natively (AVX512-BF16 or AMX); elsewhere bf16 is emulated
+    and slower than fp32."""
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(check() for check in checks if check is not None)
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto`` -> fp16 on CUDA, bf16 on CPUs with native bf16, else fp32 (the fastest accurate
+    choice measured by stereonet_bench; README "Speed")."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "fp16"
+    return "bf16" if native_bf16_cpu() else "fp32"
 
 
 def image_to_tensor(image: np.ndarray, *, color_order: str = "rgb") -> torch.Tensor:
@@ -92,30 +110,45 @@ class StereoPredictor:
     """Runs a StereoNet on rectified image pairs.
 
     Built from a model or a checkpoint file, for a device (``auto``, ``cpu``, ``cuda``, ``cuda:N``)
-    and a precision (``fp32``; ``fp16`` on CUDA only; ``bf16``, autocast with fp32 weights).
+    and a precision (``fp32``; ``fp16`` on CUDA only; ``bf16``).
     Inputs of any size at least 2^K in each dimension are padded (edge-replicated, at the right and
     bottom, so no pixel moves and disparities are unchanged) to a multiple of 2^K and cropped back.
+
+    optimize (default): the fast path of fast.py (batch norm folded, weights in the inference
+    dtype, channels-last; disparity kept fp32). optimize=False is the reference implementation:
+    the network as trained, with autocast for bf16/fp16. compile: torch.compile on top.
     """
 
     def __init__(self, model: StereoNet, *, device: str = "auto", precision: str = "fp32",
-                 metadata: dict | None = None) -> None:
+                 metadata: dict | None = None, optimize: bool = True, compile_model: bool = False) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.device = resolve_device(device)
+        precision = resolve_precision(precision, self.device)
         if precision == "fp16" and self.device.type != "cuda":
             raise ValueError("precision 'fp16' needs a CUDA device; on the CPU use 'bf16' or 'fp32'")
         self.precision = precision
+        self.optimize = optimize
         self.model = model.eval().to(self.device)
         self.config = model.config
         self.metadata = dict(metadata or {})
+        self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+        self._channels_last = optimize
+        self.network = (prepare_for_inference(self.model, device=self.device, dtype=self._dtype)
+                        if optimize else self.model)
+        # torch.compile is lazy: it compiles on the first call of each input size. If that fails
+        # (no C++ compiler, an unsupported backend), predict() falls back to the eager network.
+        self._compiled = torch.compile(self.network, dynamic=False) if compile_model else None
+        self.compile_requested = compile_model
 
     @classmethod
     def from_checkpoint(cls, path: str | os.PathLike, *, expected: dict[str, int] | None = None,
-                        max_disparity: int | None = None, device: str = "auto",
-                        precision: str = "fp32") -> "StereoPredictor":
+                        max_disparity: int | None = None, device: str = "auto", precision: str = "fp32",
+                        optimize: bool = True, compile_model: bool = False) -> "StereoPredictor":
         checkpoint: Checkpoint = load_checkpoint(path, expected=expected)
         return cls(checkpoint.build_model(max_disparity=max_disparity), device=device, precision=precision,
-                   metadata={**checkpoint.metadata, "path": str(path)})
+                   metadata={**checkpoint.metadata, "path": str(path)}, optimize=optimize,
+                   compile_model=compile_model)
 
     @property
     def minimum_size(self) -> int:
@@ -152,15 +185,27 @@ class StereoPredictor:
         pad_h, pad_w = (-height) % factor, (-width) % factor
         if pad_h or pad_w:
             batch = F.pad(batch, (0, pad_w, 0, pad_h), mode="replicate")
+        if self.optimize:
+            batch = input_transform(batch, dtype=self._dtype, channels_last=self._channels_last)
         left_batch, right_batch = batch.chunk(2, dim=0)
         with torch.inference_mode(), self._autocast():
-            output = self.model(left_batch, right_batch)
+            output = self._forward(left_batch, right_batch)
         disparity = output["disparity"][:, 0, :height, :width].float().cpu().numpy()
         confidence = output["confidence"][:, 0, :height, :width].float().cpu().numpy()
         return [Prediction(disparity=d, confidence=c) for d, c in zip(disparity, confidence)]
 
+    def _forward(self, left: torch.Tensor, right: torch.Tensor) -> dict:
+        if self._compiled is not None:
+            try:
+                return self._compiled(left, right)
+            except Exception as error:  # compilation failed: keep serving with the eager network
+                LOGGER.warning("torch.compile failed (%s: %s); running the eager network instead",
+                               type(error).__name__, str(error).splitlines()[0] if str(error) else "")
+                self._compiled = None
+        return self.network(left, right)
+
     def _autocast(self):
-        if self.precision == "fp32":
+        if self.precision == "fp32" or self.optimize:  # the fast path holds its weights in the dtype
             return contextlib.nullcontext()
         dtype = torch.float16 if self.precision == "fp16" else torch.bfloat16
         return torch.autocast(device_type=self.device.type, dtype=dtype)
@@ -170,4 +215,6 @@ class StereoPredictor:
         parameters = sum(p.numel() for p in self.model.parameters())
         return (f"StereoNet {self.config.variant_name} (K={self.config.k}, refinement_levels="
                 f"{self.config.refinement_levels}, D={self.config.max_disparity}, {parameters / 1e6:.3f} M params) "
-                f"on {self.device} in {self.precision}, weights {self.metadata.get('path', 'in memory')}")
+                f"on {self.device} in {self.precision}{'' if self.optimize else ' (reference path)'}"
+                f"{', compiled' if self._compiled is not None else ''}, "
+                f"weights {self.metadata.get('path', 'in memory')}")

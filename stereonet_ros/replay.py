@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
                                                                   "4 on CUDA)")
     parser.add_argument("--weights", help="override the YAML's weights")
     parser.add_argument("--device", help="override the YAML's device")
-    parser.add_argument("--precision", choices=("fp32", "fp16", "bf16"), help="override the YAML's precision")
+    parser.add_argument("--precision", choices=("auto", "fp32", "fp16", "bf16"), help="override the YAML's precision")
+    parser.add_argument("--no-compile", action="store_true", help="do not torch.compile (override the YAML)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
     return parser
 
@@ -88,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("weights", "device", "precision"):
         if getattr(args, name) is not None:
             params[name] = getattr(args, name)
+    if args.no_compile:
+        params["compile"] = False
     output = args.output_bag.resolve()
     if output.exists() and not args.overwrite:
         return _fail(2, f"output bag {output} exists; pass --overwrite to replace it")
@@ -97,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
         path = resolve_weights(params["weights"], k=params["k"], refinement_levels=params["refinement_levels"])
         predictor = StereoPredictor.from_checkpoint(
             path, expected={"k": params["k"], "refinement_levels": params["refinement_levels"]},
-            max_disparity=params["max_disparity"], device=params["device"], precision=params["precision"])
+            max_disparity=params["max_disparity"], device=params["device"], precision=params["precision"],
+            compile_model=params["compile"])
     except (CheckpointError, ValueError) as error:
         return _fail(2, str(error))
     batch_size = args.batch_size or (4 if predictor.device.type == "cuda" else 1)

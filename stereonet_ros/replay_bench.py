@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=10)
     parser.add_argument("--k", type=int, default=3)
     parser.add_argument("--refinement-levels", type=int, default=3)
-    parser.add_argument("--precision", default="fp32")
+    parser.add_argument("--precision", default="auto")
+    parser.add_argument("--no-compile", action="store_true")
     args = parser.parse_args(argv)
     workdir = pathlib.Path(tempfile.mkdtemp(prefix="stereonet_replay_bench_"))
     shipped = shipped_weights_path(k=args.k, refinement_levels=args.refinement_levels)
@@ -52,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
                        "cx_right": sample.cx_right * scale, "cy": sample.cy * scale, "baseline": sample.baseline}
         write_bag(folder / "in", [("s", folder / "s_left.png", folder / "s_right.png")], calibration,
                   frames=args.frames)
-        predictor = StereoPredictor.from_checkpoint(weights, device="cpu", precision=args.precision)
+        predictor = StereoPredictor.from_checkpoint(weights, device="cpu", precision=args.precision,
+                                                    compile_model=not args.no_compile)
         left = cv2.imread(str(folder / "s_left.png"), cv2.IMREAD_GRAYSCALE)
         right = cv2.imread(str(folder / "s_right.png"), cv2.IMREAD_GRAYSCALE)
         predictor.predict(left, right)
@@ -64,13 +66,15 @@ def main(argv: list[str] | None = None) -> int:
         start = time.perf_counter()
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
             code = replay.main([str(folder / "in"), str(folder / "out"), "--weights", str(weights), "--device", "cpu",
-                                "--precision", args.precision, "--no-progress"])
+                                "--precision", args.precision, "--no-progress"]
+                               + (["--no-compile"] if args.no_compile else []))
         wall = time.perf_counter() - start
         if code != 0:
             print(f"replay failed at {size} (exit {code})", file=sys.stderr)
             return 1
         rows.append((size, statistics.median(model) * 1e3, args.frames / wall, wall / args.frames * 1e3))
-    print(f"stereonet_replay_bench: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}, "
+    print(f"stereonet_replay_bench: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}"
+          f"{'' if args.no_compile else ' compiled'}, "
           f"{args.frames} frames per size, weights {'shipped' if weights == shipped else 'random (timing only)'}")
     print(f"{'size':>9} | {'model-only ms':>13} | {'replay frames/s':>15} | {'replay ms/frame':>15} | overhead")
     for size, model_ms, fps, per_frame in rows:

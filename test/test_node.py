@@ -43,7 +43,7 @@ class Rig:
 
     def __init__(self, context, checkpoint, **params):
         overrides = {"k": 3, "refinement_levels": 1, "max_disparity": CONSTANT_D, "weights": str(checkpoint),
-                     "device": "cpu", "qos_reliability": "reliable", "qos_depth": 10, **params}
+                     "device": "cpu", "qos_reliability": "reliable", "qos_depth": 10, "compile": False, **params}
         self.node = StereoNetNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
         self.peer = Node("test_peer", context=context)
         qos = RELIABLE
@@ -224,7 +224,7 @@ def test_entry_point_with_params_file_across_processes(tmp_path, context):
     weights = write_constant_checkpoint(tmp_path / "k3_l2.pt", levels=2)
     params = tmp_path / "params.yaml"
     params.write_text(f"/**:\n  ros__parameters:\n    k: 3\n    refinement_levels: 2\n    max_disparity: {CONSTANT_D}\n"
-                      f"    weights: {weights}\n    device: cpu\n    qos_reliability: reliable\n")
+                      f"    weights: {weights}\n    device: cpu\n    qos_reliability: reliable\n    compile: false\n")
     process = run_node(["--ros-args", "--params-file", str(params), "-r", "__ns:=/cam"])
     peer = Node("cross_process_peer", context=context)
     try:
@@ -273,7 +273,7 @@ def test_invalid_yaml_value_fails_start_up(tmp_path, yaml_line, message):
 
 def test_mismatched_weights_fail_start_up_naming_both(tmp_path, checkpoint):
     process = run_node(["--ros-args", "-p", "k:=4", "-p", "refinement_levels:=1", "-p", f"weights:={checkpoint}",
-                        "-p", "device:=cpu"])
+                        "-p", "device:=cpu", "-p", "compile:=false"])
     output, _ = process.communicate(timeout=60)
     assert process.returncode == 2
     assert "k=3 but k=4 was requested" in output, output
@@ -281,7 +281,7 @@ def test_mismatched_weights_fail_start_up_naming_both(tmp_path, checkpoint):
 
 def test_sigterm_shuts_down_cleanly(tmp_path, checkpoint):
     process = run_node(["--ros-args", "-p", "k:=3", "-p", "refinement_levels:=1", "-p", f"weights:={checkpoint}",
-                        "-p", "device:=cpu", "-p", f"max_disparity:={CONSTANT_D}"])
+                        "-p", "device:=cpu", "-p", f"max_disparity:={CONSTANT_D}", "-p", "compile:=false"])
     time.sleep(4.0)
     process.terminate()
     output, _ = process.communicate(timeout=20)

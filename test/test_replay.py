@@ -60,7 +60,7 @@ def read_bag(path):
 
 
 def run_replay(*args):
-    return replay.main([str(a) for a in args] + ["--no-progress"])
+    return replay.main([str(a) for a in args] + ["--no-progress", "--no-compile"])
 
 
 @pytest.mark.parametrize("storage,compress", [("mcap", "none"), ("sqlite3", "none"), ("mcap", "jpeg"),
@@ -201,7 +201,7 @@ def test_interrupted_run_keeps_a_valid_partial_bag(tmp_path, weights):
     write_bag(source, [("a", folder / "a_left.png", folder / "a_right.png")], CALIBRATION, frames=400)
     output = tmp_path / "out"
     process = subprocess.Popen([sys.executable, "-m", "stereonet_ros.replay", str(source), str(output),
-                                "--weights", str(slow), "--no-progress"], cwd=REPO,
+                                "--weights", str(slow), "--no-progress", "--no-compile"], cwd=REPO,
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 60
     while not list(tmp_path.glob(".out.partial-*")) and time.monotonic() < deadline:
@@ -233,7 +233,8 @@ def test_play_into_running_node_gives_one_disparity_per_pair(tmp_path, pairs, we
     rclpy.init(context=context)
     node = StereoNetNode(context=context, parameter_overrides=[
         Parameter("k", value=3), Parameter("refinement_levels", value=3), Parameter("weights", value=str(weights)),
-        Parameter("device", value="cpu"), Parameter("max_disparity", value=CONSTANT_D)], namespace="/play")
+        Parameter("device", value="cpu"), Parameter("max_disparity", value=CONSTANT_D),
+        Parameter("compile", value=False)], namespace="/play")
     peer = Node("play_peer", context=context)
     out = Collector(peer, prefix="/play/")
     spinner = Spinner(node, peer, context=context)
