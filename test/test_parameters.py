@@ -29,7 +29,7 @@ def test_node_section_and_wildcard_are_read(tmp_path):
 
 @pytest.mark.parametrize("body,message", [
     ("k: 5", "'k' = 5 is invalid: integer in \\[3, 4\\]"),
-    ("precision: fp64", "one of: fp32, fp16, bf16"),
+    ("precision: fp64", "one of: auto, fp32, fp16, bf16"),
     ("device: gpu", "auto, cpu, cuda or cuda:N"),
     ("k: three", "expected int"),
     ("kay: 3", "unknown parameter 'kay'"),
