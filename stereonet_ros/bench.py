@@ -177,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 if device.type == "cuda":
                     torch.cuda.reset_peak_memory_stats(device)
+                if option.endswith("+compile"):
+                    torch._dynamo.reset()  # a fresh compile per row: one model, many sizes, no recompile limit
                 try:
                     predictor = StereoPredictor(model, device=str(device), precision=precision,
                                                 optimize=not option.startswith("reference"),

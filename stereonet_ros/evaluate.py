@@ -162,7 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-disparity", type=int, default=192, help="model search range D")
     parser.add_argument("--baseline", choices=("none", "sgbm"), default="none")
     parser.add_argument("--device", default="auto")
-    parser.add_argument("--precision", default="fp32", choices=("fp32", "fp16", "bf16"))
+    parser.add_argument("--precision", default="fp32", choices=("auto", "fp32", "fp16", "bf16"))
+    parser.add_argument("--reference", action="store_true", help="the reference implementation (no fast path)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the fast path")
     parser.add_argument("--json", type=pathlib.Path, help="also write the results as JSON here")
     return parser
 
@@ -174,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         weights = resolve_weights(args.weights or "", k=args.k, refinement_levels=levels)
         predictor = StereoPredictor.from_checkpoint(weights, max_disparity=args.max_disparity, device=args.device,
-                                                    precision=args.precision)
+                                                    precision=args.precision, optimize=not args.reference,
+                                                    compile_model=args.compile)
     except (CheckpointError, ValueError) as error:
         print(f"stereonet_eval: error: {error}", file=sys.stderr)
         return 2
@@ -216,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
         overall["sgbm"]["epe_valid_only"] = sgbm_valid_total.metrics()["epe"]
     _print_row({"scene": "OVERALL (pixel-weighted)", **overall}, methods)
     print(f"weights: {weights} ({predictor.config.variant_name}, {predictor.metadata.get('iterations', '?')} "
-          f"iterations); model time per frame median {overall['stereonet']['ms_median']:.0f} ms on {predictor.device}")
+          f"iterations); {predictor.describe()}; model time per frame median "
+          f"{overall['stereonet']['ms_median']:.0f} ms")
     if args.json:
         args.json.write_text(json.dumps({"weights": str(weights), "variant": predictor.config.variant_name,
                                          "data": args.data, "scenes": scenes, "overall": overall}, indent=2))

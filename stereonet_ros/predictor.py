@@ -55,6 +55,18 @@ def resolve_device(device: str) -> torch.device:
     return chosen
 
 
+def compile_network(network: torch.nn.Module, device: torch.device):
+    """torch.compile for a fixed input size. On the CPU, inductor's freezing lets it prepack the
+    (constant) weights for oneDNN and fuse convolution + bias + leaky ReLU / residual add, which
+    is where most of the gain over eager comes from (README "Speed")."""
+    if device.type == "cpu":
+        import torch._inductor.config as inductor_config
+        inductor_config.freezing = True
+        return torch.compile(network, dynamic=False)
+    # CUDA: "reduce-overhead" captures CUDA graphs, so a frame is one graph launch, no host syncs.
+    return torch.compile(network, dynamic=False, mode="reduce-overhead")
+
+
 def native_bf16_cpu() -> bool:
     """Whether this CPU computes bf16 natively (AVX512-BF16 or AMX); elsewhere bf16 is emulated
     and slower than fp32."""
@@ -138,7 +150,7 @@ class StereoPredictor:
                         if optimize else self.model)
         # torch.compile is lazy: it compiles on the first call of each input size. If that fails
         # (no C++ compiler, an unsupported backend), predict() falls back to the eager network.
-        self._compiled = torch.compile(self.network, dynamic=False) if compile_model else None
+        self._compiled = compile_network(self.network, self.device) if compile_model else None
         self.compile_requested = compile_model
 
     @classmethod
@@ -180,7 +192,10 @@ class StereoPredictor:
             raise ValueError(f"image {width}x{height} is too small: K={self.config.k} needs at least "
                              f"{self.minimum_size} pixels in each dimension")
         tensors = [image_to_tensor(image, color_order=color_order) for image in (*lefts, *rights)]
-        batch = torch.stack(tensors).to(self.device, non_blocking=True)
+        batch = torch.stack(tensors)
+        if self.device.type == "cuda":
+            batch = batch.pin_memory()  # page-locked, so the copy below is truly asynchronous
+        batch = batch.to(self.device, non_blocking=True)
         factor = self.config.downsample_factor
         pad_h, pad_w = (-height) % factor, (-width) % factor
         if pad_h or pad_w:
