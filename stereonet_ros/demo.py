@@ -19,7 +19,6 @@ import logging
 import os
 import pathlib
 import shutil
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -34,6 +33,7 @@ from stereonet_ros.bag import open_reader
 from stereonet_ros.camera import StereoGeometry
 from stereonet_ros.checkpoint import CheckpointError, resolve_weights, save_checkpoint
 from stereonet_ros.model import build_stereonet
+from stereonet_ros.node_process import start_node, stop_node
 from stereonet_ros.parameters import load_params_file
 from stereonet_ros.predictor import StereoPredictor
 from stereonet_ros.sample import SAMPLE_DIR, load_sample_pair
@@ -193,9 +193,9 @@ def _live_and_offline(args, params_file, params, model_ms: float, predictor) -> 
     executor.add_node(recorder)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
-    node = subprocess.Popen([sys.executable, "-m", "stereonet_ros.node", "--ros-args", "--params-file", str(params_file),
-                             "-p", f"weights:={params['weights']}", "-p", "status_period:=1.0",
-                             "-r", f"__ns:={NAMESPACE}"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node = start_node(["--params-file", str(params_file), "-p", f"weights:={params['weights']}",
+                       "-p", "status_period:=1.0", "-r", f"__ns:={NAMESPACE}"],
+                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     node_log: list[str] = []
     threading.Thread(target=lambda: node_log.extend(node.stdout), daemon=True).start()
     try:
@@ -220,11 +220,7 @@ def _live_and_offline(args, params_file, params, model_ms: float, predictor) -> 
                     break
             time.sleep(0.1)
     finally:
-        node.send_signal(2)
-        try:
-            node.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            node.kill()
+        stop_node(node)
         executor.shutdown()
         recorder.destroy_node()
         rclpy.try_shutdown()

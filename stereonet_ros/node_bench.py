@@ -29,6 +29,7 @@ import numpy as np
 
 from stereonet_ros.checkpoint import resolve_weights, save_checkpoint, shipped_weights_path
 from stereonet_ros.model import build_stereonet
+from stereonet_ros.node_process import start_node, stop_node
 from stereonet_ros.predictor import StereoPredictor
 from stereonet_ros.sample import load_sample_pair
 
@@ -115,11 +116,10 @@ def main(argv: list[str] | None = None) -> int:
     executor.add_node(peer)
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
-    node = subprocess.Popen([sys.executable, "-m", "stereonet_ros.node", "--ros-args", "-p", f"k:={args.k}",
-                             "-p", f"refinement_levels:={args.refinement_levels}", "-p", f"weights:={weights}",
-                             "-p", f"precision:={args.precision}", "-p", "device:=cpu", "-p", "status_period:=60.0",
-                             "-p", f"compile:={'false' if args.no_compile else 'true'}"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    node = start_node(["-p", f"k:={args.k}", "-p", f"refinement_levels:={args.refinement_levels}",
+                       "-p", f"weights:={weights}", "-p", f"precision:={args.precision}", "-p", "device:=cpu",
+                       "-p", "status_period:=60.0", "-p", f"compile:={'false' if args.no_compile else 'true'}"],
+                      stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     rows = []
     try:
         deadline = time.monotonic() + 60
@@ -151,11 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                 steady = [a for a in arrivals if a[1] >= first + 3_000_000_000]
             rows.append(_row(width, height, steady, seconds, model_ms, len(sent)))
     finally:
-        node.send_signal(2)
-        try:
-            node.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            node.kill()
+        stop_node(node)
         executor.shutdown()
         peer.destroy_node()
         rclpy.try_shutdown()

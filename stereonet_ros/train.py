@@ -24,7 +24,6 @@ import argparse
 import contextlib
 import csv
 import dataclasses
-import math
 import os
 import pathlib
 import sys

@@ -85,7 +85,6 @@ class Collector:
     """Subscribes to the node's outputs and records what arrives."""
 
     def __init__(self, node, *, prefix=""):
-        from std_msgs.msg import String
         from stereo_msgs.msg import DisparityImage
 
         self.lock = threading.Lock()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import pathlib
 import subprocess
@@ -16,11 +15,11 @@ from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from ros_helpers import (BASELINE, BEST_EFFORT, CONSTANT_D, CONSTANT_DISPARITY, CX_LEFT, CX_RIGHT, FX, RELIABLE,
+from ros_helpers import (BASELINE, CONSTANT_D, CONSTANT_DISPARITY, CX_LEFT, CX_RIGHT, FX, RELIABLE,
                          Collector, Spinner, make_image, make_info, stamp_ns, wait_until, write_constant_checkpoint)
 from sensor_msgs.msg import CameraInfo, Image
 
-from stereonet_ros.node import StartupError, StereoNetNode
+from stereonet_ros.node import StereoNetNode
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import pathlib
-import shutil
 import signal
 import subprocess
 import sys
@@ -224,7 +222,7 @@ def test_play_into_running_node_gives_one_disparity_per_pair(tmp_path, pairs, we
     from rclpy.context import Context
     from rclpy.node import Node
 
-    from ros_helpers import RELIABLE, Collector, Spinner, stamp_ns, wait_until
+    from ros_helpers import Collector, Spinner, stamp_ns, wait_until
     from stereonet_ros.node import StereoNetNode
     from rclpy.parameter import Parameter
 

@@ -70,6 +70,11 @@ def test_photometric_augmentation_changes_views_independently():
     left, right = photometric_augment(pair.left, rng), photometric_augment(pair.right, rng)
     assert left.dtype == np.uint8 and not np.array_equal(left, pair.left)
     assert abs(float(left.mean()) - float(pair.left.mean())) < 60
+    # The two views get different draws: the change from the original differs between them.
+    left_change = left.astype(np.float32) - pair.left
+    right_change = right.astype(np.float32) - pair.right
+    assert abs(float(left_change.mean()) - float(right_change.mean())) > 0.1 or \
+        abs(float(left_change.std()) - float(right_change.std())) > 0.1
 
 
 def test_dataset_and_swap_flip():
