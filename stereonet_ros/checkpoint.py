@@ -116,6 +116,14 @@ def load_checkpoint(path: str | os.PathLike, *, expected: dict[str, int] | None 
     return Checkpoint(config=config, state_dict=state_dict, metadata=dict(payload.get("metadata") or {}), path=path)
 
 
+def copy_with_metadata(source: str | os.PathLike, target: str | os.PathLike, **metadata: Any) -> pathlib.Path:
+    """Write ``source``'s weights to ``target`` with extra metadata (e.g. measured metrics), so a
+    shipped checkpoint says what it was trained on and how well it does."""
+    checkpoint = load_checkpoint(source)
+    model = checkpoint.build_model()
+    return save_checkpoint(target, model, metadata={**checkpoint.metadata, **metadata})
+
+
 def shipped_weights_path(*, k: int, refinement_levels: int) -> pathlib.Path:
     """Where the package keeps the default weights of a variant (present or not)."""
     name = StereoNetConfig(k=k, refinement_levels=refinement_levels).variant_name

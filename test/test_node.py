@@ -236,13 +236,14 @@ def test_entry_point_with_params_file_across_processes(tmp_path, context):
             assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in pubs.values())
                               and all(s.get_publisher_count() > 0 for s in out.subscriptions), timeout=60)
             for index in range(3):
+                # One pair at a time: a pair arriving while the model is busy would (by design)
+                # replace the waiting one, and this test is about pairing across processes.
                 stamp = (70 + index) * 1_000_000_000
                 pubs["left/camera_info"].publish(make_info(stamp, side="left"))
                 pubs["right/camera_info"].publish(make_info(stamp, side="right"))
                 pubs["left/image_rect"].publish(make_image(stamp))
                 pubs["right/image_rect"].publish(make_image(stamp, seed=3))
-                time.sleep(0.2)
-            assert out.wait_for(3, timeout=30)
+                assert out.wait_for(index + 1, timeout=60), f"no output for pair {index}"
             assert [stamp_ns(m) for m in out.messages["disparity"]] == [70_000_000_000, 71_000_000_000, 72_000_000_000]
             assert out.messages["disparity"][0].t == pytest.approx(BASELINE)
         finally:

@@ -238,7 +238,9 @@ def test_play_into_running_node_gives_one_disparity_per_pair(tmp_path, pairs, we
     spinner = Spinner(node, peer, context=context)
     try:
         assert wait_until(lambda: all(s.get_publisher_count() for s in out.subscriptions))
-        played = subprocess.run([sys.executable, "-m", "stereonet_ros.play", str(source), "--rate", "0.5"],
+        # 1 s between pairs: the node must see every pair even on a loaded machine (a pair arriving
+        # while the model is busy replaces the waiting one, by design).
+        played = subprocess.run([sys.executable, "-m", "stereonet_ros.play", str(source), "--rate", "0.1"],
                                 cwd=REPO, capture_output=True, text=True, timeout=120)
         assert played.returncode == 0, played.stderr
         assert "published 24 messages" in played.stderr
