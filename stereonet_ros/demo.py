@@ -148,8 +148,9 @@ def _live_and_offline(args, params_file, params, model_ms: float, predictor) -> 
         left_images = [c for c in reader.connections if "left/image_rect" in c.topic]
         frames = left_images[0].msgcount if left_images else 0
         period_s = reader.duration / 1e9 / max(frames - 1, 1)
-    # Play slowly enough that the model sees every pair: one frame per ~1.5 model times.
-    rate = min(1.0, period_s / (1.5 * model_ms / 1000)) if period_s > 0 else 1.0
+    # Play slowly enough that the model sees every pair: one frame per ~3 model times (the node
+    # runs in another process beside the player and the recorder).
+    rate = min(1.0, period_s / (3.0 * model_ms / 1000)) if period_s > 0 else 1.0
     live_bag = args.output / "live_output_bag"
     offline_bag = args.output / "offline_output_bag"
     for path in (live_bag, offline_bag):
@@ -199,13 +200,17 @@ def _live_and_offline(args, params_file, params, model_ms: float, predictor) -> 
     node_log: list[str] = []
     threading.Thread(target=lambda: node_log.extend(node.stdout), daemon=True).start()
     try:
-        # Warm-up: one pair, so the node compiles (torch.compile) and allocates before the real run.
+        # Warm-up: the first pair, so the node compiles (torch.compile) and allocates before the
+        # real run. Best-effort delivery right after discovery can lose it: offer it again until
+        # the node answers (each offer is one pair; the node keeps only the newest while busy).
         started = time.monotonic()
-        subprocess.run([sys.executable, "-m", "stereonet_ros.play", str(args.bag), "--max-messages", "4",
-                        "--wait-for-subscribers", "60"], capture_output=True, text=True, timeout=600)
         while not warm_outputs and time.monotonic() - started < 600 and node.poll() is None:
-            time.sleep(0.1)
-        time.sleep(1.0)
+            subprocess.run([sys.executable, "-m", "stereonet_ros.play", str(args.bag), "--max-messages", "4",
+                            "--wait-for-subscribers", "60"], capture_output=True, text=True, timeout=600)
+            waited = time.monotonic()
+            while not warm_outputs and time.monotonic() - waited < 5.0:
+                time.sleep(0.1)
+        time.sleep(1.0 + 3 * model_ms / 1000)  # let any other warm-up offer finish before recording
         recording.set()
         print(f"[live] stereonet_node (pid {node.pid}, {params_file}) ready after {time.monotonic() - started:.0f} s "
               f"warm-up; playing {args.bag.name} ({frames} pairs) at rate {rate:.2f} with stereonet_play")
