@@ -234,7 +234,7 @@ def _print_row(row: dict, methods) -> None:
         extra = ""
         if "density" in m:
             extra = f" density {m['density'] * 100:5.1f}% EPE(valid) {m['epe_valid_only']:.2f}"
-        print(f"{row['scene'][:44]:44} {name:9} EPE {m['epe']:6.2f} noc {noc} bad1 {m['bad1']:5.1f} "
+        print(f"{row['scene'][-48:]:48} {name:9} EPE {m['epe']:6.2f} noc {noc} bad1 {m['bad1']:5.1f} "
               f"bad2 {m['bad2']:5.1f} bad3 {m['bad3']:5.1f} D1 {m['d1']:5.1f} subpx {m['subpixel']:.3f}"
               f"{' ms %.0f' % m['ms'] if 'ms' in m else ''}{extra}")
 
