@@ -18,6 +18,8 @@ CONSOLE_SCRIPTS = {
     "stereonet_replay_bench": "stereonet_ros.replay_bench:main",
     "stereonet_train": "stereonet_ros.train:main",
     "stereonet_eval": "stereonet_ros.evaluate:main",
+    "stereonet_bench": "stereonet_ros.bench:main",
+    "stereonet_export": "stereonet_ros.export:main",
 }
 
 
@@ -63,6 +65,7 @@ setup(
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-sensor-msgs", "ros-jazzy-stereo-msgs",
                 "ros-jazzy-std-msgs", "ros-jazzy-ament-index-python"],
         "train": ["scikit-image"],  # natural-image textures for the synthetic generator (bundled images)
+        "export": ["onnx", "onnxruntime"],
         "test": ["pytest", "hypothesis"],
     },
     zip_safe=False,
