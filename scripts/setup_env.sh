@@ -16,7 +16,9 @@ stamp="$venv/.requirements.sha256"
 wanted="$(sha256sum "$repo/requirements.txt" | cut -d' ' -f1)"
 if [ "$(cat "$stamp" 2>/dev/null)" != "$wanted" ]; then
   echo "[setup] installing pinned dependencies (requirements.txt)"
-  "$venv/bin/python" -m pip install --quiet --upgrade pip
+  # setuptools is needed in the venv: the package itself is installed without build isolation
+  # (an isolated build would fetch setuptools again for every install).
+  "$venv/bin/python" -m pip install --quiet --upgrade pip "setuptools>=68" wheel
   # torch first and alone: the pinned CPU build comes from this machine's local disk.
   "$venv/bin/python" -m pip install --quiet "$(grep -E '^torch==' "$repo/requirements.txt")"
   "$venv/bin/python" -m pip install --quiet -r "$repo/requirements.txt"
