@@ -70,6 +70,7 @@ def save_checkpoint(path: str | os.PathLike, model: StereoNet, *, metadata: dict
     os.close(descriptor)
     try:
         torch.save(payload, temporary)
+        os.chmod(temporary, 0o644)  # mkstemp creates 0600; a checkpoint is meant to be shared
         os.replace(temporary, path)
     except BaseException:
         pathlib.Path(temporary).unlink(missing_ok=True)
