@@ -15,7 +15,6 @@ left/camera_info, right/camera_info, one per frame, stamped like the images.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import shutil
 import sys
@@ -25,7 +24,7 @@ import numpy as np
 
 from stereonet_ros.bag import STORAGES, MessageFactory, open_writer
 from stereonet_ros.messages import INPUT_ENCODINGS, ImageFields
-from stereonet_ros.sample import SAMPLE_DIR
+from stereonet_ros.sample import SAMPLE_DIR, load_calibration
 
 START_NS = 1_700_000_000_000_000_000  # a fixed, recognisable start stamp (2023-11-14T22:13:20Z)
 
@@ -59,20 +58,6 @@ def find_pairs(folder: pathlib.Path) -> list[tuple[str, pathlib.Path, pathlib.Pa
     if not pairs:
         raise ValueError(f"no pairs in {folder} (expected NAME_left.png/NAME_right.png or left/, right/ folders)")
     return pairs
-
-
-def load_calibration(path: pathlib.Path) -> dict:
-    try:
-        values = json.loads(path.read_text())
-        calibration = {"fx": float(values["fx"]), "fy": float(values.get("fy", values["fx"])),
-                       "cx_left": float(values["cx0"]), "cx_right": float(values.get("cx1", values["cx0"])),
-                       "cy": float(values["cy"]), "baseline": float(values["baseline_meters"])}
-    except (OSError, ValueError, KeyError, TypeError) as error:
-        raise ValueError(f"calibration {path} unreadable or incomplete (need fx, cx0, cy, baseline_meters): "
-                         f"{error}") from error
-    if calibration["baseline"] <= 0 or calibration["fx"] <= 0:
-        raise ValueError(f"calibration {path}: fx and baseline_meters must be positive")
-    return calibration
 
 
 def main(argv: list[str] | None = None) -> int:
