@@ -12,6 +12,8 @@ Many (torchrun, DistributedDataParallel; NCCL on GPUs, gloo on CPU; rank 0 logs 
 Resume exactly (model, optimiser, schedule, step, RNG, data position):  --resume runs/k3_multi/train_state.pt
 Fine-tune a trained model on a real set (fresh optimiser, the paper's KITTI step):
                 stereonet_train --finetune runs/k3_multi/model.pt --data kitti2015 --data-root ... --steps 50000
+Start another variant from a trained one (shared layers copied, the rest fresh):
+                stereonet_train --out runs/k4_single --k 4 --refinement-levels 1 --init-from runs/k3_multi/model.pt
 
 Outputs in --out: train_state.pt (everything needed to resume), model.pt (a stereonet_ros
 checkpoint for the node, replay and evaluator), log.csv (step, loss, lr, validation EPE), and
@@ -36,7 +38,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from stereonet_ros import __version__
 from stereonet_ros.checkpoint import load_checkpoint, save_checkpoint
 from stereonet_ros.data.datasets import SyntheticStereo, swap_and_flip
-from stereonet_ros.data.synthetic import SceneConfig
+from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
 from stereonet_ros.loss import hierarchical_loss
 from stereonet_ros.model import StereoNet, StereoNetConfig
 
@@ -67,17 +69,31 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--synthetic-size", default="160x320", metavar="HxW", help="generated image size")
     parser.add_argument("--synthetic-max-disparity", type=float, default=None,
                         help="largest generated disparity (default: 0.9 x --max-disparity)")
+    parser.add_argument("--synthetic-surfaces", default="", metavar="MIN-MAX",
+                        help="foreground surfaces per generated scene (default: the generator's 5-30)")
+    parser.add_argument("--synthetic-textures", default="", metavar="KIND,KIND,...",
+                        help="texture kinds drawn uniformly, repeats weight them (default: the generator's "
+                             "noise,noise,stripes,checkers,flat,natural,natural)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1, help="data loader processes (generation runs there)")
     parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                         help="autocast with fp32 master weights; auto = fp16 on CUDA, bf16 on CPU")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--freeze-bn-after", type=int, default=None, metavar="STEP",
+                        help="from this step on, batch norm uses and no longer updates its running statistics, "
+                             "exactly as at inference (default 2000; with --finetune or --init-from: from the start; "
+                             "-1 = never). "
+                             "With one scene per step the batch statistics carry scene-level facts (the mean "
+                             "disparity entering refinement) that inference does not have")
     parser.add_argument("--checkpoint-every", type=int, default=500)
     parser.add_argument("--validate-every", type=int, default=500)
     parser.add_argument("--log-every", type=int, default=50, help="steps per CSV row (mean loss)")
     parser.add_argument("--validation-size", type=int, default=8, help="fixed synthetic validation scenes")
     parser.add_argument("--resume", type=pathlib.Path, help="train_state.pt to continue from exactly")
     parser.add_argument("--finetune", type=pathlib.Path, help="model checkpoint to start from (fresh optimiser)")
+    parser.add_argument("--init-from", type=pathlib.Path, metavar="CHECKPOINT",
+                        help="start from another variant's checkpoint: every layer both variants share is copied "
+                             "(see initialise_from_other_variant); the rest starts fresh")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--report-rank-checksums", action="store_true",
                         help="at the end, write every rank's weight checksum to rank_checksums.txt (DDP check)")
@@ -136,6 +152,17 @@ def make_dataset(args, config: StereoNetConfig) -> Dataset:
         height, width = (int(v) for v in args.synthetic_size.split("x"))
         scene = SceneConfig(height=height, width=width,
                             max_disparity=args.synthetic_max_disparity or 0.9 * config.max_disparity)
+        if args.synthetic_surfaces:
+            low, high = (int(v) for v in args.synthetic_surfaces.split("-"))
+            if not 0 <= low <= high:
+                raise SystemExit(f"--synthetic-surfaces {args.synthetic_surfaces}: expected MIN-MAX with 0 <= MIN <= MAX")
+            scene = dataclasses.replace(scene, min_surfaces=low, max_surfaces=high)
+        if args.synthetic_textures:
+            kinds = tuple(args.synthetic_textures.split(","))
+            unknown = set(kinds) - set(TEXTURE_KINDS)
+            if unknown:
+                raise SystemExit(f"--synthetic-textures: unknown kinds {sorted(unknown)}; known: {', '.join(TEXTURE_KINDS)}")
+            scene = dataclasses.replace(scene, texture_kinds=kinds)
         return SyntheticStereo(length=10_000_000, seed=args.seed, config=scene)
     from stereonet_ros.data.readers import open_dataset
     if args.data_root is None:
@@ -162,6 +189,67 @@ def pad_to_multiple(tensors: list[torch.Tensor], factor: int) -> list[torch.Tens
     # Ground truth is padded with NaN (ignored by the loss); images by edge replication.
     return [torch.nn.functional.pad(t, (0, pad_w, 0, pad_h), value=float("nan")) if t.shape[1] == 1
             else torch.nn.functional.pad(t, (0, pad_w, 0, pad_h), mode="replicate") for t in tensors]
+
+
+def initialise_from_other_variant(model: StereoNet, source_config: StereoNetConfig,
+                                  source_state: dict[str, torch.Tensor]) -> list[str]:
+    """Copy into ``model`` the layers it shares with a trained network of another variant.
+
+    The feature network's first min(K, K') downsampling convolutions, its residual blocks and
+    output, and the whole cost filter have the same shapes in every variant. Refinement networks
+    are matched from the finest scale up (the full-resolution one to the full-resolution one);
+    a target with more levels than the source reuses the source's coarsest for its extra ones.
+    Returns the names of the target tensors left at their fresh initialisation.
+    """
+    if source_config.channels != model.config.channels or source_config.in_channels != model.config.in_channels:
+        raise SystemExit(f"--init-from: channels {source_config.channels}/{source_config.in_channels} differ from "
+                         f"{model.config.channels}/{model.config.in_channels}; no layer can be shared")
+    source_levels, target_levels = source_config.refinement_levels, model.config.refinement_levels
+
+    def source_name(name: str) -> str | None:
+        parts = name.split(".")
+        if parts[0] == "features" and parts[1] == "downsample":
+            return name if int(parts[2]) < source_config.k else None
+        if parts[0] == "refinements":
+            if source_levels == 0:
+                return None
+            from_finest = target_levels - 1 - int(parts[1])
+            parts[1] = str(max(source_levels - 1 - from_finest, 0))
+            return ".".join(parts)
+        return name
+
+    state = model.state_dict()
+    fresh = []
+    for name, tensor in state.items():
+        origin = source_name(name)
+        if origin is not None and origin in source_state and source_state[origin].shape == tensor.shape:
+            state[name] = source_state[origin].clone()
+        else:
+            fresh.append(name)
+    model.load_state_dict(state)
+    return fresh
+
+
+def set_training_mode(model: torch.nn.Module, *, frozen_batchnorm: bool) -> None:
+    """Training mode, with every batch norm in inference mode when ``frozen_batchnorm``: it then
+    normalises with its running statistics and stops updating them, while its scale and shift still
+    learn. A network trained on batch statistics of one scene learns to rely on them (in the
+    refinement, they remove the scene's mean disparity); at inference they are replaced by running
+    averages, and the refined disparity drifts by several pixels. Training the last steps under the
+    inference normalisation removes that mismatch."""
+    model.train()
+    if frozen_batchnorm:
+        for module in model.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.eval()
+
+
+def batchnorm_frozen_at(args, step: int) -> bool:
+    """Whether step ``step`` (0-based, the one about to run) trains with frozen batch norm."""
+    start = args.freeze_bn_after
+    if start is None:  # a fine-tuned model's running statistics are already right
+        start = 0 if args.finetune or args.init_from else 2000
+    return start >= 0 and step >= start
 
 
 def autocast_dtype(args, device: torch.device):
@@ -217,6 +305,14 @@ def _train(args, runtime: Runtime) -> int:
         checkpoint = load_checkpoint(args.finetune, expected={"k": config.k, "refinement_levels": levels,
                                                               "channels": config.channels})
         model.load_state_dict(checkpoint.state_dict)
+    if args.init_from:
+        if args.finetune:
+            raise SystemExit("give --finetune (same variant) or --init-from (another variant), not both")
+        source = load_checkpoint(args.init_from)
+        fresh = initialise_from_other_variant(model, source.config, source.state_dict)
+        if runtime.is_main:
+            print(f"stereonet_train: initialised from {args.init_from} ({source.config.variant_name}); "
+                  f"fresh: {', '.join(sorted({n.rsplit('.', 1)[0] for n in fresh})) or 'nothing'}", flush=True)
     if runtime.device.type == "cuda":
         model = model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.RMSprop(model.parameters(), lr=args.lr)
@@ -259,6 +355,7 @@ def _train(args, runtime: Runtime) -> int:
               f"start step {step}, target {args.steps}", flush=True)
     batches = iter(loader)
     while step < args.steps:
+        set_training_mode(model, frozen_batchnorm=batchnorm_frozen_at(args, step))
         batch = next(batches)
         if args.crop:
             batch = random_crop(batch, args.crop, crop_generator)

@@ -10,6 +10,7 @@ import sys
 
 import cv2
 import numpy as np
+import pytest
 import torch
 
 from stereonet_ros import train
@@ -92,3 +93,49 @@ def test_finetune_starts_from_a_checkpoint(tmp_path):
     weights = [k for k in before if "running_" not in k and "num_batches" not in k]
     drift = max(float((before[k] - after[k]).abs().max()) for k in weights)
     assert 0 < drift < 0.1
+
+
+def test_frozen_batchnorm_keeps_running_statistics_while_weights_learn(tmp_path):
+    common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--validate-every", "1000",
+              "--checkpoint-every", "2", "--precision", "fp32", *TINY]
+    runs = {}
+    for name, freeze in (("frozen", "2"), ("never", "-1")):
+        out = tmp_path / name
+        assert train.main(["--out", str(out), "--steps", "2", "--freeze-bn-after", freeze, *common]) == 0
+        early = load_checkpoint(out / "model.pt").state_dict
+        assert train.main(["--out", str(out), "--steps", "4", "--freeze-bn-after", freeze,
+                           "--resume", str(out / "train_state.pt"), *common]) == 0
+        runs[name] = (early, load_checkpoint(out / "model.pt").state_dict)
+    early, late = runs["frozen"]
+    statistics = [k for k in early if k.endswith(("running_mean", "running_var"))]
+    learned = [k for k in early if k.endswith(".weight")]
+    assert statistics and all(torch.equal(early[k], late[k]) for k in statistics)
+    assert any(not torch.equal(early[k], late[k]) for k in learned)
+    early, late = runs["never"]
+    assert any(not torch.equal(early[k], late[k]) for k in statistics)
+
+
+def test_init_from_another_variant_copies_the_shared_layers():
+    from stereonet_ros.model import StereoNet, StereoNetConfig
+    source = StereoNet(StereoNetConfig(k=3, refinement_levels=3, channels=8, max_disparity=31))
+    target = StereoNet(StereoNetConfig(k=4, refinement_levels=1, channels=8, max_disparity=63))
+    fresh = train.initialise_from_other_variant(target, source.config, source.state_dict())
+    copied = target.state_dict()
+    assert all(name.startswith("features.downsample.3.") for name in fresh) and fresh
+    for name in ("features.downsample.2.weight", "features.residual.5.body.0.weight", "cost_filter.layers.12.weight"):
+        assert torch.equal(copied[name], source.state_dict()[name])
+    # The single full-resolution refinement comes from the source's full-resolution one (the last).
+    assert torch.equal(copied["refinements.0.output.weight"], source.state_dict()["refinements.2.output.weight"])
+
+
+def test_synthetic_scene_options_reach_the_generator():
+    from stereonet_ros.model import StereoNetConfig
+    args = train.build_parser().parse_args(["--out", "unused", "--synthetic-surfaces", "2-12",
+                                            "--synthetic-textures", "natural,natural,noise"])
+    dataset = train.make_dataset(args, StereoNetConfig(max_disparity=96))
+    assert (dataset.config.min_surfaces, dataset.config.max_surfaces) == (2, 12)
+    assert dataset.config.texture_kinds == ("natural", "natural", "noise")
+    assert dataset.config.max_disparity == 0.9 * 96
+    for bad in (["--synthetic-surfaces", "9-3"], ["--synthetic-textures", "marble"]):
+        with pytest.raises(SystemExit, match="synthetic"):
+            train.make_dataset(train.build_parser().parse_args(["--out", "unused", *bad]), StereoNetConfig())

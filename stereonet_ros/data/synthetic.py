@@ -37,6 +37,9 @@ class GeneratedPair:
     occlusion_left: np.ndarray
 
 
+TEXTURE_KINDS = ("noise", "smooth", "stripes", "checkers", "flat", "natural")
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
     """height, width: image size; max_disparity: largest foreground disparity in pixels;
