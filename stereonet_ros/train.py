@@ -41,6 +41,7 @@ from stereonet_ros.data.datasets import SyntheticStereo, swap_and_flip
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
 from stereonet_ros.loss import hierarchical_loss
 from stereonet_ros.model import StereoNet, StereoNetConfig
+from stereonet_ros.predictor import resolve_precision
 
 STATE_FORMAT = "stereonet_ros.train_state"
 VALIDATION_SEED = 10_000_000  # scenes no training seed reaches (training uses seed + index)
@@ -77,7 +78,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1, help="data loader processes (generation runs there)")
     parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
-                        help="autocast with fp32 master weights; auto = fp16 on CUDA, bf16 on CPU")
+                        help="autocast with fp32 master weights; auto = fp16 on CUDA, bf16 on CPUs "
+                             "with native bf16, else fp32")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
     parser.add_argument("--freeze-bn-after", type=int, default=None, metavar="STEP",
                         help="from this step on, batch norm uses and no longer updates its running statistics, "
@@ -253,9 +255,9 @@ def batchnorm_frozen_at(args, step: int) -> bool:
 
 
 def autocast_dtype(args, device: torch.device):
-    precision = args.precision
-    if precision == "auto":
-        precision = "fp16" if device.type == "cuda" else "bf16"
+    # auto: the inference rule (bf16 only where the CPU has it natively: emulated bf16 is many
+    # times slower than fp32, measured on an AVX2-only EPYC).
+    precision = resolve_precision(args.precision, device)
     if precision == "fp16" and device.type != "cuda":
         raise SystemExit("--precision fp16 needs CUDA; use bf16 on the CPU")
     return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]

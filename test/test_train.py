@@ -139,3 +139,13 @@ def test_synthetic_scene_options_reach_the_generator():
     for bad in (["--synthetic-surfaces", "9-3"], ["--synthetic-textures", "marble"]):
         with pytest.raises(SystemExit, match="synthetic"):
             train.make_dataset(train.build_parser().parse_args(["--out", "unused", *bad]), StereoNetConfig())
+
+
+def test_auto_precision_uses_bf16_only_where_the_cpu_has_it_natively():
+    from argparse import Namespace
+    from stereonet_ros.predictor import native_bf16_cpu
+    chosen = train.autocast_dtype(Namespace(precision="auto"), torch.device("cpu"))
+    assert chosen == (torch.bfloat16 if native_bf16_cpu() else None)  # None: plain fp32, no autocast
+    assert train.autocast_dtype(Namespace(precision="bf16"), torch.device("cpu")) == torch.bfloat16
+    with pytest.raises(SystemExit, match="fp16 needs CUDA"):
+        train.autocast_dtype(Namespace(precision="fp16"), torch.device("cpu"))
