@@ -123,6 +123,14 @@ class SGBMBaseline:
         return fill_from_left(raw, valid), valid
 
 
+def shared_root_candidates() -> list[pathlib.Path]:
+    """Where ``--data shared`` looks: beside a source checkout (``<checkout>/../shared``), and
+    beside the working directory, for an installed package run from the checkout or next to it."""
+    relative = pathlib.Path("shared") / "data" / "stereo"
+    places = [pathlib.Path(__file__).resolve().parents[2], pathlib.Path.cwd().parent, pathlib.Path.cwd()]
+    return list(dict.fromkeys(place / relative for place in places))
+
+
 def _samples(args):
     if args.data == "synthetic":
         from stereonet_ros.data.readers import StereoSample
@@ -137,9 +145,11 @@ def _samples(args):
         return
     from stereonet_ros.data import readers
     if args.data == "shared":
-        root = args.data_root or pathlib.Path(__file__).resolve().parents[2] / "shared" / "data" / "stereo"
-        if not root.is_dir():
-            raise SystemExit(f"shared benchmark folder not found at {root}; pass --data-root")
+        candidates = [args.data_root] if args.data_root else shared_root_candidates()
+        root = next((path for path in candidates if path.is_dir()), None)
+        if root is None:
+            raise SystemExit(f"shared benchmark folder not found at {' or '.join(map(str, candidates))}; "
+                             f"pass --data-root")
         yield from readers.read_shared_benchmarks(root)
         return
     if args.data_root is None:

@@ -84,3 +84,19 @@ def test_weights_resolution():
     if not shipped_weights_path(k=3, refinement_levels=2).exists():
         with pytest.raises(CheckpointError, match="no shipped weights for k=3, refinement_levels=2"):
             resolve_weights("", k=3, refinement_levels=2)
+
+
+@pytest.mark.parametrize("k,levels", [(3, 3), (3, 1), (4, 1), (4, 4)], ids=["k3_multi", "k3_single", "k4_single",
+                                                                            "k4_multi"])
+def test_each_paper_variant_ships_compact_measured_weights(k, levels):
+    """The node and the replay find every paper variant's weights from k and refinement_levels alone,
+    and each file says what it was trained on and how well it does (the model card's figures)."""
+    path = resolve_weights("", k=k, refinement_levels=levels)
+    assert path.stat().st_size < 5 * 2 ** 20, "shipped weights should stay a few MB"
+    checkpoint = load_checkpoint(path, expected={"k": k, "refinement_levels": levels})
+    checkpoint.build_model()  # every tensor fits the variant
+    metadata = checkpoint.metadata
+    assert metadata["iterations"] > 0 and metadata["training_command"].startswith("stereonet_train")
+    metrics = metadata["metrics"]
+    for key in ("synthetic_test_epe_px", "subpixel_precision_px", "shared_real_epe_px", "sgbm_shared_real_epe_px"):
+        assert 0 < metrics[key] < 100, key

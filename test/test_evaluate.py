@@ -68,3 +68,15 @@ def test_cli_on_shared_scenes(tmp_path, shared_stereo, capsys):
     assert evaluate.main(["--weights", str(weights), "--data", "kitti2015", "--data-root",
                           str(shared_stereo / "kitti2015"), "--device", "cpu", "--precision", "bf16"]) == 0
     assert "kitti2015/000000_10" in capsys.readouterr().out
+
+
+def test_shared_scenes_are_found_beside_the_working_directory(tmp_path, monkeypatch):
+    """An installed package (site-packages, not the checkout) still finds ../shared when run from
+    the checkout, and a missing folder is a clear error naming where it looked."""
+    checkout = tmp_path / "checkout"
+    checkout.mkdir()
+    monkeypatch.chdir(checkout)
+    assert tmp_path / "shared" / "data" / "stereo" in evaluate.shared_root_candidates()
+    with pytest.raises(SystemExit, match="shared benchmark folder not found at .*missing"):
+        evaluate.main(["--data", "shared", "--data-root", str(tmp_path / "missing"), "--weights",
+                       str(write_constant_checkpoint(tmp_path / "c.pt", levels=3))])
