@@ -37,7 +37,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from stereonet_ros import __version__
 from stereonet_ros.checkpoint import load_checkpoint, save_checkpoint
-from stereonet_ros.data.datasets import SyntheticStereo, swap_and_flip
+from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, swap_and_flip
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
 from stereonet_ros.loss import hierarchical_loss
 from stereonet_ros.model import StereoNet, StereoNetConfig
@@ -59,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--time-limit", type=float, default=0.0, metavar="MINUTES",
                         help="stop (and checkpoint) after this long; resume later")
     parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--optimizer", choices=("rmsprop", "adamw"), default="rmsprop", help="paper: RMSProp")
+    parser.add_argument("--schedule", choices=("exponential", "onecycle"), default="exponential",
+                        help="exponential decay (paper; --lr-half-life) or one-cycle over --steps")
+    parser.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
     parser.add_argument("--lr-half-life", type=int, default=50_000, help="steps for the exponential decay to halve "
                                                                           "the learning rate")
     parser.add_argument("--batch-size", type=int, default=1, help="pairs per step per process (paper: 1)")
@@ -67,6 +71,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--data", default="synthetic", help="synthetic, sceneflow, kitti2012, kitti2015, "
                                                             "middlebury2014, middlebury2003 or folder")
     parser.add_argument("--data-root", type=pathlib.Path, help="dataset folder (real data)")
+    parser.add_argument("--synthetic-fraction", type=float, default=0.0,
+                        help="with real --data: share of steps on generated scenes (at the crop size), the rest "
+                             "on the real pairs, each scaled (--scale-range) and photometrically changed per view")
+    parser.add_argument("--scale-range", default="1-1", metavar="MIN-MAX",
+                        help="with --synthetic-fraction: real pairs resized by a log-uniform factor in this range")
     parser.add_argument("--synthetic-size", default="160x320", metavar="HxW", help="generated image size")
     parser.add_argument("--synthetic-max-disparity", type=float, default=None,
                         help="largest generated disparity (default: 0.9 x --max-disparity)")
@@ -91,6 +100,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--validate-every", type=int, default=500)
     parser.add_argument("--log-every", type=int, default=50, help="steps per CSV row (mean loss)")
     parser.add_argument("--validation-size", type=int, default=8, help="fixed synthetic validation scenes")
+    parser.add_argument("--validate-on", default="synthetic", metavar="synthetic|FOLDER",
+                        help="validation scenes: the generator's fixed split, or a folder of benchmark scenes "
+                             "laid out as ../shared/data/stereo (for choosing among runs; never trained on)")
+    parser.add_argument("--reinit-refinement", action="store_true",
+                        help="with --finetune: start the refinement networks afresh (their batch norm frozen, "
+                             "i.e. a learnt affine map with no scene statistics)")
     parser.add_argument("--resume", type=pathlib.Path, help="train_state.pt to continue from exactly")
     parser.add_argument("--finetune", type=pathlib.Path, help="model checkpoint to start from (fresh optimiser)")
     parser.add_argument("--init-from", type=pathlib.Path, metavar="CHECKPOINT",
@@ -169,7 +184,44 @@ def make_dataset(args, config: StereoNetConfig) -> Dataset:
     from stereonet_ros.data.readers import open_dataset
     if args.data_root is None:
         raise SystemExit(f"--data {args.data} needs --data-root")
-    return open_dataset(args.data, args.data_root)
+    real = open_dataset(args.data, args.data_root)
+    if not args.synthetic_fraction and args.scale_range == "1-1":
+        return real
+    crop = tuple(int(v) for v in args.crop.split("x")) if args.crop else (0, 0)
+    synthetic = None
+    if args.synthetic_fraction:
+        height, width = crop if args.crop else (int(v) for v in args.synthetic_size.split("x"))
+        synthetic = make_dataset(argparse.Namespace(**{**vars(args), "data": "synthetic",
+                                                       "synthetic_size": f"{height}x{width}"}), config)
+    low, high = (float(v) for v in args.scale_range.split("-"))
+    return MixedStereo(real=real, synthetic=synthetic, real_fraction=1.0 - args.synthetic_fraction, seed=args.seed,
+                       scale_range=(low, high), min_size=crop)
+
+
+def make_optimizer(args, model: torch.nn.Module):
+    """The paper's RMSProp with exponential decay, or AdamW with a one-cycle schedule."""
+    if args.optimizer == "adamw":
+        optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    else:
+        optimizer = torch.optim.RMSprop(model.parameters(), lr=args.lr)
+    if args.schedule == "onecycle":
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=args.lr, total_steps=args.steps + 1,
+                                                        pct_start=0.05)
+    else:
+        scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=0.5 ** (1.0 / args.lr_half_life))
+    return optimizer, scheduler
+
+
+def reinitialise_refinement(model: StereoNet) -> None:
+    """Fresh refinement networks: new weights, and batch norm at its initial running statistics
+    (mean 0, variance 1), which the trainer then keeps frozen, so each acts as a learnt affine map."""
+    torch.manual_seed(12345)
+    for refinement in model.refinements:
+        for module in refinement.modules():
+            if hasattr(module, "reset_parameters"):
+                module.reset_parameters()
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.reset_running_stats()
 
 
 def random_crop(batch: dict, crop: str, generator: torch.Generator) -> dict:
@@ -264,8 +316,10 @@ def autocast_dtype(args, device: torch.device):
 
 
 @torch.no_grad()
-def validate(model: StereoNet, dataset: Dataset, device: torch.device, dtype, max_disparity: float) -> float:
-    """Mean EPE (px) over the fixed validation scenes, pixels with ground truth <= D."""
+def validate(model: StereoNet, dataset: Dataset, device: torch.device, dtype, max_disparity: float) -> list[float]:
+    """Per-level EPE (px), coarse first, each level upsampled to full size, averaged over the
+    validation scenes (pixels with ground truth <= D). The last entry is the network's output."""
+    from stereonet_ros.model import upsample_disparity
     model.eval()
     errors = []
     for index in range(len(dataset)):
@@ -273,12 +327,21 @@ def validate(model: StereoNet, dataset: Dataset, device: torch.device, dtype, ma
         left, right, target = pad_to_multiple([sample["left"][None], sample["right"][None],
                                                sample["disparity"][None]], model.config.downsample_factor)
         with _autocast(device, dtype):
-            prediction = model(left.to(device), right.to(device))["disparity"].float()
+            levels = model(left.to(device), right.to(device))["disparities"]
         target = target.to(device)
         mask = torch.isfinite(target) & (target > 0) & (target <= max_disparity)
-        errors.append((prediction - target).abs()[mask].mean().item())
+        errors.append([(upsample_disparity(level.float(), tuple(target.shape[-2:])) - target).abs()[mask].mean().item()
+                       for level in levels])
     model.train()
-    return float(sum(errors) / len(errors))
+    return [float(sum(column) / len(column)) for column in zip(*errors)]
+
+
+def make_validation(args, dataset: Dataset) -> Dataset:
+    if args.validate_on == "synthetic":
+        config = getattr(dataset, "config", None) or SceneConfig()
+        return SyntheticStereo(length=args.validation_size, seed=VALIDATION_SEED, config=config, augment=False)
+    from stereonet_ros.data.readers import BenchmarkDataset, read_shared_benchmarks
+    return BenchmarkDataset(list(read_shared_benchmarks(pathlib.Path(args.validate_on))))
 
 
 def _autocast(device: torch.device, dtype):
@@ -315,11 +378,11 @@ def _train(args, runtime: Runtime) -> int:
         if runtime.is_main:
             print(f"stereonet_train: initialised from {args.init_from} ({source.config.variant_name}); "
                   f"fresh: {', '.join(sorted({n.rsplit('.', 1)[0] for n in fresh})) or 'nothing'}", flush=True)
+    if args.reinit_refinement:
+        reinitialise_refinement(model)
     if runtime.device.type == "cuda":
         model = model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.RMSprop(model.parameters(), lr=args.lr)
-    decay = 0.5 ** (1.0 / args.lr_half_life)
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=decay)
+    optimizer, scheduler = make_optimizer(args, model)
     dtype = autocast_dtype(args, runtime.device)
     scaler = torch.amp.GradScaler("cuda", enabled=dtype == torch.float16)
     step = 0
@@ -342,11 +405,11 @@ def _train(args, runtime: Runtime) -> int:
 
     dataset = make_dataset(args, config)
     sampler = ResumableDistributedSampler(dataset, rank=runtime.rank, world=runtime.world, seed=args.seed,
-                                          shuffle=args.data != "synthetic", start=step * args.batch_size)
+                                          shuffle=not isinstance(dataset, (SyntheticStereo, MixedStereo)),
+                                          start=step * args.batch_size)
     loader = DataLoader(dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers,
                         persistent_workers=args.workers > 0, prefetch_factor=4 if args.workers > 0 else None)
-    validation = SyntheticStereo(length=args.validation_size, seed=VALIDATION_SEED,
-                                 config=getattr(dataset, "config", SceneConfig()), augment=False)
+    validation = make_validation(args, dataset)
     args.out.mkdir(parents=True, exist_ok=True)
     log = _Log(args.out, enabled=runtime.is_main, resume=bool(args.resume))
     started, last_report = time.monotonic(), 0.0
@@ -383,15 +446,18 @@ def _train(args, runtime: Runtime) -> int:
         out_of_time = args.time_limit and elapsed > args.time_limit * 60
         epe = None
         if runtime.is_main and (step % args.validate_every == 0 or step == args.steps or out_of_time):
-            epe = validate(model, validation, runtime.device, dtype, config.max_disparity)
+            level_epes = validate(model, validation, runtime.device, dtype, config.max_disparity)
+            epe = level_epes[-1]
         if runtime.is_main and (step % args.log_every == 0 or epe is not None):
-            log.write(step, sum(losses) / len(losses), scheduler.get_last_lr()[0], epe, elapsed)
+            log.write(step, sum(losses) / len(losses), scheduler.get_last_lr()[0], epe, elapsed,
+                      level_epes if epe is not None else None)
             losses.clear()
         if runtime.is_main and not args.no_progress and (elapsed - last_report > 10 or epe is not None):
             last_report = elapsed
             rate = step / elapsed if not args.resume else None
             print(f"step {step}/{args.steps} loss {loss.item():.3f} lr {scheduler.get_last_lr()[0]:.2e}"
-                  + (f" val EPE {epe:.3f} px" if epe is not None else "")
+                  + (f" val EPE {epe:.3f} px (levels {' '.join(f'{e:.2f}' for e in level_epes)})"
+                     if epe is not None else "")
                   + (f" {rate:.2f} steps/s" if rate else "") + f" {elapsed / 60:.1f} min", flush=True)
         if step % args.checkpoint_every == 0 or step == args.steps or out_of_time:
             _checkpoint(args, runtime, model, optimizer, scheduler, scaler, step, crop_generator, config, log)
@@ -458,19 +524,22 @@ class _Log:
         self.file = open(path, "w" if new else "a", newline="")
         self.csv = csv.writer(self.file)
         if new:
-            self.csv.writerow(["step", "loss", "lr", "val_epe_px", "minutes"])
+            self.csv.writerow(["step", "loss", "lr", "val_epe_px", "minutes", "val_level_epe_px"])
         try:
             from torch.utils.tensorboard import SummaryWriter
             self.writer = SummaryWriter(str(out / "tensorboard"))
         except Exception:  # tensorboard not installed: CSV only
             self.writer = None
 
-    def write(self, step: int, loss: float, lr: float, epe: float | None, elapsed: float) -> None:
+    def write(self, step: int, loss: float, lr: float, epe: float | None, elapsed: float,
+              level_epes: list[float] | None = None) -> None:
         if not self.enabled:
             return
         if epe is not None:
             self.last_epe = epe
-        self.csv.writerow([step, f"{loss:.5f}", f"{lr:.3e}", "" if epe is None else f"{epe:.4f}", f"{elapsed / 60:.2f}"])
+        levels = "/".join(f"{e:.3f}" for e in level_epes) if level_epes else ""
+        self.csv.writerow([step, f"{loss:.5f}", f"{lr:.3e}", "" if epe is None else f"{epe:.4f}", f"{elapsed / 60:.2f}",
+                           levels])
         self.file.flush()
         if self.writer:
             self.writer.add_scalar("loss", loss, step)

@@ -61,3 +61,60 @@ def swap_and_flip(batch: dict) -> dict:
     disparity' = flip(right disparity). Lets one pair train with both disparity maps (paper 3.4)."""
     flip = lambda t: torch.flip(t, dims=[-1])  # noqa: E731
     return {"left": flip(batch["right"]), "right": flip(batch["left"]), "disparity": flip(batch["disparity_right"])}
+
+
+def rescale_sample(sample: dict, factor: float) -> dict:
+    """Resize a sample's images (area/linear) and disparity maps (nearest, values x factor), so a
+    real scene teaches other disparity ranges and object sizes. NaN ground truth stays NaN."""
+    import cv2
+    height, width = sample["left"].shape[-2:]
+    size = (max(1, round(width * factor)), max(1, round(height * factor)))
+    interpolation = cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR
+    out = dict(sample)
+    for key in ("left", "right"):
+        image = sample[key].permute(1, 2, 0).numpy()
+        out[key] = torch.from_numpy(cv2.resize(image, size, interpolation=interpolation)).permute(2, 0, 1).contiguous()
+    for key in ("disparity", "disparity_right"):
+        if key in sample:
+            resized = cv2.resize(sample[key][0].numpy(), size, interpolation=cv2.INTER_NEAREST) * factor
+            out[key] = torch.from_numpy(resized)[None]
+    out.pop("valid_noc", None)
+    return out
+
+
+class MixedStereo(Dataset):
+    """Real labelled pairs mixed with generated ones, endless and deterministic by index.
+
+    Sample i draws, from a generator seeded by (seed, i): real with probability ``real_fraction``
+    (then a uniformly chosen real pair, scaled by a factor from ``scale_range`` and with
+    independent photometric changes per view), else generated scene ``seed + i``. Indices are
+    virtual (0 .. length-1), so a resumed run sees exactly what it would have seen. Every sample
+    is at least ``min_size`` (H, W): a real pair scaled below it is scaled up to it.
+    """
+
+    def __init__(self, *, real: Dataset, synthetic: Dataset | None, real_fraction: float, seed: int = 0,
+                 length: int = 10_000_000, scale_range: tuple[float, float] = (1.0, 1.0),
+                 min_size: tuple[int, int] = (0, 0)) -> None:
+        if not 0.0 < real_fraction <= 1.0 or (synthetic is None and real_fraction < 1.0):
+            raise ValueError(f"real_fraction {real_fraction} must be in (0, 1], and 1 without synthetic data")
+        self.real, self.synthetic, self.real_fraction = real, synthetic, real_fraction
+        self.seed, self.length, self.scale_range, self.min_size = seed, length, scale_range, min_size
+        self.config = getattr(synthetic, "config", None)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, index: int) -> dict:
+        rng = np.random.default_rng([self.seed, int(index), 77])
+        if rng.random() >= self.real_fraction:
+            return self.synthetic[int(index)]
+        sample = self.real[int(rng.integers(len(self.real)))]
+        height, width = sample["left"].shape[-2:]
+        factor = float(np.exp(rng.uniform(*np.log(self.scale_range))))
+        factor = max(factor, self.min_size[0] / height, self.min_size[1] / width)
+        if abs(factor - 1.0) > 1e-3:
+            sample = rescale_sample(sample, factor)
+        for key in ("left", "right"):
+            as_uint8 = ((sample[key].permute(1, 2, 0).numpy() + 1.0) * 127.5).clip(0, 255).astype(np.uint8)
+            sample[key] = to_network_tensor(photometric_augment(as_uint8, rng))
+        return sample

@@ -187,7 +187,44 @@ def read_folder(root: pathlib.Path):
                            disparity=disparity)
 
 
+def _scaled_disparity(path: pathlib.Path, scale_text: str) -> np.ndarray:
+    """A ground-truth file of ``pairs.csv``: PFM (inf = unknown) or an integer PNG holding
+    d * scale (0 = unknown), with ``scale_text`` as the CSV writes it (``disparity=value/3``)."""
+    if path.suffix == ".pfm":
+        disparity = read_pfm(path)
+        disparity[~np.isfinite(disparity)] = np.nan
+        return disparity
+    match = re.fullmatch(r"disparity=value(?:/(\d+(?:\.\d+)?))?", scale_text.strip())
+    if match is None:
+        raise ValueError(f"{path}: unknown disparity scale {scale_text!r}")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ValueError(f"cannot read disparity {path}")
+    disparity = raw.astype(np.float32) / float(match.group(1) or 1.0)
+    disparity[raw == 0] = np.nan
+    return disparity
+
+
+def read_pairs_csv(root: pathlib.Path):
+    """Every labelled pair that ``root/pairs.csv`` lists (``../shared/data/train``): columns
+    benchmark, scene, left, right, disp_left (paths relative to root) and disp_scale. Middlebury's
+    right-view map (disp5.png beside disp1.png) is read too, so the swapped pair trains as well."""
+    import csv
+    with open(root / "pairs.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    for row in rows:
+        disparity_path = root / row["disp_left"]
+        right_path = disparity_path.with_name("disp5.png") if disparity_path.name == "disp1.png" else None
+        yield StereoSample(
+            name=f"train/{row['left']}",
+            left=_rgb(root / row["left"]), right=_rgb(root / row["right"]),
+            disparity=_scaled_disparity(disparity_path, row["disp_scale"]),
+            disparity_right=(_scaled_disparity(right_path, row["disp_scale"])
+                             if right_path is not None and right_path.is_file() else None))
+
+
 READERS = {
+    "pairs_csv": read_pairs_csv,
     "sceneflow": read_sceneflow,
     "kitti2012": lambda root: read_kitti(root, year=2012),
     "kitti2015": lambda root: read_kitti(root, year=2015),
