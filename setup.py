@@ -9,17 +9,17 @@ HERE = pathlib.Path(__file__).resolve().parent
 
 # name = module:function. Every tool of the package; each is also reachable by `ros2 run`.
 CONSOLE_SCRIPTS = {
-    "stereonet_node": "stereonet_ros.node:main",
-    "stereonet_demo": "stereonet_ros.demo:main",
-    "stereonet_node_bench": "stereonet_ros.node_bench:main",
-    "stereonet_replay": "stereonet_ros.replay:main",
-    "stereonet_play": "stereonet_ros.play:main",
-    "stereonet_make_sample_bag": "stereonet_ros.make_sample_bag:main",
-    "stereonet_replay_bench": "stereonet_ros.replay_bench:main",
-    "stereonet_train": "stereonet_ros.train:main",
-    "stereonet_eval": "stereonet_ros.evaluate:main",
-    "stereonet_bench": "stereonet_ros.bench:main",
-    "stereonet_export": "stereonet_ros.export:main",
+    "stereonet_node": "stereonet_ros.ros.node:main",
+    "stereonet_demo": "stereonet_ros.tools.demo:main",
+    "stereonet_node_bench": "stereonet_ros.tools.node_bench:main",
+    "stereonet_replay": "stereonet_ros.bag.replay:main",
+    "stereonet_play": "stereonet_ros.ros.play:main",
+    "stereonet_make_sample_bag": "stereonet_ros.bag.sample_bag:main",
+    "stereonet_replay_bench": "stereonet_ros.tools.replay_bench:main",
+    "stereonet_train": "stereonet_ros.training.train:main",
+    "stereonet_eval": "stereonet_ros.training.evaluate:main",
+    "stereonet_bench": "stereonet_ros.tools.bench:main",
+    "stereonet_export": "stereonet_ros.tools.export:main",
 }
 
 
@@ -60,13 +60,13 @@ setup(
     python_requires=">=3.10",
     # Unpinned on purpose: requirements.txt pins the versions we test; a ROS user's apt-installed
     # rclpy and messages satisfy the "ros" extra's role without pip.
-    install_requires=["numpy", "torch>=2.2", "opencv-python-headless", "pyyaml", "rosbags"],
+    install_requires=["numpy", "torch>=2.2", "opencv-python-headless", "pyyaml", "rosbags", "tqdm"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-sensor-msgs", "ros-jazzy-stereo-msgs",
                 "ros-jazzy-std-msgs", "ros-jazzy-ament-index-python"],
         "train": ["scikit-image"],  # natural-image textures for the synthetic generator (bundled images)
         "export": ["onnx", "onnxruntime"],
-        "test": ["pytest", "hypothesis"],
+        "test": ["pytest", "hypothesis", "ruff"],
     },
     zip_safe=False,
     maintainer="stereonet_ros maintainers",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import sys
 import tempfile
 
 import pytest
@@ -15,6 +16,8 @@ os.environ.setdefault("ROS_LOG_DIR", tempfile.mkdtemp(prefix="stereonet_ros_log_
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
+# The helpers beside this file (ros_helpers) are shared by the tests of every layer folder.
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 SHARED_STEREO = REPO_ROOT.parent / "shared" / "data" / "stereo"
 
 

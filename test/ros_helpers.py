@@ -12,8 +12,8 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
-from stereonet_ros.checkpoint import save_checkpoint
-from stereonet_ros.model import build_stereonet
+from stereonet_ros.core.checkpoint import save_checkpoint
+from stereonet_ros.core.model import build_stereonet
 
 FX, BASELINE, CX_LEFT, CX_RIGHT, CY = 400.0, 0.12, 50.0, 46.0, 30.0
 CONSTANT_K, CONSTANT_LEVELS, CONSTANT_D, CONSTANT_CHANNELS = 3, 1, 63, 8

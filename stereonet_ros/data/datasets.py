@@ -14,14 +14,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from stereonet_ros.core.predictor import image_to_tensor
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair, photometric_augment
-
-
-def to_network_tensor(image: np.ndarray) -> torch.Tensor:
-    """(H, W, 3) or (H, W) uint8 -> (3, H, W) float32 in [-1, 1]."""
-    if image.ndim == 2:
-        image = np.repeat(image[..., None], 3, axis=2)
-    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 127.5 - 1.0
 
 
 def disparity_tensor(disparity: np.ndarray) -> torch.Tensor:
@@ -50,7 +44,7 @@ class SyntheticStereo(Dataset):
             rng = np.random.default_rng((self.seed + int(index)) * 2 + 1)
             left, right = photometric_augment(left, rng), photometric_augment(right, rng)
         valid = ~pair.occlusion_left
-        return {"left": to_network_tensor(left), "right": to_network_tensor(right),
+        return {"left": image_to_tensor(left), "right": image_to_tensor(right),
                 "disparity": disparity_tensor(pair.disparity_left),
                 "disparity_right": disparity_tensor(pair.disparity_right),
                 "valid_noc": torch.from_numpy(valid)[None], "name": f"synthetic_{self.seed + int(index)}"}
@@ -116,5 +110,5 @@ class MixedStereo(Dataset):
             sample = rescale_sample(sample, factor)
         for key in ("left", "right"):
             as_uint8 = ((sample[key].permute(1, 2, 0).numpy() + 1.0) * 127.5).clip(0, 255).astype(np.uint8)
-            sample[key] = to_network_tensor(photometric_augment(as_uint8, rng))
+            sample[key] = image_to_tensor(photometric_augment(as_uint8, rng))
         return sample

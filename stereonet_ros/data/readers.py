@@ -27,7 +27,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from stereonet_ros.data.datasets import disparity_tensor, to_network_tensor
+from stereonet_ros.core.predictor import image_to_tensor
+from stereonet_ros.data.datasets import disparity_tensor
 
 
 @dataclasses.dataclass
@@ -259,7 +260,7 @@ class BenchmarkDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict:
         sample = self.samples[index]
-        item = {"left": to_network_tensor(sample.left), "right": to_network_tensor(sample.right),
+        item = {"left": image_to_tensor(sample.left), "right": image_to_tensor(sample.right),
                 "disparity": disparity_tensor(sample.disparity), "name": sample.name}
         if sample.disparity_right is not None:
             item["disparity_right"] = disparity_tensor(sample.disparity_right)

@@ -1,0 +1,206 @@
+"""rosbag2 reading and writing with `rosbags` (no ROS needed), shared by replay, play and the
+sample-bag writer: opening with clear errors, finding the stereo topics, building messages."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import pathlib
+from collections.abc import Iterator
+from typing import Any
+
+import cv2
+import numpy as np
+from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_typestore
+
+from stereonet_ros.pipeline.messages import (
+    DisparityFields,
+    ImageConversionError,
+    ImageFields,
+    image_to_numpy,
+    rectified_camera_info_fields,
+)
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+# The node's relative input names; a bag holds them under some namespace, e.g. /stereo/left/image_rect.
+DEFAULT_SUFFIXES = {"left_image": "left/image_rect", "right_image": "right/image_rect",
+                    "left_info": "left/camera_info", "right_info": "right/camera_info"}
+OUTPUT_TOPICS = {"disparity": "stereo_msgs/msg/DisparityImage", "depth/image": "sensor_msgs/msg/Image",
+                 "depth/camera_info": INFO_TYPE, "confidence": "sensor_msgs/msg/Image"}
+
+
+class BagError(RuntimeError):
+    """A bag that cannot be used: missing, corrupt, truncated, or without the topics asked for."""
+
+
+def jazzy_typestore():
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+@contextlib.contextmanager
+def bag_reader(path: str | pathlib.Path) -> Iterator[AnyReader]:
+    """The bag as rosbags' AnyReader, opened, closed when the ``with`` block ends. Types come
+    from the bag's stored definitions where it has them, else from ROS 2 Jazzy's, so bags recorded
+    with other message versions still decode. A bag that cannot be opened raises BagError."""
+    path = pathlib.Path(path)
+    if not path.exists():
+        raise BagError(f"input bag not found: {path}")
+    with contextlib.ExitStack() as stack:
+        try:
+            reader = stack.enter_context(AnyReader([path], default_typestore=jazzy_typestore()))
+        except Exception as error:  # rosbags raises several kinds for corrupt metadata or storage
+            raise BagError(f"cannot open bag {path}: {type(error).__name__}: {error}") from error
+        yield reader
+
+
+@dataclasses.dataclass(frozen=True)
+class StereoTopics:
+    left_image: str
+    right_image: str
+    left_info: str | None
+    right_info: str | None
+
+    @property
+    def namespace(self) -> str:
+        """Where the outputs go: the part of the left image topic before its 'left...' segment."""
+        parts = self.left_image.strip("/").split("/")
+        for index in range(len(parts) - 1, -1, -1):
+            if "left" in parts[index]:
+                return "/" + "/".join(parts[:index]) if index else ""
+        return ""
+
+    def output(self, name: str) -> str:
+        return f"{self.namespace}/{name}"
+
+
+def resolve_topics(topics: dict[str, str], *, left_image: str | None = None, right_image: str | None = None,
+                   left_info: str | None = None, right_info: str | None = None,
+                   infos_optional: bool = False) -> StereoTopics:
+    """Pick the four input topics from ``topics`` (name -> message type).
+
+    Given names must exist with the right type. Missing ones default to the node's names under
+    one namespace: a topic ending in e.g. 'left/image_rect' (or '.../compressed'). When that fails,
+    BagError lists the bag's image and camera_info topics and the flags to pass. With
+    infos_optional, a bag with no camera_info topic at all gives None for both infos.
+    """
+    chosen = {"left_image": _pick("left_image", left_image, topics, None),
+              "right_image": _pick("right_image", right_image, topics, None)}
+    no_infos = INFO_TYPE not in topics.values() and left_info is None and right_info is None
+    for role, name, image in (("left_info", left_info, chosen["left_image"]),
+                              ("right_info", right_info, chosen["right_image"])):
+        chosen[role] = None if (infos_optional and no_infos) else _pick(role, name, topics, image)
+    return StereoTopics(**chosen)
+
+
+def _pick(role: str, name: str | None, topics: dict[str, str], image_topic: str | None) -> str:
+    flag = "--" + role.replace("_", "-")
+    wanted = IMAGE_TYPES if role.endswith("image") else (INFO_TYPE,)
+    if name is not None:
+        if name not in topics:
+            raise BagError(f"topic {name} ({flag}) is not in the bag\n" + _listing(topics))
+        if topics[name] not in wanted:
+            raise BagError(f"topic {name} has type {topics[name]}, expected {' or '.join(wanted)}")
+        return name
+    suffix = DEFAULT_SUFFIXES[role]
+    candidates = sorted(t for t, kind in topics.items() if kind in wanted
+                        and (t.endswith("/" + suffix) or t.endswith("/" + suffix + "/compressed") or t == suffix))
+    if image_topic is not None:
+        # Prefer the info beside its image (same namespace).
+        namespace = image_topic.removesuffix("/compressed").rsplit("/", 2)[0]
+        candidates = [c for c in candidates if c.startswith(namespace + "/")] or candidates
+    if len(candidates) != 1:
+        problem = "no topic" if not candidates else f"several topics ({', '.join(candidates)})"
+        raise BagError(f"{problem} ending in '{suffix}' for {flag}\n" + _listing(topics))
+    return candidates[0]
+
+
+def _listing(topics: dict[str, str]) -> str:
+    images = sorted(t for t, kind in topics.items() if kind in IMAGE_TYPES)
+    infos = sorted(t for t, kind in topics.items() if kind == INFO_TYPE)
+    lines = ["image topics in the bag: " + (", ".join(images) or "none"),
+             "camera_info topics in the bag: " + (", ".join(infos) or "none")]
+    if images and infos:
+        left = next((t for t in images if "left" in t), images[0])
+        right = next((t for t in images if "right" in t), images[-1])
+        left_info = next((t for t in infos if "left" in t), infos[0])
+        right_info = next((t for t in infos if "right" in t), infos[-1])
+        lines.append(f"try: --left-image {left} --right-image {right} --left-info {left_info} "
+                     f"--right-info {right_info}")
+    return "\n".join(lines)
+
+
+def decode_image(msg: Any) -> tuple[np.ndarray, str]:
+    """sensor_msgs/Image (any supported encoding) or CompressedImage (jpeg/png) -> (array, order)."""
+    if not hasattr(msg, "format"):
+        return image_to_numpy(msg)
+    form = str(msg.format).lower()
+    if "compresseddepth" in form:
+        raise ImageConversionError(f"compressedDepth images are not stereo inputs (format '{msg.format}')")
+    if "jpeg" not in form and "jpg" not in form and "png" not in form and form.strip():
+        raise ImageConversionError(f"unsupported CompressedImage format '{msg.format}' (jpeg or png expected)")
+    image = cv2.imdecode(np.frombuffer(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ImageConversionError(f"CompressedImage data could not be decoded (format '{msg.format}', "
+                                   f"{len(msg.data)} bytes)")
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[..., :3]
+    # OpenCV decodes colour as BGR; the format string's "rgb8" describes the source, not the decode.
+    return image, "bgr"
+
+
+class MessageFactory:
+    """Builds rosbags messages (Jazzy definitions) from the shared field values."""
+
+    def __init__(self, typestore=None) -> None:
+        self.typestore = typestore or jazzy_typestore()
+        self.types = self.typestore.types
+
+    def header(self, stamp_ns: int, frame_id: str):
+        sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+        stamp = self.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+        return self.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+
+    def image(self, header, fields: ImageFields):
+        return self.types["sensor_msgs/msg/Image"](header=header, height=fields.height, width=fields.width,
+                                                    encoding=fields.encoding, is_bigendian=fields.is_bigendian,
+                                                    step=fields.step, data=np.frombuffer(fields.data, dtype=np.uint8))
+
+    def compressed_image(self, header, encoded: bytes, fmt: str):
+        return self.types["sensor_msgs/msg/CompressedImage"](header=header, format=fmt,
+                                                              data=np.frombuffer(encoded, dtype=np.uint8))
+
+    def disparity(self, header, fields: DisparityFields):
+        x, y, width, height = fields.valid_window
+        roi = self.types["sensor_msgs/msg/RegionOfInterest"](x_offset=x, y_offset=y, width=width, height=height,
+                                                              do_rectify=False)
+        return self.types["stereo_msgs/msg/DisparityImage"](
+            header=header, image=self.image(header, fields.image), f=float(fields.f), t=float(fields.t),
+            valid_window=roi, min_disparity=float(fields.min_disparity), max_disparity=float(fields.max_disparity),
+            delta_d=float(fields.delta_d))
+
+    def camera_info(self, header, **geometry):
+        """A rectified CameraInfo; ``geometry`` as for rectified_camera_info_fields."""
+        roi = self.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, width=0, height=0,
+                                                              do_rectify=False)
+        return self.types[INFO_TYPE](header=header, binning_x=0, binning_y=0, roi=roi,
+                                     **rectified_camera_info_fields(**geometry))
+
+    def with_header(self, msg, header):
+        return dataclasses.replace(msg, header=header)
+
+    def serialize(self, msg) -> memoryview:
+        return self.typestore.serialize_cdr(msg, msg.__msgtype__)
+
+
+@contextlib.contextmanager
+def bag_writer(path: pathlib.Path, storage: str) -> Iterator[Writer]:
+    """A rosbags Writer on a new rosbag2 folder (rosbag2 format 9), for a ``with`` block:
+    finished (metadata written, storage closed) on exit, also when the body raises."""
+    if storage not in STORAGES:
+        raise ValueError(f"storage must be one of {sorted(STORAGES)}, got {storage!r}")
+    with Writer(path, version=9, storage_plugin=STORAGES[storage]) as writer:
+        yield writer

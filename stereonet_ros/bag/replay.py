@@ -1,0 +1,357 @@
+"""`stereonet_replay`: a recorded rosbag2 in, a bag with disparity, depth and confidence out.
+
+Needs only `rosbags` and this package (no ROS). Shares pairing (sync.py), decoding and checks
+(pipeline.py, messages.py) and the model (predictor.py) with the live node.
+
+Nothing half-written: the output is written under a hidden temporary name beside OUTPUT_BAG
+and renamed at the end. On Ctrl-C (SIGINT) or SIGTERM the bag of what was processed so far is
+closed properly and kept as OUTPUT_BAG.interrupted (a valid, readable bag whose name says it is
+partial); on any other error the temporary bag is deleted and nothing is left. The input bag is
+only read.
+
+Exit codes: 0 done, 1 input bag unreadable or a fatal error, 2 bad arguments/parameters/weights,
+130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import contextlib
+import dataclasses
+import os
+import pathlib
+import shutil
+import signal
+import statistics
+import sys
+import time
+from collections.abc import Iterator
+
+import tqdm
+
+from stereonet_ros.bag.io import (
+    OUTPUT_TOPICS,
+    STORAGES,
+    BagError,
+    MessageFactory,
+    StereoTopics,
+    bag_reader,
+    bag_writer,
+    decode_image,
+    resolve_topics,
+)
+from stereonet_ros.core.checkpoint import CheckpointError
+from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.pipeline.frame import FrameSkipped, PreparedFrame, StereoPipeline, batchable
+from stereonet_ros.pipeline.messages import float_image_fields, stamp_to_ns
+from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file, predictor_from_params
+from stereonet_ros.pipeline.sync import StereoSynchronizer
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stereonet_replay", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("input_bag", type=pathlib.Path, help="rosbag2 folder (mcap or sqlite3)")
+    parser.add_argument("output_bag", type=pathlib.Path, help="rosbag2 folder to create")
+    parser.add_argument("--params-file", type=pathlib.Path, help="the node's parameter YAML (k, refinement_levels, "
+                                                                 "weights, device, precision, sync, depth limits)")
+    for role in ("left-image", "right-image", "left-info", "right-info"):
+        parser.add_argument(f"--{role}", metavar="TOPIC", help=f"{role.replace('-', ' ')} topic (default: the one "
+                                                               f"ending in the node's name, e.g. {role.split('-')[0]}/"
+                                                               f"{'image_rect' if 'image' in role else 'camera_info'})")
+    parser.add_argument("--storage", choices=sorted(STORAGES), default="mcap", help="output storage (default mcap)")
+    parser.add_argument("--copy-inputs", action="store_true", help="also copy the four input topics, so the output "
+                                                                   "bag plays on its own")
+    parser.add_argument("--overwrite", action="store_true", help="replace OUTPUT_BAG if it exists")
+    parser.add_argument("--batch-size", type=int, default=0, help="pairs per forward pass (default: 1 on CPU, "
+                                                                  "4 on CUDA)")
+    parser.add_argument("--weights", help="override the YAML's weights")
+    parser.add_argument("--device", help="override the YAML's device")
+    parser.add_argument("--precision", choices=("auto", "fp32", "fp16", "bf16"), help="override the YAML's precision")
+    parser.add_argument("--no-compile", action="store_true", help="do not torch.compile (override the YAML)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
+    return parser
+
+
+@dataclasses.dataclass
+class Summary:
+    pairs_found: int = 0
+    processed: int = 0
+    skipped: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    warnings: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    model_s: list = dataclasses.field(default_factory=list)
+    first_messages: dict = dataclasses.field(default_factory=dict)  # kind -> first message, for the report
+
+    def note(self, counter: collections.Counter, kind: str, message: str) -> None:
+        counter[kind] += 1
+        self.first_messages.setdefault(kind, message)
+
+
+class Interrupted(Exception):
+    pass
+
+
+class ReplayError(Exception):
+    """A replay that cannot run or finish; ``code`` is the exit status main() returns."""
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return replay(args)
+    except ReplayError as error:
+        print(f"stereonet_replay: error: {error}", file=sys.stderr)
+        return error.code
+
+
+def replay(args: argparse.Namespace) -> int:
+    """The whole replay for parsed arguments; returns 0, or 130 when interrupted (the partial bag
+    is kept as OUTPUT.interrupted). Raises ReplayError for everything else."""
+    params = _params(args)
+    output = args.output_bag.resolve()
+    if output.exists() and not args.overwrite:
+        raise ReplayError(2, f"output bag {output} exists; pass --overwrite to replace it")
+    if output == args.input_bag.resolve():
+        raise ReplayError(2, "output bag and input bag are the same path")
+    try:
+        predictor = predictor_from_params(params)
+    except (CheckpointError, ValueError) as error:
+        raise ReplayError(2, str(error)) from error
+    try:
+        with bag_reader(args.input_bag) as reader:
+            stereo = _topics(reader, args)
+            _announce(predictor, stereo)
+            summary, started = Summary(), time.perf_counter()
+            try:
+                with atomic_bag(output, args.storage) as target, _signals_raise_interrupted():
+                    try:
+                        _replay(reader, target.writer, stereo, predictor, params, args, summary)
+                    except Interrupted as signal_name:
+                        print(f"\nstereonet_replay: {signal_name} received, closing the bag of what was processed",
+                              file=sys.stderr)
+                        target.final = output.with_name(output.name + ".interrupted")
+            except (BagError, OSError, RuntimeError, ValueError) as error:
+                raise ReplayError(1, f"{error} (no output written)") from error
+    except BagError as error:
+        raise ReplayError(1, str(error)) from error
+    interrupted = target.final != output
+    _print_summary(summary, stereo, target.final, time.perf_counter() - started, interrupted=interrupted)
+    return 130 if interrupted else 0
+
+
+def _params(args) -> dict:
+    """The YAML's parameters (or the defaults) with the command line's overrides."""
+    try:
+        params = load_params_file(args.params_file) if args.params_file else {s.name: s.default for s in PARAMETERS}
+    except ValueError as error:
+        raise ReplayError(2, str(error)) from error
+    for name in ("weights", "device", "precision"):
+        if getattr(args, name) is not None:
+            params[name] = getattr(args, name)
+    if args.no_compile:
+        params["compile"] = False
+    return params
+
+
+def _topics(reader, args) -> StereoTopics:
+    try:
+        return resolve_topics({c.topic: c.msgtype for c in reader.connections}, left_image=args.left_image,
+                              right_image=args.right_image, left_info=args.left_info, right_info=args.right_info,
+                              infos_optional=True)
+    except BagError as error:
+        raise ReplayError(2, str(error)) from error
+
+
+def _announce(predictor: StereoPredictor, stereo: StereoTopics) -> None:
+    print(f"stereonet_replay: {predictor.describe()}", file=sys.stderr)
+    print(f"inputs: {stereo.left_image}, {stereo.right_image}, {stereo.left_info}, {stereo.right_info}; "
+          f"outputs under '{stereo.namespace or '/'}'", file=sys.stderr)
+    if stereo.left_info is None:
+        print("stereonet_replay: warning: the bag has no camera_info topic: writing disparity in pixels "
+              "(f = t = 0) and no depth", file=sys.stderr)
+
+
+@dataclasses.dataclass
+class OutputTarget:
+    writer: object
+    final: pathlib.Path  # the name the finished bag gets; the body may change it
+
+
+@contextlib.contextmanager
+def atomic_bag(output: pathlib.Path, storage: str) -> Iterator[OutputTarget]:
+    """A bag writer on a hidden temporary folder beside ``output``. When the body ends normally,
+    the finished bag is renamed to ``target.final`` (an existing bag there is replaced only then);
+    when it raises, the temporary bag is deleted and nothing is left."""
+    temporary = output.parent / f".{output.name}.partial-{os.getpid()}"
+    shutil.rmtree(temporary, ignore_errors=True)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with bag_writer(temporary, storage) as writer:
+            target = OutputTarget(writer=writer, final=output)
+            yield target
+    except BaseException:
+        shutil.rmtree(temporary, ignore_errors=True)
+        raise
+    _move_into_place(temporary, target.final)
+
+
+@contextlib.contextmanager
+def _signals_raise_interrupted() -> Iterator[None]:
+    """SIGINT and SIGTERM raise Interrupted inside the body (so the bag is closed properly)."""
+    def interrupt(signum, _frame):
+        raise Interrupted(signal.Signals(signum).name)
+    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+class _Replayer:
+    """One bag's frames: pairing, batching, inference and writing, counted in the Summary."""
+
+    def __init__(self, writer, stereo: StereoTopics, predictor: StereoPredictor, params: dict, batch_size: int,
+                 summary: Summary, progress) -> None:
+        self.writer, self.stereo, self.params, self.summary, self.progress = writer, stereo, params, summary, progress
+        self.factory = MessageFactory()
+        self.pipeline = StereoPipeline(predictor)
+        self.batch_size = batch_size
+        slop_ns = int(params["slop"] * 1e9) if params["sync"] == "approximate" else 0
+        self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=params["queue_size"],
+                                       require_info=stereo.left_info is not None)
+        self.outputs = {name: writer.add_connection(stereo.output(name), msgtype, typestore=self.factory.typestore)
+                        for name, msgtype in OUTPUT_TOPICS.items()}
+        self.pending: list[PreparedFrame] = []
+
+    def offer(self, frame) -> None:
+        if frame is None:
+            return
+        self.summary.pairs_found += 1
+        try:
+            prepared = self.pipeline.prepare(frame, decode=decode_image)
+        except FrameSkipped as skipped:
+            self.summary.note(self.summary.skipped, skipped.kind, str(skipped))
+            return
+        if prepared.calibration_error and self.stereo.left_info is not None:
+            self.summary.note(self.summary.warnings, "camera_info (disparity without f/T, no depth)",
+                              prepared.calibration_error)
+        if self.pending and not batchable(self.pending[0], prepared):
+            self.run_batch()
+        self.pending.append(prepared)
+        if len(self.pending) >= self.batch_size:
+            self.run_batch()
+
+    def run_batch(self) -> None:
+        pending, self.pending = self.pending, []
+        if not pending:
+            return
+        try:
+            predictions, seconds = self.pipeline.infer(pending)
+        except (ValueError, RuntimeError) as error:
+            for prepared in pending:
+                self.summary.note(self.summary.skipped, "inference",
+                                  f"frame at stamp {prepared.frame.stamp_ns} ns: {error}")
+            return
+        for prepared, prediction in zip(pending, predictions):
+            self.summary.model_s.append(seconds / len(pending))
+            _write_outputs(self.writer, self.outputs, self.factory, self.pipeline, prepared, prediction, self.params)
+            self.summary.processed += 1
+        self.progress.update(len(pending))
+
+    def finish(self) -> None:
+        self.offer(self.sync.flush_waiting())
+        if self.sync.waiting_for_info:
+            self.summary.note(self.summary.skipped, "missing_camera_info", "an image pair never got a CameraInfo on "
+                              + ", ".join(self.sync.missing_info_sides()))
+        self.run_batch()
+        unmatched = self.sync.counters.unmatched_images
+        if unmatched:
+            rule = self.params["sync"] + (f", slop {self.params['slop']:g}s"
+                                          if self.params["sync"] == "approximate" else "")
+            self.summary.note(self.summary.skipped, "unmatched_images",
+                              f"{unmatched} images had no partner within the sync rule ({rule})")
+            self.summary.skipped["unmatched_images"] = unmatched
+
+
+def _replay(reader, writer, stereo: StereoTopics, predictor, params, args, summary: Summary) -> None:
+    batch_size = args.batch_size or (4 if predictor.device.type == "cuda" else 1)
+    roles = {stereo.left_image: ("image", "left"), stereo.right_image: ("image", "right"),
+             stereo.left_info: ("info", "left"), stereo.right_info: ("info", "right")}
+    inputs = [c for c in reader.connections if c.topic in roles]
+    copies = {c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest,
+                                          serialization_format="cdr") for c in inputs if args.copy_inputs}
+    total = sum(c.msgcount for c in inputs if c.topic == stereo.left_image)
+    # tqdm draws only on a terminal (disable=None) and never with --no-progress.
+    with tqdm.tqdm(total=total, unit="frame", disable=True if args.no_progress else None, leave=False) as progress:
+        replayer = _Replayer(writer, stereo, predictor, params, batch_size, summary, progress)
+        try:
+            for connection, timestamp, raw in reader.messages(connections=inputs):
+                if connection.id in copies:
+                    writer.write(copies[connection.id], timestamp, raw)
+                msg = reader.deserialize(raw, connection.msgtype)
+                kind, side = roles[connection.topic]
+                stamp = stamp_to_ns(msg.header.stamp)
+                sync = replayer.sync
+                replayer.offer(sync.add_image(side, stamp, msg) if kind == "image" else sync.add_info(side, stamp, msg))
+        except Interrupted:
+            replayer.run_batch()  # what was decoded before the signal is finished and kept
+            raise
+        except Exception as error:
+            raise BagError(f"reading {args.input_bag} failed after {summary.pairs_found} pairs (corrupt or truncated "
+                           f"bag?): {type(error).__name__}: {error}") from error
+        replayer.finish()
+
+
+def _write_outputs(writer, outputs, factory: MessageFactory, pipeline: StereoPipeline, prepared: PreparedFrame,
+                   prediction, params) -> None:
+    frame = prepared.frame
+    result = pipeline.outputs(prepared, prediction, min_depth=params["min_depth"], max_depth=params["max_depth"])
+    header = frame.left_image.header
+    stamp = frame.stamp_ns  # bag time = input stamp, so outputs line up with inputs on replay
+    if params["publish_disparity"]:
+        writer.write(outputs["disparity"], stamp, factory.serialize(factory.disparity(header, result.disparity)))
+    if params["publish_depth"] and result.depth is not None:
+        writer.write(outputs["depth/image"], stamp, factory.serialize(factory.image(header,
+                                                                                      float_image_fields(result.depth))))
+        writer.write(outputs["depth/camera_info"], stamp,
+                     factory.serialize(factory.with_header(frame.left_info, header)))
+    if params["publish_confidence"]:
+        writer.write(outputs["confidence"], stamp,
+                     factory.serialize(factory.image(header, float_image_fields(result.confidence))))
+
+
+def _print_summary(summary: Summary, stereo: StereoTopics, final: pathlib.Path, wall_s: float, *,
+                   interrupted: bool) -> None:
+    model_ms = statistics.median(summary.model_s) * 1e3 if summary.model_s else float("nan")
+    print(f"{'INTERRUPTED: partial ' if interrupted else ''}output bag: {final}")
+    print(f"pairs found: {summary.pairs_found}, processed: {summary.processed}, "
+          f"skipped: {sum(summary.skipped.values())}")
+    for kind, count in sorted(summary.skipped.items()):
+        print(f"  skipped {count} x {kind}: e.g. {summary.first_messages.get(kind, '')}")
+    for kind, count in sorted(summary.warnings.items()):
+        print(f"  warning {count} x {kind}: e.g. {summary.first_messages.get(kind, '')}")
+    frames_per_s = summary.processed / wall_s if wall_s > 0 else 0.0
+    print(f"model time per frame (median): {model_ms:.1f} ms; wall time {wall_s:.1f} s "
+          f"({frames_per_s:.2f} frames/s end to end)")
+    print(f"topics written: {', '.join(stereo.output(name) for name in OUTPUT_TOPICS)}")
+
+
+def _move_into_place(temporary: pathlib.Path, final: pathlib.Path) -> None:
+    """Rename the finished bag to its name; an existing one (--overwrite) is replaced only now."""
+    if final.exists():
+        backup = final.with_name(f".{final.name}.old-{os.getpid()}")
+        final.rename(backup)
+        temporary.rename(final)
+        shutil.rmtree(backup, ignore_errors=True) if backup.is_dir() else backup.unlink()
+    else:
+        temporary.rename(final)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,346 @@
+"""StereoNet (Khamis et al., ECCV 2018), section 3, in pure PyTorch.
+
+Nothing here knows about ROS or image files: tensors in, tensors out.
+
+Shapes use B = batch, C = channels, H x W = input size, h x w = the coarse size H/2^K x W/2^K and
+N = number of disparity candidates at the coarse resolution. Disparities are in pixels of the
+resolution they are returned at, positive, with the left-image convention x_right = x_left - d.
+
+Choices the paper leaves open, and what we chose (also listed in the README):
+
+* Residual blocks hold two 3x3 convolutions (He et al. basic block): conv-BN-LeakyReLU-conv-BN, the
+  skip added, then LeakyReLU. With that block the parameter counts match a published
+  re-implementation (0.40 M for K=3 single, 0.62 M for K=3 multi), which a one-convolution block
+  would not.
+* Convolutions followed by batch norm carry no bias (the norm's shift makes it redundant); the
+  final, un-normalised convolutions of each network do.
+* Candidates: N = (D + 1) // 2^K coarse disparities 0 .. N-1 (24 for D = 192, K = 3), so the
+  cost volume is h x w x N as in the paper's "W/2^K x H/2^K x (D+1)/2^K".
+* Columns where the shifted right feature does not exist (x < d) are set to zero in the cost
+  volume, i.e. "no evidence". The 3D filter sees a dense volume and learns from the zeros; we do
+  not mask the softmax because the filtered cost at those cells is still informed by neighbours.
+* Soft argmin over -cost (paper eq. 2). Confidence is the softmax probability mass within one
+  coarse candidate of the soft-argmin value: high when the distribution is one sharp peak.
+* Refinement hierarchy: ``refinement_levels = L`` refines at the L finest scales
+  1/2^(L-1), ..., 1/2, 1. L = K is the paper's "multi", L = 1 its "single" (coarse straight to
+  full resolution), L = 0 returns the coarse disparity bilinearly upsampled.
+* Colour guide at each level: the input image resized with area averaging (bilinear for
+  upsampling is not needed, guides are never larger than the input).
+* Bilinear upsampling uses align_corners=False, and disparities are multiplied by the width
+  scale factor, so a constant disparity field keeps its meaning at every level.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+LEAKY_SLOPE = 0.2  # paper, section 3.1: leaky ReLU with alpha = 0.2
+
+
+@dataclasses.dataclass(frozen=True)
+class StereoNetConfig:
+    """Everything needed to rebuild a network; it travels inside every checkpoint.
+
+    k: number of stride-2 downsampling convolutions (3 or 4; the cost volume is at 1/2^k).
+    refinement_levels: 0..k refinement networks, applied at the finest scales.
+    max_disparity: D, the largest disparity searched, in full-resolution pixels.
+    channels: feature width (32 in the paper), shared by every network.
+    in_channels: image channels (3 for colour; grey inputs are replicated by the predictor).
+    """
+
+    k: int = 3
+    refinement_levels: int = 3
+    max_disparity: int = 192
+    channels: int = 32
+    in_channels: int = 3
+
+    def __post_init__(self) -> None:
+        if self.k not in (3, 4):
+            raise ValueError(f"k must be 3 or 4 (the paper's variants), got {self.k}")
+        if not 0 <= self.refinement_levels <= self.k:
+            raise ValueError(
+                f"refinement_levels must be in 0..k={self.k}, got {self.refinement_levels}")
+        if self.num_candidates < 2:
+            raise ValueError(
+                f"max_disparity={self.max_disparity} gives fewer than 2 candidates at 1/2^{self.k}; "
+                f"it must be at least {2 * 2 ** self.k - 1}")
+        if self.channels < 1 or self.in_channels < 1:
+            raise ValueError("channels and in_channels must be positive")
+
+    @property
+    def downsample_factor(self) -> int:
+        return 2 ** self.k
+
+    @property
+    def num_candidates(self) -> int:
+        """N = (D + 1) // 2^K coarse disparity candidates 0..N-1."""
+        return (self.max_disparity + 1) // self.downsample_factor
+
+    @property
+    def variant_name(self) -> str:
+        """Short name used for shipped weights, e.g. ``k3_multi``, ``k4_single``, ``k3_l2``."""
+        if self.refinement_levels == self.k:
+            tag = "multi"
+        elif self.refinement_levels == 1:
+            tag = "single"
+        else:
+            tag = f"l{self.refinement_levels}"
+        return f"k{self.k}_{tag}"
+
+    def to_dict(self) -> dict[str, int]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> StereoNetConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown StereoNetConfig fields: {sorted(unknown)}")
+        return cls(**{key: int(value) for key, value in values.items()})
+
+
+def _conv_bn_act(in_ch: int, out_ch: int, *, dilation: int = 1) -> list[nn.Module]:
+    return [
+        nn.Conv2d(in_ch, out_ch, 3, padding=dilation, dilation=dilation, bias=False),
+        nn.BatchNorm2d(out_ch),
+        nn.LeakyReLU(LEAKY_SLOPE),
+    ]
+
+
+class ResidualBlock(nn.Module):
+    """Basic residual block of 3x3 convolutions, BN and leaky ReLU (sections 3.1 and 3.2).
+
+    Used six times in the feature network (dilation 1) and in each refinement network
+    (dilations 1, 2, 4, 8, 1, 1). Shape-preserving: (B, C, H, W) -> (B, C, H, W).
+    """
+
+    def __init__(self, channels: int, *, dilation: int = 1) -> None:
+        super().__init__()
+        self.body = nn.Sequential(
+            *_conv_bn_act(channels, channels, dilation=dilation),
+            nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation, bias=False),
+            nn.BatchNorm2d(channels),
+        )
+        self.activation = nn.LeakyReLU(LEAKY_SLOPE)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.activation(x + self.body(x))
+
+
+class FeatureNetwork(nn.Module):
+    """Siamese feature extractor (section 3.1.1), shared by both views.
+
+    K 5x5 stride-2 convolutions at 32 channels, 6 residual blocks, a final plain 3x3 convolution.
+    (B, in_channels, H, W) -> (B, channels, ceil(H/2^K), ceil(W/2^K)).
+    """
+
+    def __init__(self, *, k: int, in_channels: int, channels: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for index in range(k):
+            # Downsampling convolutions: the paper gives no norm for them; we add none and keep a
+            # bias, so these layers are the "about 0.026 M each" of the published counts.
+            layers += [
+                nn.Conv2d(in_channels if index == 0 else channels, channels, 5, stride=2, padding=2),
+            ]
+        self.downsample = nn.Sequential(*layers)
+        self.residual = nn.Sequential(*[ResidualBlock(channels) for _ in range(6)])
+        self.output = nn.Conv2d(channels, channels, 3, padding=1)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        return self.output(self.residual(self.downsample(image)))
+
+
+def difference_cost_volume(left: torch.Tensor, right: torch.Tensor, num_candidates: int) -> torch.Tensor:
+    """Difference cost volume (section 3.1.2) at the coarse resolution.
+
+    left, right: (B, C, h, w) features. Returns (B, C, N, h, w) where entry [:, :, d, y, x] is
+    left[..., y, x] - right[..., y, x - d], and zero where x - d < 0 (see the module docstring).
+    Built from N shifted views of the zero-padded right features and one broadcast mask: no
+    in-place writes and no shape-dependent Python, so it exports to ONNX with dynamic sizes.
+    """
+    if left.shape != right.shape:
+        raise ValueError(f"left and right features differ in shape: {tuple(left.shape)} vs {tuple(right.shape)}")
+    width = left.shape[-1]
+    padded = F.pad(right, (num_candidates - 1, 0))
+    shifted = torch.stack([padded[..., num_candidates - 1 - d: num_candidates - 1 - d + width]
+                           for d in range(num_candidates)], dim=2)
+    columns = torch.arange(width, device=left.device)
+    exists = (columns.view(1, -1) >= torch.arange(num_candidates, device=left.device).view(-1, 1))
+    return (left.unsqueeze(2) - shifted) * exists.view(1, 1, num_candidates, 1, width).to(left.dtype)
+
+
+class CostFilter(nn.Module):
+    """Cost volume filtering (section 3.1.2): four 3x3x3 conv + BN + leaky ReLU, then a 3x3x3
+    convolution to one channel without norm or activation.
+
+    (B, C, N, h, w) -> (B, N, h, w) matching cost (lower = better match).
+    """
+
+    def __init__(self, *, channels: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for _ in range(4):
+            layers += [
+                nn.Conv3d(channels, channels, 3, padding=1, bias=False),
+                nn.BatchNorm3d(channels),
+                nn.LeakyReLU(LEAKY_SLOPE),
+            ]
+        layers.append(nn.Conv3d(channels, 1, 3, padding=1))
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, volume: torch.Tensor) -> torch.Tensor:
+        return self.layers(volume).squeeze(1)
+
+
+def soft_argmin(cost: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Differentiable argmin (section 3.1.3, eq. 2) and a confidence from the same softmax.
+
+    cost: (B, N, h, w), lower is better. Returns disparity (B, 1, h, w) in coarse pixels
+    (candidate index units) and confidence (B, 1, h, w) in 0..1: the probability mass within one
+    candidate of the returned disparity.
+    """
+    probability = torch.softmax(-cost.float(), dim=1)
+    candidates = torch.arange(cost.shape[1], device=cost.device, dtype=probability.dtype).view(1, -1, 1, 1)
+    disparity = (probability * candidates).sum(dim=1, keepdim=True)
+    near = (candidates - disparity).abs() <= 1.0
+    confidence = (probability * near).sum(dim=1, keepdim=True).clamp(0.0, 1.0)
+    return disparity, confidence
+
+
+def pad_to_multiple(tensor: torch.Tensor, factor: int, *, value: float | None = None) -> torch.Tensor:
+    """Pad (..., H, W) at the right and bottom to multiples of ``factor`` (2^K, what the network
+    needs), so no pixel moves and disparities keep their meaning: edge replication for images
+    (``value`` None), the constant ``value`` otherwise (NaN for ground truth: "unknown")."""
+    height, width = tensor.shape[-2:]
+    padding = (0, (-width) % factor, 0, (-height) % factor)
+    if not any(padding):
+        return tensor
+    if value is None:
+        return F.pad(tensor, padding, mode="replicate")
+    return F.pad(tensor, padding, value=value)
+
+
+def upsample_disparity(disparity: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinear upsampling of a disparity map, values scaled by the width ratio.
+
+    disparity: (B, 1, h, w) pixels at that resolution; returns (B, 1, *size) in pixels of ``size``.
+    """
+    scale = size[1] / disparity.shape[-1]
+    return F.interpolate(disparity, size=size, mode="bilinear", align_corners=False) * scale
+
+
+class RefinementNetwork(nn.Module):
+    """Edge-aware refinement (section 3.2): predicts a disparity residual guided by colour.
+
+    Input: the upsampled disparity (B, 1, H', W') and the colour image resized to H' x W'
+    (B, in_channels, H', W'). A 3x3 conv to 32 channels, six residual blocks with dilations
+    1, 2, 4, 8, 1, 1, a plain 3x3 conv to one channel; output ReLU(disparity + residual).
+    """
+
+    DILATIONS = (1, 2, 4, 8, 1, 1)
+
+    def __init__(self, *, in_channels: int, channels: int) -> None:
+        super().__init__()
+        self.input = nn.Sequential(*_conv_bn_act(in_channels + 1, channels))
+        self.residual = nn.Sequential(*[ResidualBlock(channels, dilation=d) for d in self.DILATIONS])
+        self.output = nn.Conv2d(channels, 1, 3, padding=1)
+
+    def forward(self, disparity: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+        if disparity.shape[-2:] != guide.shape[-2:]:
+            raise ValueError(f"disparity {tuple(disparity.shape)} and guide {tuple(guide.shape)} differ in size")
+        # The disparity itself stays in its own (fp32) precision: a bf16 or fp16 network computes
+        # only the residual, so subpixel values are not rounded to the half-precision grid.
+        features = self.residual(self.input(torch.cat([disparity.to(guide.dtype), guide], dim=1)))
+        return F.relu(disparity + self.output(features).to(disparity.dtype))
+
+
+class StereoNet(nn.Module):
+    """The whole network: features, cost volume, filtering, soft argmin, hierarchical refinement.
+
+    forward(left, right) with images (B, in_channels, H, W), normalised to [-1, 1], H and W
+    multiples of 2^K (the predictor pads). Returns a dict:
+
+    * ``disparities``: list of (B, 1, H_l, W_l) disparities, coarsest first: the cost-volume
+      output at 1/2^K, then one per refinement level. Pixels of their own resolution.
+    * ``disparity``: (B, 1, H, W) the finest, at input resolution (upsampled if it is not).
+    * ``confidence``: (B, 1, H, W) in 0..1, from the cost-volume softmax, upsampled.
+    """
+
+    def __init__(self, config: StereoNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.features = FeatureNetwork(k=config.k, in_channels=config.in_channels, channels=config.channels)
+        self.cost_filter = CostFilter(channels=config.channels)
+        self.refinements = nn.ModuleList(
+            RefinementNetwork(in_channels=config.in_channels, channels=config.channels)
+            for _ in range(config.refinement_levels))
+
+    def refinement_scales(self) -> list[int]:
+        """Downsampling factor (1 = full resolution) at which each refinement runs, coarse to fine."""
+        return [2 ** level for level in reversed(range(self.config.refinement_levels))]
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, Any]:
+        self._check_inputs(left, right)
+        height, width = left.shape[-2:]
+        both = self.features(torch.cat([left, right], dim=0))  # one pass: shared weights, one kernel launch
+        left_features, right_features = both.chunk(2, dim=0)
+        cost = self.cost_filter(difference_cost_volume(left_features, right_features, self.config.num_candidates))
+        coarse, coarse_confidence = soft_argmin(cost)
+        disparities = [coarse]
+        disparity = coarse
+        for scale, refine in zip(self.refinement_scales(), self.refinements):
+            size = (height // scale, width // scale)
+            guide = left if scale == 1 else F.avg_pool2d(left, scale)  # = area resize: H, W are multiples of 2^K
+            disparity = refine(upsample_disparity(disparity, size), guide)
+            disparities.append(disparity)
+        full = disparity if disparity.shape[-2:] == (height, width) else upsample_disparity(disparity, (height, width))
+        confidence = F.interpolate(coarse_confidence, size=(height, width), mode="bilinear", align_corners=False)
+        return {"disparities": disparities, "disparity": full, "confidence": confidence}
+
+    def _check_inputs(self, left: torch.Tensor, right: torch.Tensor) -> None:
+        if left.dim() != 4 or left.shape != right.shape:
+            raise ValueError(f"expected left and right of equal shape (B, C, H, W), got {tuple(left.shape)} "
+                             f"and {tuple(right.shape)}")
+        if left.shape[1] != self.config.in_channels:
+            raise ValueError(f"expected {self.config.in_channels} channels, got {left.shape[1]}")
+        factor = self.config.downsample_factor
+        if left.shape[-2] % factor or left.shape[-1] % factor:
+            raise ValueError(f"height and width must be multiples of 2^K = {factor}, got "
+                             f"{left.shape[-2]}x{left.shape[-1]} (the predictor pads for you)")
+
+
+def build_stereonet(*, k: int = 3, refinement_levels: int | None = None, max_disparity: int = 192,
+                    channels: int = 32) -> StereoNet:
+    """A StereoNet of the given shape; refinement_levels defaults to k (the paper's multi)."""
+    levels = k if refinement_levels is None else refinement_levels
+    return StereoNet(StereoNetConfig(k=k, refinement_levels=levels, max_disparity=max_disparity, channels=channels))
+
+
+def stereonet_k3_single(**kwargs: Any) -> StereoNet:
+    """The paper's 8x, single refinement."""
+    return build_stereonet(k=3, refinement_levels=1, **kwargs)
+
+
+def stereonet_k3_multi(**kwargs: Any) -> StereoNet:
+    """The paper's 8x, multi (hierarchical) refinement."""
+    return build_stereonet(k=3, refinement_levels=3, **kwargs)
+
+
+def stereonet_k4_single(**kwargs: Any) -> StereoNet:
+    """The paper's 16x, single refinement."""
+    return build_stereonet(k=4, refinement_levels=1, **kwargs)
+
+
+def stereonet_k4_multi(**kwargs: Any) -> StereoNet:
+    """The paper's 16x, multi (hierarchical) refinement."""
+    return build_stereonet(k=4, refinement_levels=4, **kwargs)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(parameter.numel() for parameter in model.parameters())

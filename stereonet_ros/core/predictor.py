@@ -1,0 +1,244 @@
+"""The ROS-free inference core: numpy images in, disparity and confidence out.
+
+Shared by the node, the replay, the demo and the evaluator, so device choice, precision,
+normalisation and padding live in one place.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import logging
+import os
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from stereonet_ros.core.checkpoint import Checkpoint, load_checkpoint, resolve_weights
+from stereonet_ros.core.fast import input_transform, prepare_for_inference
+from stereonet_ros.core.model import StereoNet, pad_to_multiple
+
+LOGGER = logging.getLogger("stereonet_ros.core.predictor")
+PRECISIONS = ("auto", "fp32", "fp16", "bf16")
+COLOR_ORDERS = ("rgb", "bgr")
+
+
+@dataclasses.dataclass
+class Prediction:
+    """disparity: (H, W) float32, pixels, left-image convention x_right = x_left - d.
+    confidence: (H, W) float32 in 0..1 (softmax mass near the chosen disparity)."""
+
+    disparity: np.ndarray
+    confidence: np.ndarray
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` = CUDA if available else CPU; ``cpu``, ``cuda``, ``cuda:N`` as given (checked)."""
+    if device == "auto":
+        chosen = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        LOGGER.info("device 'auto' chose %s%s", chosen,
+                    f" ({torch.cuda.get_device_name(chosen)})" if chosen.type == "cuda" else " (no CUDA device found)")
+        return chosen
+    try:
+        chosen = torch.device(device)
+    except RuntimeError as error:
+        raise ValueError(f"invalid device {device!r}: expected auto, cpu, cuda or cuda:N") from error
+    if chosen.type not in ("cpu", "cuda"):
+        raise ValueError(f"unsupported device {device!r}: expected auto, cpu, cuda or cuda:N")
+    if chosen.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device {device!r} requested but CUDA is not available (use 'auto' or 'cpu')")
+        if chosen.index is not None and chosen.index >= torch.cuda.device_count():
+            raise ValueError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return chosen
+
+
+def compile_network(network: torch.nn.Module, device: torch.device):
+    """torch.compile for a fixed input size. On the CPU, inductor's freezing lets it prepack the
+    (constant) weights for oneDNN and fuse convolution + bias + leaky ReLU / residual add, which
+    is where most of the gain over eager comes from (README "Speed")."""
+    if device.type == "cpu":
+        import torch._inductor.config as inductor_config
+        inductor_config.freezing = True
+        return torch.compile(network, dynamic=False)
+    # CUDA: "reduce-overhead" captures CUDA graphs, so a frame is one graph launch, no host syncs.
+    return torch.compile(network, dynamic=False, mode="reduce-overhead")
+
+
+def native_bf16_cpu() -> bool:
+    """Whether this CPU computes bf16 natively (AVX512-BF16 or AMX); elsewhere bf16 is emulated
+    and slower than fp32."""
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(check() for check in checks if check is not None)
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """``auto`` -> fp16 on CUDA, bf16 on CPUs with native bf16, else fp32 (the fastest accurate
+    choice measured by stereonet_bench; README "Speed")."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "fp16"
+    return "bf16" if native_bf16_cpu() else "fp32"
+
+
+def image_to_tensor(image: np.ndarray, *, color_order: str = "rgb") -> torch.Tensor:
+    """One image as a (3, H, W) float32 tensor normalised to [-1, 1] (section 3.4 of the paper).
+
+    image: (H, W) grey or (H, W, 3) colour; uint8 (0..255), uint16 (0..65535) or float in 0..1.
+    Grey is replicated to three channels; BGR is reordered to RGB so the network sees one order.
+    """
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"expected a numpy array, got {type(image).__name__}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+        raise ValueError(f"expected an HxW or HxWx3 image, got shape {image.shape}")
+    if image.size == 0:
+        raise ValueError(f"image is empty (shape {image.shape})")
+    if image.dtype == np.uint8:
+        scaled = image.astype(np.float32) * (1.0 / 255.0)
+    elif image.dtype == np.uint16:
+        scaled = image.astype(np.float32) * (1.0 / 65535.0)
+    elif np.issubdtype(image.dtype, np.floating):
+        scaled = image.astype(np.float32, copy=False)
+        if not np.isfinite(scaled).all():
+            raise ValueError("image contains non-finite values (NaN or inf)")
+    else:
+        raise ValueError(f"unsupported image dtype {image.dtype}: expected uint8, uint16 or float")
+    tensor = torch.from_numpy(np.ascontiguousarray(scaled))
+    if tensor.dim() == 2:
+        tensor = tensor.unsqueeze(0).expand(3, -1, -1)
+    else:
+        if color_order == "bgr":
+            tensor = tensor.flip(-1)
+        tensor = tensor.permute(2, 0, 1)
+    return tensor * 2.0 - 1.0
+
+
+class StereoPredictor:
+    """Runs a StereoNet on rectified image pairs.
+
+    Built from a model or a checkpoint file, for a device (``auto``, ``cpu``, ``cuda``, ``cuda:N``)
+    and a precision (``fp32``; ``fp16`` on CUDA only; ``bf16``).
+    Inputs of any size at least 2^K in each dimension are padded (edge-replicated, at the right and
+    bottom, so no pixel moves and disparities are unchanged) to a multiple of 2^K and cropped back.
+
+    optimize (default): the fast path of fast.py (batch norm folded, weights in the inference
+    dtype, channels-last; disparity kept fp32). optimize=False is the reference implementation:
+    the network as trained, with autocast for bf16/fp16. compile: torch.compile on top.
+    """
+
+    def __init__(self, model: StereoNet, *, device: str = "auto", precision: str = "fp32",
+                 metadata: dict | None = None, optimize: bool = True, compile_model: bool = False) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        self.device = resolve_device(device)
+        precision = resolve_precision(precision, self.device)
+        if precision == "fp16" and self.device.type != "cuda":
+            raise ValueError("precision 'fp16' needs a CUDA device; on the CPU use 'bf16' or 'fp32'")
+        self.precision = precision
+        self.optimize = optimize
+        self.model = model.eval().to(self.device)
+        self.config = model.config
+        self.metadata = dict(metadata or {})
+        self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+        self._channels_last = optimize
+        self.network = (prepare_for_inference(self.model, device=self.device, dtype=self._dtype)
+                        if optimize else self.model)
+        # torch.compile is lazy: it compiles on the first call of each input size. If that fails
+        # (no C++ compiler, an unsupported backend), predict() falls back to the eager network.
+        self._compiled = compile_network(self.network, self.device) if compile_model else None
+        self.compile_requested = compile_model
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, *, expected: dict[str, int] | None = None,
+                        max_disparity: int | None = None, device: str = "auto", precision: str = "fp32",
+                        optimize: bool = True, compile_model: bool = False) -> StereoPredictor:
+        checkpoint: Checkpoint = load_checkpoint(path, expected=expected)
+        return cls(checkpoint.build_model(max_disparity=max_disparity), device=device, precision=precision,
+                   metadata={**checkpoint.metadata, "path": str(path)}, optimize=optimize,
+                   compile_model=compile_model)
+
+    @classmethod
+    def from_weights(cls, weights: str, *, k: int | None = None, refinement_levels: int | None = None,
+                     **options) -> StereoPredictor:
+        """``weights`` as the node's parameter holds it: a checkpoint path, or empty for the
+        shipped checkpoint of variant (k, refinement_levels). A path is checked against whichever
+        of k and refinement_levels are given. ``options`` as for from_checkpoint."""
+        if not weights and (k is None or refinement_levels is None):
+            raise ValueError("no weights given: k and refinement_levels choose the shipped checkpoint")
+        path = resolve_weights(weights, k=k, refinement_levels=refinement_levels)
+        expected = {name: value for name, value in (("k", k), ("refinement_levels", refinement_levels))
+                    if value is not None}
+        return cls.from_checkpoint(path, expected=expected or None, **options)
+
+    @property
+    def minimum_size(self) -> int:
+        return self.config.downsample_factor
+
+    def predict(self, left: np.ndarray, right: np.ndarray, *, color_order: str = "rgb") -> Prediction:
+        """One rectified pair -> Prediction at the input size. See image_to_tensor for inputs."""
+        return self.predict_batch([left], [right], color_order=color_order)[0]
+
+    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *,
+                      color_order: str = "rgb") -> list[Prediction]:
+        """Several pairs of one size in one forward pass (faster per frame on a GPU)."""
+        if color_order not in COLOR_ORDERS:
+            raise ValueError(f"color_order must be one of {COLOR_ORDERS}, got {color_order!r}")
+        if len(lefts) != len(rights) or not lefts:
+            raise ValueError(f"need equally many left and right images, at least one (got {len(lefts)} and {len(rights)})")
+        shape = lefts[0].shape[:2]
+        for index, (left, right) in enumerate(zip(lefts, rights)):
+            if left.shape[:2] != right.shape[:2]:
+                raise ValueError(f"left and right differ in size: {left.shape[1]}x{left.shape[0]} vs "
+                                 f"{right.shape[1]}x{right.shape[0]} (pair {index})")
+            if left.shape[:2] != shape:
+                raise ValueError(f"all pairs in a batch must have one size; pair {index} is "
+                                 f"{left.shape[1]}x{left.shape[0]}, pair 0 {shape[1]}x{shape[0]}")
+        height, width = shape
+        if height == 0 or width == 0:
+            raise ValueError(f"image is empty ({width}x{height})")
+        if min(height, width) < self.minimum_size:
+            raise ValueError(f"image {width}x{height} is too small: K={self.config.k} needs at least "
+                             f"{self.minimum_size} pixels in each dimension")
+        tensors = [image_to_tensor(image, color_order=color_order) for image in (*lefts, *rights)]
+        batch = torch.stack(tensors)
+        if self.device.type == "cuda":
+            batch = batch.pin_memory()  # page-locked, so the copy below is truly asynchronous
+        batch = batch.to(self.device, non_blocking=True)
+        batch = pad_to_multiple(batch, self.config.downsample_factor)
+        if self.optimize:
+            batch = input_transform(batch, dtype=self._dtype, channels_last=self._channels_last)
+        left_batch, right_batch = batch.chunk(2, dim=0)
+        with torch.inference_mode(), self._autocast():
+            output = self._forward(left_batch, right_batch)
+        disparity = output["disparity"][:, 0, :height, :width].float().cpu().numpy()
+        confidence = output["confidence"][:, 0, :height, :width].float().cpu().numpy()
+        return [Prediction(disparity=d, confidence=c) for d, c in zip(disparity, confidence)]
+
+    def _forward(self, left: torch.Tensor, right: torch.Tensor) -> dict:
+        if self._compiled is not None:
+            try:
+                return self._compiled(left, right)
+            except Exception as error:  # compilation failed: keep serving with the eager network
+                LOGGER.warning("torch.compile failed (%s: %s); running the eager network instead",
+                               type(error).__name__, str(error).splitlines()[0] if str(error) else "")
+                self._compiled = None
+        return self.network(left, right)
+
+    def _autocast(self):
+        if self.precision == "fp32" or self.optimize:  # the fast path holds its weights in the dtype
+            return contextlib.nullcontext()
+        dtype = torch.float16 if self.precision == "fp16" else torch.bfloat16
+        return torch.autocast(device_type=self.device.type, dtype=dtype)
+
+    def describe(self) -> str:
+        """One line for logs: variant, parameters, device, precision, weights."""
+        parameters = sum(p.numel() for p in self.model.parameters())
+        return (f"StereoNet {self.config.variant_name} (K={self.config.k}, refinement_levels="
+                f"{self.config.refinement_levels}, D={self.config.max_disparity}, {parameters / 1e6:.3f} M params) "
+                f"on {self.device} in {self.precision}{'' if self.optimize else ' (reference path)'}"
+                f"{', compiled' if self._compiled is not None else ''}, "
+                f"weights {self.metadata.get('path', 'in memory')}")

@@ -1,0 +1,123 @@
+"""One frame's work, shared by the node and the replay: decode, check, infer, derive outputs.
+
+ROS-free: a StereoFrame holds messages of either library (their fields are the same); the
+results are plain arrays and message field values that each adapter wraps in its own classes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
+from stereonet_ros.core.predictor import Prediction, StereoPredictor
+from stereonet_ros.pipeline.messages import (
+    DisparityFields,
+    ImageConversionError,
+    disparity_fields,
+    image_to_numpy,
+    stereo_geometry,
+)
+from stereonet_ros.pipeline.sync import StereoFrame
+
+DEFAULT_DELTA_D = 0.25  # px: the classical subpixel figure; used when a checkpoint measured none
+
+
+class FrameSkipped(Exception):
+    """A frame that cannot be processed. kind: short counter name; str(): the full reason."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+@dataclasses.dataclass
+class PreparedFrame:
+    """Decoded inputs. left/right: (H, W) or (H, W, 3) arrays; geometry None when the calibration
+    is unusable (calibration_error says why): disparity is then published without scale."""
+
+    frame: StereoFrame
+    left: np.ndarray
+    right: np.ndarray
+    color_order: str
+    geometry: StereoGeometry | None
+    calibration_error: str | None
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.left.shape[:2]
+
+
+@dataclasses.dataclass
+class FrameOutputs:
+    """disparity: DisparityImage fields; depth: (H, W) float32 metres with NaN, or None when the
+    calibration is unusable or not asked for; confidence: (H, W) float32 in 0..1."""
+
+    disparity: DisparityFields
+    depth: np.ndarray | None
+    confidence: np.ndarray
+
+
+class StereoPipeline:
+    def __init__(self, predictor: StereoPredictor) -> None:
+        self.predictor = predictor
+        metrics = predictor.metadata.get("metrics")
+        measured = metrics.get("subpixel_precision_px") if isinstance(metrics, dict) else None
+        self.delta_d = float(measured) if measured else DEFAULT_DELTA_D
+
+    def prepare(self, frame: StereoFrame, *, decode=None) -> PreparedFrame:
+        """Decode and check one frame; raises FrameSkipped naming the problem and the stamp.
+
+        decode: optional image decoder (msg -> (array, colour order)) for message kinds other
+        than sensor_msgs/Image, e.g. the replay's CompressedImage support.
+        """
+        decode = decode or image_to_numpy
+        stamp = frame.stamp_ns
+        try:
+            left, order = decode(frame.left_image)
+            right, right_order = decode(frame.right_image)
+        except ImageConversionError as error:
+            raise FrameSkipped("bad_image", f"frame at stamp {stamp} ns skipped: {error}") from error
+        if left.shape[:2] != right.shape[:2]:
+            raise FrameSkipped("size_mismatch", f"frame at stamp {stamp} ns skipped: left is "
+                               f"{left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")
+        if left.ndim != right.ndim or order != right_order:
+            raise FrameSkipped("encoding_mismatch", f"frame at stamp {stamp} ns skipped: left and right "
+                               "encodings differ (grey/colour or RGB/BGR)")
+        if min(left.shape[:2]) < self.predictor.minimum_size:
+            raise FrameSkipped("too_small", f"frame at stamp {stamp} ns skipped: {left.shape[1]}x{left.shape[0]} is "
+                               f"smaller than {self.predictor.minimum_size} pixels")
+        try:
+            geometry, problem = stereo_geometry(frame.left_info, frame.right_info, image_size=left.shape[:2]), None
+        except CameraInfoError as error:
+            geometry, problem = None, f"CameraInfo at stamp {stamp} ns unusable, disparity without f/T, no depth: {error}"
+        return PreparedFrame(frame=frame, left=left, right=right, color_order=order, geometry=geometry,
+                             calibration_error=problem)
+
+    def infer(self, prepared: Sequence[PreparedFrame]) -> tuple[list[Prediction], float]:
+        """Predictions for frames of one size and colour order in one pass, and the seconds taken."""
+        start = time.perf_counter()
+        predictions = self.predictor.predict_batch([p.left for p in prepared], [p.right for p in prepared],
+                                                   color_order=prepared[0].color_order)
+        return predictions, time.perf_counter() - start
+
+    def outputs(self, prepared: PreparedFrame, prediction: Prediction, *, depth: bool = True,
+                min_depth: float = 0.0, max_depth: float = 0.0) -> FrameOutputs:
+        geometry = prepared.geometry
+        depth_image = None
+        if depth and geometry is not None:
+            depth_image = geometry.disparity_to_depth(prediction.disparity - geometry.cx_offset,
+                                                      min_depth=min_depth, max_depth=max_depth)
+        fields = disparity_fields(prediction.disparity, geometry=geometry,
+                                  max_search=float(self.predictor.config.max_disparity), delta_d=self.delta_d)
+        return FrameOutputs(disparity=fields, depth=depth_image, confidence=prediction.confidence)
+
+
+def batchable(first: PreparedFrame, other: PreparedFrame) -> bool:
+    """Frames that can share one forward pass."""
+    return first.size == other.size and first.color_order == other.color_order and first.left.ndim == other.left.ndim
+
+

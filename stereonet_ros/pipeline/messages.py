@@ -1,0 +1,195 @@
+"""Image / CameraInfo / DisparityImage <-> numpy, in one place, for the node and the replay.
+
+Works on message *fields* only (height, width, encoding, step, data, ...), which rclpy's and
+rosbags' message classes share, so neither ROS nor rosbags is imported here. Building a message
+is left to the adapter: this module returns plain field values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from typing import Any
+
+import numpy as np
+
+from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
+
+# encoding -> (dtype, channels, colour order of the first three channels or None for grey)
+INPUT_ENCODINGS: dict[str, tuple[np.dtype, int, str | None]] = {
+    "mono8": (np.dtype(np.uint8), 1, None),
+    "8UC1": (np.dtype(np.uint8), 1, None),
+    "mono16": (np.dtype(np.uint16), 1, None),
+    "16UC1": (np.dtype(np.uint16), 1, None),
+    "rgb8": (np.dtype(np.uint8), 3, "rgb"),
+    "bgr8": (np.dtype(np.uint8), 3, "bgr"),
+    "8UC3": (np.dtype(np.uint8), 3, "bgr"),  # OpenCV's convention for untyped 3-channel images
+    "rgba8": (np.dtype(np.uint8), 4, "rgb"),
+    "bgra8": (np.dtype(np.uint8), 4, "bgr"),
+}
+HOST_IS_BIGENDIAN = sys.byteorder == "big"
+
+
+class ImageConversionError(ValueError):
+    """An Image message that cannot be read as a stereo input (encoding, size, step, data)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageFields:
+    """Field values of a sensor_msgs/Image, ready to assign (data as bytes)."""
+
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: bytes
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """builtin_interfaces/Time (either library) -> integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def image_to_numpy(msg: Any) -> tuple[np.ndarray, str]:
+    """A sensor_msgs/Image (rclpy or rosbags) -> (array, colour order).
+
+    Returns (H, W) for grey, (H, W, 3) for colour (alpha dropped), in host byte order, and
+    "rgb" or "bgr" (grey reports "rgb"; it does not matter). Honours ``step`` row padding and
+    ``is_bigendian``. Raises ImageConversionError naming the problem.
+    """
+    encoding = str(msg.encoding)
+    if encoding not in INPUT_ENCODINGS:
+        raise ImageConversionError(f"unsupported image encoding '{encoding}' (supported: "
+                                   f"{', '.join(INPUT_ENCODINGS)})")
+    dtype, channels, order = INPUT_ENCODINGS[encoding]
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    if height <= 0 or width <= 0:
+        raise ImageConversionError(f"image is empty ({width}x{height})")
+    row_bytes = width * channels * dtype.itemsize
+    if step < row_bytes:
+        raise ImageConversionError(f"step {step} is smaller than one row of {width} x {encoding} "
+                                   f"({row_bytes} bytes)")
+    buffer = np.frombuffer(msg.data, dtype=np.uint8)
+    if buffer.size < step * (height - 1) + row_bytes:
+        raise ImageConversionError(f"data holds {buffer.size} bytes, {width}x{height} {encoding} with step "
+                                   f"{step} needs {step * (height - 1) + row_bytes}")
+    if step * height <= buffer.size:
+        rows = buffer[: step * height].reshape(height, step)
+    else:  # last row unpadded: legal, and some drivers do it
+        rows = np.lib.stride_tricks.as_strided(buffer, shape=(height, step), strides=(step, 1))
+    pixels = rows[:, :row_bytes]
+    if dtype.itemsize > 1:
+        wire = dtype.newbyteorder(">" if msg.is_bigendian else "<")
+        pixels = np.ascontiguousarray(pixels).view(wire).astype(dtype, copy=False)
+    image = pixels.reshape(height, width, channels) if channels > 1 else pixels.reshape(height, width)
+    if channels == 4:
+        image = image[..., :3]
+    return image, order or "rgb"
+
+
+def float_image_fields(array: np.ndarray) -> ImageFields:
+    """(H, W) float array -> 32FC1 Image fields in host byte order (REP 118 depth, disparity...)."""
+    if array.ndim != 2:
+        raise ValueError(f"expected a (H, W) array, got shape {array.shape}")
+    data = np.ascontiguousarray(array, dtype=np.float32)
+    return ImageFields(height=data.shape[0], width=data.shape[1], encoding="32FC1",
+                       is_bigendian=int(HOST_IS_BIGENDIAN), step=data.shape[1] * 4, data=data.tobytes())
+
+
+def mono8_image_fields(array: np.ndarray) -> ImageFields:
+    """(H, W) uint8 array -> mono8 Image fields (rows unpadded)."""
+    if array.ndim != 2 or array.dtype != np.uint8:
+        raise ValueError(f"expected a (H, W) uint8 array, got shape {array.shape}, dtype {array.dtype}")
+    return ImageFields(height=array.shape[0], width=array.shape[1], encoding="mono8", is_bigendian=0,
+                       step=array.shape[1], data=np.ascontiguousarray(array).tobytes())
+
+
+def rectified_camera_info_fields(*, width: int, height: int, fx: float, cx: float, cy: float, fy: float | None = None,
+                                 tx: float = 0.0) -> dict[str, Any]:
+    """Field values of a rectified sensor_msgs/CameraInfo: no distortion, R = I, K from fx, fy,
+    cx, cy and P = [fx 0 cx tx; 0 fy cy 0; 0 0 1 0] (tx = -fx * baseline for the right camera,
+    in pixels x metres). Arrays are float64, which rclpy's and rosbags' classes both accept."""
+    fy = fx if fy is None else fy
+    return {"width": int(width), "height": int(height), "distortion_model": "plumb_bob", "d": np.zeros(5),
+            "k": np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1], dtype=np.float64), "r": np.eye(3).reshape(-1),
+            "p": np.array([fx, 0, cx, tx, 0, fy, cy, 0, 0, 0, 1, 0], dtype=np.float64)}
+
+
+@dataclasses.dataclass(frozen=True)
+class DisparityFields:
+    """Field values of a stereo_msgs/DisparityImage (the header is the caller's)."""
+
+    image: ImageFields
+    f: float
+    t: float
+    valid_window: tuple[int, int, int, int]  # x_offset, y_offset, width, height
+    min_disparity: float
+    max_disparity: float
+    delta_d: float
+
+
+def disparity_fields(disparity: np.ndarray, *, geometry: StereoGeometry | None, max_search: float,
+                     delta_d: float) -> DisparityFields:
+    """The DisparityImage for a model output.
+
+    disparity: (H, W) float32 x_l - x_r in pixels, as the network predicts it. The message holds
+    d = x_l - x_r - (cx_l - cx_r) (its definition), so the principal-point offset is subtracted.
+    geometry None (calibration unusable) gives f = t = 0: consumers computing Z = f*T/d get 0,
+    never a wrong scale. max_search: the model's search range D in pixels.
+    """
+    offset = geometry.cx_offset if geometry is not None else 0.0
+    corrected = disparity - np.float32(offset) if offset else disparity
+    height, width = disparity.shape
+    return DisparityFields(
+        image=float_image_fields(corrected),
+        f=geometry.fx if geometry is not None else 0.0,
+        t=geometry.baseline if geometry is not None else 0.0,
+        # The network predicts every pixel (the left border, where no match exists, is filled by
+        # learned context and flagged by a low confidence), so the whole image is defined.
+        valid_window=(0, 0, width, height),
+        min_disparity=float(-offset),
+        max_disparity=float(max_search - offset),
+        delta_d=float(delta_d),
+    )
+
+
+def _matrix(values: Any, rows: int, cols: int, name: str) -> np.ndarray:
+    array = np.asarray(values, dtype=np.float64).reshape(-1)
+    if array.size != rows * cols:
+        raise CameraInfoError(f"CameraInfo.{name} has {array.size} values, expected {rows * cols}")
+    return array.reshape(rows, cols)
+
+
+def stereo_geometry(left_info: Any, right_info: Any, *, image_size: tuple[int, int]) -> StereoGeometry:
+    """Geometry from the two CameraInfo messages (rclpy or rosbags), checked against the images.
+
+    image_size: (height, width) of the rectified images. Raises CameraInfoError for: a size that
+    disagrees with the image, a projection that looks unrectified (distortion given, R identity
+    and P equal to K: P was copied from an unrectified camera), rows not aligned (cy or fy differ),
+    zero or negative baseline, left camera with a translation.
+    """
+    height, width = image_size
+    if left_info is None or right_info is None:
+        raise CameraInfoError("no CameraInfo for this frame")
+    for side, info in (("left", left_info), ("right", right_info)):
+        if (int(info.height), int(info.width)) not in ((height, width), (0, 0)):
+            raise CameraInfoError(f"{side} CameraInfo is {info.width}x{info.height} but the image is {width}x{height}")
+        p = _matrix(info.p, 3, 4, "p")
+        if p[0, 0] == 0:
+            raise CameraInfoError(f"{side} CameraInfo has an empty projection matrix P (uncalibrated camera?)")
+        distortion = np.asarray(info.d, dtype=np.float64)
+        k = _matrix(info.k, 3, 3, "k")
+        r = _matrix(info.r, 3, 3, "r")
+        if distortion.size and np.any(distortion != 0) and np.allclose(r, np.eye(3)) and np.allclose(p[:, :3], k):
+            raise CameraInfoError(f"{side} CameraInfo looks unrectified: non-zero distortion but R is identity and "
+                                  "P equals K; feed rectified images with their rectified calibration")
+    p_left = _matrix(left_info.p, 3, 4, "p")
+    p_right = _matrix(right_info.p, 3, 4, "p")
+    if p_left[0, 3] != 0:
+        raise CameraInfoError(f"left CameraInfo has P[0,3] = {p_left[0, 3]}: the left (reference) camera should "
+                              "have none (are left and right swapped?)")
+    if not np.isclose(p_left[1, 2], p_right[1, 2], atol=0.5) or not np.isclose(p_left[1, 1], p_right[1, 1], rtol=1e-3):
+        raise CameraInfoError(f"left and right rows are not aligned (cy {p_left[1, 2]} vs {p_right[1, 2]}, "
+                              f"fy {p_left[1, 1]} vs {p_right[1, 1]}): the pair is not rectified together")
+    return StereoGeometry.from_projections(p_left, p_right)

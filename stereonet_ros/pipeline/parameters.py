@@ -1,0 +1,142 @@
+"""The node's parameters, declared once: the node turns them into ROS descriptors, the replay
+reads the same YAML file through them. ROS-free."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import yaml
+
+from stereonet_ros.core.predictor import StereoPredictor
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterSpec:
+    """One parameter: default, description, allowed values, and whether it may change at run time."""
+
+    name: str
+    default: Any
+    description: str
+    choices: tuple[str, ...] = ()
+    integer_range: tuple[int, int] | None = None
+    float_range: tuple[float, float] | None = None
+    runtime_changeable: bool = False
+
+    @property
+    def constraints(self) -> str:
+        if self.choices:
+            return "one of: " + ", ".join(self.choices)
+        if self.integer_range:
+            return f"integer in [{self.integer_range[0]}, {self.integer_range[1]}]"
+        if self.float_range:
+            return f"number in [{self.float_range[0]}, {self.float_range[1]}]"
+        if self.name == "device":
+            return "auto, cpu, cuda or cuda:N"
+        return ""
+
+    def validate(self, value: Any) -> Any:
+        """The value, type-checked like ROS does (ints accepted for floats), or ValueError."""
+        expected = type(self.default)
+        if expected is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if type(value) is not expected:
+            raise ValueError(f"parameter '{self.name}' = {value!r} has type {type(value).__name__}, "
+                             f"expected {expected.__name__}")
+        bad = ((self.choices and value not in self.choices)
+               or (self.integer_range and not self.integer_range[0] <= value <= self.integer_range[1])
+               or (self.float_range and not self.float_range[0] <= value <= self.float_range[1])
+               or (self.name == "device" and not _is_device(value)))
+        if bad:
+            raise ValueError(f"parameter '{self.name}' = {value!r} is invalid: {self.constraints}")
+        return value
+
+
+def _is_device(value: str) -> bool:
+    return value in ("auto", "cpu", "cuda") or (value.startswith("cuda:") and value[5:].isdigit())
+
+
+PARAMETERS = (
+    ParameterSpec("k", 3, "downsampling convolutions K: cost volume at 1/2^K", integer_range=(3, 4)),
+    ParameterSpec("refinement_levels", 3, "refinement networks, 0..k (k = the paper's multi, 1 = single)",
+                  integer_range=(0, 4)),
+    ParameterSpec("max_disparity", 192, "search range D in pixels", integer_range=(15, 1024)),
+    ParameterSpec("weights", "", "checkpoint path; empty = the shipped checkpoint for (k, refinement_levels)"),
+    ParameterSpec("device", "auto", "inference device: auto, cpu, cuda or cuda:N"),
+    ParameterSpec("precision", "auto", "inference precision: auto = bf16 on CPUs with native bf16 (AVX512-BF16/AMX), "
+                  "fp16 on CUDA, else fp32", choices=("auto", "fp32", "fp16", "bf16")),
+    ParameterSpec("compile", True, "torch.compile the network for the camera's image size (the first frame "
+                  "waits for the compilation, ~10-40 s on a CPU; falls back to eager if it fails)"),
+    ParameterSpec("sync", "exact", "stereo pairing: exact stamps or approximate within slop",
+                  choices=("exact", "approximate")),
+    ParameterSpec("slop", 0.01, "approximate sync: largest left/right stamp gap in seconds", float_range=(0.0, 1.0)),
+    ParameterSpec("queue_size", 5, "unpaired images kept per side", integer_range=(1, 100)),
+    ParameterSpec("qos_reliability", "best_effort", "input QoS reliability (sensor data default: best_effort)",
+                  choices=("best_effort", "reliable")),
+    ParameterSpec("qos_depth", 5, "input and output QoS history depth", integer_range=(1, 100)),
+    ParameterSpec("publish_disparity", True, "publish stereo_msgs/DisparityImage on 'disparity'",
+                  runtime_changeable=True),
+    ParameterSpec("publish_depth", True, "publish 'depth/image' (32FC1 metres) and 'depth/camera_info'",
+                  runtime_changeable=True),
+    ParameterSpec("publish_confidence", True, "publish 'confidence' (32FC1, 0..1)", runtime_changeable=True),
+    ParameterSpec("min_depth", 0.0, "depth below this (m) becomes NaN; 0 = no limit", float_range=(0.0, 1000.0),
+                  runtime_changeable=True),
+    ParameterSpec("max_depth", 0.0, "depth beyond this (m) becomes NaN; 0 = no limit", float_range=(0.0, 1000.0),
+                  runtime_changeable=True),
+    ParameterSpec("status_period", 5.0, "seconds between status summaries (log + '~/status')",
+                  float_range=(0.1, 3600.0)),
+)
+SPECS = {spec.name: spec for spec in PARAMETERS}
+
+
+def check_consistency(values: dict[str, Any]) -> None:
+    """Rules that involve two parameters."""
+    if values["refinement_levels"] > values["k"]:
+        raise ValueError(f"refinement_levels={values['refinement_levels']} exceeds k={values['k']} "
+                         "(refinement_levels must be in 0..k)")
+
+
+def load_params_file(path: str | os.PathLike, *, node_name: str = "stereonet_node") -> dict[str, Any]:
+    """All parameters from a ROS 2 parameter YAML (the node's --params-file), defaults filled in
+    for those the file does not set; checked as a whole (see read_params_file)."""
+    values = {spec.name: spec.default for spec in PARAMETERS}
+    values.update(read_params_file(path, node_name=node_name))
+    check_consistency(values)
+    return values
+
+
+def read_params_file(path: str | os.PathLike, *, node_name: str = "stereonet_node") -> dict[str, Any]:
+    """The parameters a ROS 2 parameter YAML sets, validated, nothing filled in.
+
+    Reads the ``/**`` section and the one for ``node_name`` (either may be namespaced), as
+    rcl does; unknown parameters and invalid values raise ValueError naming the file.
+    """
+    try:
+        with open(path, encoding="utf-8") as handle:
+            document = yaml.safe_load(handle) or {}
+    except (OSError, yaml.YAMLError) as error:
+        raise ValueError(f"cannot read parameter file {path}: {error}") from error
+    values: dict[str, Any] = {}
+    if not isinstance(document, dict):
+        raise ValueError(f"{path}: expected a mapping of node names to ros__parameters")
+    for key, section in document.items():
+        if str(key).rsplit("/", 1)[-1] not in ("**", node_name) or not isinstance(section, dict):
+            continue
+        for name, value in (section.get("ros__parameters") or {}).items():
+            if name not in SPECS:
+                raise ValueError(f"{path}: unknown parameter '{name}' (known: {', '.join(SPECS)})")
+            try:
+                values[name] = SPECS[name].validate(value)
+            except ValueError as error:
+                raise ValueError(f"{path}: {error}") from error
+    return values
+
+
+def predictor_from_params(params: dict[str, Any]) -> StereoPredictor:
+    """The predictor the parameters ask for (node, replay and demo alike): the ``weights`` file,
+    or the shipped checkpoint of variant (k, refinement_levels), checked against that variant.
+    Raises CheckpointError or ValueError with the reason."""
+    return StereoPredictor.from_weights(params["weights"], k=params["k"], refinement_levels=params["refinement_levels"],
+                                        max_disparity=params["max_disparity"], device=params["device"],
+                                        precision=params["precision"], compile_model=params["compile"])

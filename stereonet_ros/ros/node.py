@@ -1,0 +1,386 @@
+"""`stereonet_node`: rectified stereo pair + CameraInfo in; disparity, depth and confidence out.
+
+Thin rclpy wiring over the shared core: messages.py (conversions), sync.py (pairing),
+messages.stereo_geometry / camera.py (calibration, depth) and predictor.py (the network).
+
+Threads: the executor thread only pairs stamps (cheap, no conversion); a worker thread
+takes the newest complete frame from a one-slot mailbox and runs the model, so a camera faster
+than the model costs dropped (counted) frames, never a growing queue or growing latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import array
+import json
+import statistics
+import sys
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import CameraInfo, Image, RegionOfInterest
+from std_msgs.msg import String
+from stereo_msgs.msg import DisparityImage
+
+from stereonet_ros.core.checkpoint import CheckpointError
+from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
+from stereonet_ros.pipeline.messages import float_image_fields, stamp_to_ns
+from stereonet_ros.pipeline.parameters import PARAMETERS, check_consistency, predictor_from_params
+from stereonet_ros.pipeline.sync import StereoSynchronizer
+
+ERROR_THROTTLE_S = 2.0
+INFO_WAIT_S = 0.1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    lines = [f"  {p.name} (default {p.default!r}): {p.description}" + (f" [{p.constraints}]" if p.constraints else "")
+             for p in PARAMETERS]
+    return argparse.ArgumentParser(
+        prog="stereonet_node", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="StereoNet disparity/depth node.\n\n"
+                    "  ros2 run stereonet_ros stereonet_node --ros-args --params-file config/stereonet.yaml\n\n"
+                    "Subscribes left/image_rect, right/image_rect (sensor_msgs/Image), left/camera_info, "
+                    "right/camera_info;\npublishes disparity (stereo_msgs/DisparityImage), depth/image, "
+                    "depth/camera_info, confidence, ~/status.\n\nParameters (--ros-args -p name:=value):\n"
+                    + "\n".join(lines))
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    # Our own flags (--help) are what is left without the ROS arguments; --help exits here, before ROS starts.
+    try:
+        own_args = remove_ros_args(["stereonet_node", *argv])[1:]
+    except RuntimeError as error:  # rcl's RCLInvalidROSArgsError: e.g. a --params-file that cannot be read
+        print(f"stereonet_node: invalid ROS arguments: {error}", file=sys.stderr)
+        return 2
+    build_parser().parse_args(own_args)
+
+    rclpy.init(args=["stereonet_node", *argv])
+    node = None
+    try:
+        node = StereoNetNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except StartupError as error:
+        print(f"stereonet_node: start-up failed: {error}", file=sys.stderr)
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.stop()
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+class StartupError(RuntimeError):
+    """A parameter or the weights made the node unable to start; the message says which."""
+
+
+class StereoNetNode(Node):
+    """The node. See the module docstring and config/stereonet.yaml."""
+
+    def __init__(self, *, node_name: str = "stereonet_node", **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        try:
+            self.params = self._declare_parameters()
+        except (InvalidParameterValueException, ValueError) as error:
+            raise StartupError(str(error)) from error
+        self.predictor = self._load_predictor()
+        self.pipeline = StereoPipeline(self.predictor)
+        self.get_logger().info(self.predictor.describe())
+
+        slop_ns = int(self.params["slop"] * 1e9) if self.params["sync"] == "approximate" else 0
+        self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=self.params["queue_size"])
+
+        self._mailbox_lock = threading.Condition()
+        self._mailbox = None
+        self._running = True
+        self._last_error: dict[str, float] = {}
+        self._pair_waited = False
+        self.stats = _Stats()
+        self._create_interfaces()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._worker = threading.Thread(target=self._work, name="stereonet_inference", daemon=True)
+        self._worker.start()
+        self.create_timer(self.params["status_period"], self._report_status)
+        # A pair waiting for its own CameraInfo gets at most ~INFO_WAIT_S before the latched one is used.
+        self.create_timer(INFO_WAIT_S, self._flush_waiting_pair)
+
+    # ---- set-up -------------------------------------------------------------------------------
+    def _declare_parameters(self) -> dict[str, Any]:
+        values = {}
+        for spec in PARAMETERS:
+            descriptor = ParameterDescriptor(description=spec.description, additional_constraints=spec.constraints,
+                                             read_only=False)
+            if spec.integer_range:
+                descriptor.integer_range = [IntegerRange(from_value=spec.integer_range[0],
+                                                         to_value=spec.integer_range[1], step=1)]
+            if spec.float_range:
+                descriptor.floating_point_range = [FloatingPointRange(from_value=spec.float_range[0],
+                                                                      to_value=spec.float_range[1], step=0.0)]
+            # ROS enforces types and ranges on declaration; validate() adds choices and devices.
+            values[spec.name] = spec.validate(self.declare_parameter(spec.name, spec.default, descriptor).value)
+        check_consistency(values)
+        return values
+
+    def _load_predictor(self):
+        p = self.params
+        try:
+            return predictor_from_params(p)
+        except (CheckpointError, ValueError) as error:
+            raise StartupError(f"{error} (parameters: k={p['k']}, refinement_levels={p['refinement_levels']}, "
+                               f"weights={p['weights']!r})") from error
+
+    def _create_interfaces(self) -> None:
+        reliability = (ReliabilityPolicy.RELIABLE if self.params["qos_reliability"] == "reliable"
+                       else ReliabilityPolicy.BEST_EFFORT)
+        qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.params["qos_depth"], reliability=reliability)
+        for side in ("left", "right"):
+            self.create_subscription(Image, f"{side}/image_rect", self._image_callback(side), qos_in)
+            self.create_subscription(CameraInfo, f"{side}/camera_info", self._info_callback(side), qos_in)
+        # Outputs are reliable: a reliable publisher serves reliable and best-effort subscribers.
+        qos_out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.params["qos_depth"],
+                             reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_disparity = self.create_publisher(DisparityImage, "disparity", qos_out)
+        self.pub_depth = self.create_publisher(Image, "depth/image", qos_out)
+        self.pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", qos_out)
+        self.pub_confidence = self.create_publisher(Image, "confidence", qos_out)
+        self.pub_status = self.create_publisher(String, "~/status", 10)
+
+    def _on_set_parameters(self, parameters):
+        specs = {spec.name: spec for spec in PARAMETERS}
+        for parameter in parameters:
+            spec = specs.get(parameter.name)
+            if spec is None:
+                continue
+            if not spec.runtime_changeable:
+                # Model, device and sync settings are fixed for the node's life: a reload mid-stream
+                # would stall the pipeline and could fail half-way. Restart the node to change them.
+                return SetParametersResult(successful=False, reason=(
+                    f"'{parameter.name}' cannot be changed at run time; restart the node with the new value "
+                    f"(runtime-changeable: {', '.join(s.name for s in PARAMETERS if s.runtime_changeable)})"))
+        for parameter in parameters:
+            if parameter.name in self.params:
+                self.params[parameter.name] = parameter.value
+        return SetParametersResult(successful=True)
+
+    # ---- executor thread: pairing only ---------------------------------------------------------
+    def _image_callback(self, side: str):
+        def callback(msg) -> None:
+            self.stats.received[side] += 1
+            self._offer(self.sync.add_image(side, stamp_to_ns(msg.header.stamp), msg))
+        return callback
+
+    def _info_callback(self, side: str):
+        def callback(msg) -> None:
+            self._offer(self.sync.add_info(side, stamp_to_ns(msg.header.stamp), msg))
+        return callback
+
+    def _flush_waiting_pair(self) -> None:
+        # Timers and callbacks share the executor thread, so this flag needs no lock.
+        if not self.sync.waiting_for_info:
+            self._pair_waited = False
+        elif not self._pair_waited:
+            self._pair_waited = True  # flush on the next tick: it will have waited >= INFO_WAIT_S
+        else:
+            self._pair_waited = False
+            self._offer(self.sync.flush_waiting())
+
+    def _offer(self, frame) -> None:
+        if frame is None:
+            if self.sync.waiting_for_info and self.sync.missing_info_sides():
+                self._error("missing_camera_info", "image pair received but no CameraInfo yet on "
+                            + ", ".join(f"{side}/camera_info" for side in self.sync.missing_info_sides())
+                            + "; waiting (depth needs the calibration)")
+            return
+        with self._mailbox_lock:
+            if self._mailbox is not None:
+                self.stats.dropped_stale += 1  # the model is slower than the camera: keep the newest
+            self._mailbox = (frame, time.monotonic())
+            self._mailbox_lock.notify()
+
+    # ---- worker thread: the model and publishing --------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            with self._mailbox_lock:
+                while self._mailbox is None and self._running:
+                    self._mailbox_lock.wait(timeout=0.5)
+                if not self._running:
+                    return
+                frame, queued_at = self._mailbox
+                self._mailbox = None
+            try:
+                self._process(frame, queued_at)
+            except Exception as error:  # never let one frame kill the worker
+                self._error(f"unexpected:{type(error).__name__}", f"frame {frame.stamp_ns} failed: {error!r}")
+
+    def _process(self, frame, queued_at: float) -> None:
+        started = time.perf_counter()
+        try:
+            prepared = self.pipeline.prepare(frame)
+        except FrameSkipped as skipped:
+            self._error(skipped.kind, str(skipped))
+            return
+        if prepared.calibration_error:
+            self._error("camera_info", prepared.calibration_error)
+        want_disparity = self.params["publish_disparity"] and self.pub_disparity.get_subscription_count() > 0
+        want_depth = (self.params["publish_depth"] and prepared.geometry is not None
+                      and (self.pub_depth.get_subscription_count() > 0
+                           or self.pub_depth_info.get_subscription_count() > 0))
+        want_confidence = self.params["publish_confidence"] and self.pub_confidence.get_subscription_count() > 0
+        if not (want_disparity or want_depth or want_confidence):
+            self.stats.skipped_no_subscriber += 1
+            return
+        try:
+            (prediction,), _ = self.pipeline.infer([prepared])
+        except ValueError as error:
+            self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}")
+            return
+        except RuntimeError as error:  # CUDA out of memory and friends: skip this frame, keep going
+            self._error("inference", f"frame at stamp {frame.stamp_ns} ns skipped, inference failed: {error}")
+            _release_cuda_memory()
+            return
+        model_s = time.perf_counter() - started
+        outputs = self.pipeline.outputs(prepared, prediction, depth=want_depth, min_depth=self.params["min_depth"],
+                                        max_depth=self.params["max_depth"])
+        header = frame.left_image.header
+        if want_disparity:
+            self.pub_disparity.publish(_disparity_msg(header, outputs.disparity))
+        if want_depth:
+            self.pub_depth.publish(_image_msg(header, outputs.depth))
+            info = _copy_camera_info(frame.left_info)
+            info.header = header
+            self.pub_depth_info.publish(info)
+        if want_confidence:
+            self.pub_confidence.publish(_image_msg(header, outputs.confidence))
+        self.stats.record(model_s, time.monotonic() - queued_at, _stamp_age_s(self, header.stamp))
+
+    # ---- reporting ----------------------------------------------------------------------------
+    def _error(self, kind: str, message: str) -> None:
+        """Count every error; log each kind at most once per ERROR_THROTTLE_S."""
+        self.stats.errors[kind] = self.stats.errors.get(kind, 0) + 1
+        now = time.monotonic()
+        if now - self._last_error.get(kind, -1e9) >= ERROR_THROTTLE_S:
+            self._last_error[kind] = now
+            self.get_logger().error(message)
+
+    def status(self) -> dict[str, Any]:
+        return {**self.stats.summary(), "unmatched_images": self.sync.counters.unmatched_images,
+                "variant": self.predictor.config.variant_name, "device": str(self.predictor.device),
+                "precision": self.predictor.precision}
+
+    def _report_status(self) -> None:
+        status = self.status()
+        self.pub_status.publish(String(data=json.dumps(status)))
+        if status["frames"]:
+            self.get_logger().info(
+                f"{status['fps']:.1f} fps, median: model {status['model_ms_median']:.0f} ms, pair-to-publish "
+                f"{status['pipeline_ms_median']:.0f} ms, stamp-to-publish {status['latency_ms_median']:.0f} ms; "
+                f"dropped {status['dropped_stale']} stale / "
+                f"{status['unmatched_images']} unmatched, errors {status['errors'] or 'none'}",
+                throttle_duration_sec=max(self.params["status_period"], 1.0))
+
+    def stop(self) -> None:
+        with self._mailbox_lock:
+            self._running = False
+            self._mailbox_lock.notify_all()
+        self._worker.join(timeout=10.0)
+
+
+class _Stats:
+    """Counters and recent timings, shared by the worker (writes) and the status timer (reads)."""
+
+    def __init__(self, window: int = 100) -> None:
+        self.lock = threading.Lock()
+        self.frames = 0
+        self.dropped_stale = 0
+        self.skipped_no_subscriber = 0
+        self.errors: dict[str, int] = {}
+        self.received = {"left": 0, "right": 0}
+        self.model_s: deque = deque(maxlen=window)
+        self.pipeline_s: deque = deque(maxlen=window)
+        self.latency_s: deque = deque(maxlen=window)
+        self.done_at: deque = deque(maxlen=window)
+
+    def record(self, model_s: float, pipeline_s: float, latency_s: float) -> None:
+        """model_s: conversion + inference; pipeline_s: pair complete -> published;
+        latency_s: camera stamp -> published (meaningful when camera and node clocks agree)."""
+        with self.lock:
+            self.frames += 1
+            self.model_s.append(model_s)
+            self.pipeline_s.append(pipeline_s)
+            self.latency_s.append(latency_s)
+            self.done_at.append(time.monotonic())
+
+    def summary(self) -> dict[str, Any]:
+        with self.lock:
+            span = self.done_at[-1] - self.done_at[0] if len(self.done_at) > 1 else 0.0
+            return {
+                "frames": self.frames,
+                "fps": (len(self.done_at) - 1) / span if span > 0 else 0.0,
+                "model_ms_median": statistics.median(self.model_s) * 1e3 if self.model_s else 0.0,
+                "pipeline_ms_median": statistics.median(self.pipeline_s) * 1e3 if self.pipeline_s else 0.0,
+                "latency_ms_median": statistics.median(self.latency_s) * 1e3 if self.latency_s else 0.0,
+                "dropped_stale": self.dropped_stale,
+                "skipped_no_subscriber": self.skipped_no_subscriber,
+                "received": dict(self.received),
+                "errors": dict(self.errors),
+            }
+
+
+def _stamp_age_s(node, stamp) -> float:
+    """Camera stamp to now, on the node's clock (sim time aware)."""
+    return (node.get_clock().now().nanoseconds - stamp_to_ns(stamp)) * 1e-9
+
+
+def _image_from_fields(header, fields):
+    msg = Image(height=fields.height, width=fields.width, encoding=fields.encoding,
+                is_bigendian=fields.is_bigendian, step=fields.step)
+    msg.header = header
+    msg.data = array.array("B", fields.data)  # array.array skips rclpy's per-element check
+    return msg
+
+
+def _disparity_msg(header, fields):
+    msg = DisparityImage()
+    msg.header = header
+    msg.image = _image_from_fields(header, fields.image)
+    msg.f, msg.t = float(fields.f), float(fields.t)
+    x, y, width, height = fields.valid_window
+    msg.valid_window = RegionOfInterest(x_offset=x, y_offset=y, width=width, height=height, do_rectify=False)
+    msg.min_disparity, msg.max_disparity = fields.min_disparity, fields.max_disparity
+    msg.delta_d = fields.delta_d
+    return msg
+
+
+def _image_msg(header, array_2d):
+    return _image_from_fields(header, float_image_fields(array_2d))
+
+
+def _copy_camera_info(info):
+    copy = CameraInfo()
+    for field in CameraInfo.get_fields_and_field_types():
+        setattr(copy, field, getattr(info, field))
+    return copy
+
+
+def _release_cuda_memory() -> None:
+    import torch
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

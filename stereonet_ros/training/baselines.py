@@ -1,0 +1,81 @@
+"""Classical stereo matchers, run beside the network in the same process, named for what they are.
+
+* ``sgbm``: OpenCV's semi-global block matching, 3-way, block 5, P1 = 8 * 5^2, P2 = 32 * 5^2,
+  uniqueness 10, speckle window 100 / range 2, left-right check 1 px: the strongest classical
+  matcher we know how to configure, and the target the network must beat.
+* ``stereo_image_proc``: what a ROS user gets today from stereo_image_proc's disparity node with
+  its default parameters: OpenCV block matching (StereoBM), prefilter size 9 and cap 31,
+  correlation window 15, texture threshold 10, uniqueness 15, speckle size 100 / range 4.
+  Its disparity_range default (64) would cut most benchmark scenes short, so both matchers search
+  each scene's range, rounded up to a multiple of 16 as OpenCV requires.
+
+Each returns (disparity with holes filled from the left, the mask of pixels it computed).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def fill_from_left(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """KITTI devkit-style hole filling: each invalid pixel takes the nearest valid value to its left
+    in the same row (rows starting invalid take the first valid value)."""
+    filled = disparity.astype(np.float32).copy()
+    height, width = filled.shape
+    columns = np.where(valid, np.arange(width)[None, :], -1)
+    last_valid = np.maximum.accumulate(columns, axis=1)
+    rows = np.arange(height)[:, None]
+    has_left = last_valid >= 0
+    filled = np.where(has_left, filled[rows, np.maximum(last_valid, 0)], filled)
+    first_valid = np.argmax(valid, axis=1)
+    any_valid = valid.any(axis=1)
+    leading = ~has_left & any_valid[:, None]
+    filled[leading] = np.broadcast_to(filled[np.arange(height), first_valid][:, None], filled.shape)[leading]
+    filled[~any_valid] = 0.0
+    return filled
+
+
+def _search_range(max_disparity: float) -> int:
+    return int(np.ceil(max(max_disparity, 16) / 16.0) * 16)
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+
+
+class SGBMBaseline:
+    """OpenCV StereoSGBM, 3-way (see the module docstring). Returns (filled disparity, valid mask)."""
+
+    def __init__(self, *, block_size: int = 5) -> None:
+        self.block_size = block_size
+
+    def __call__(self, left: np.ndarray, right: np.ndarray, max_disparity: float) -> tuple[np.ndarray, np.ndarray]:
+        matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=_search_range(max_disparity),
+                                        blockSize=self.block_size, P1=8 * self.block_size ** 2,
+                                        P2=32 * self.block_size ** 2, disp12MaxDiff=1, uniquenessRatio=10,
+                                        speckleWindowSize=100, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+        raw = matcher.compute(_grey(left), _grey(right)).astype(np.float32) / 16.0
+        valid = raw > 0
+        return fill_from_left(raw, valid), valid
+
+
+class StereoImageProcBaseline:
+    """stereo_image_proc's default block matcher (see the module docstring). Returns (filled
+    disparity, valid mask)."""
+
+    def __call__(self, left: np.ndarray, right: np.ndarray, max_disparity: float) -> tuple[np.ndarray, np.ndarray]:
+        matcher = cv2.StereoBM_create(numDisparities=_search_range(max_disparity), blockSize=15)
+        matcher.setPreFilterSize(9)
+        matcher.setPreFilterCap(31)
+        matcher.setTextureThreshold(10)
+        matcher.setUniquenessRatio(15)
+        matcher.setSpeckleWindowSize(100)
+        matcher.setSpeckleRange(4)
+        matcher.setDisp12MaxDiff(-1)  # stereo_image_proc's 0 applies to its SGBM mode only
+        raw = matcher.compute(_grey(left), _grey(right)).astype(np.float32) / 16.0
+        valid = raw > 0
+        return fill_from_left(raw, valid), valid
+
+
+BASELINES = {"sgbm": SGBMBaseline, "stereo_image_proc": StereoImageProcBaseline}

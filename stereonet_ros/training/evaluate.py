@@ -1,0 +1,236 @@
+"""`stereonet_eval`: the benchmarks' own metrics (training/metrics.py), per scene and overall,
+for the network's output and for each of its levels, optionally beside classical matchers.
+
+Per-level figures: the coarse cost-volume disparity and each refinement level, bilinearly
+upsampled to full size, from the reference network in fp32, so every run shows whether each
+refinement level earns its keep (each should be better than the one before).
+
+--baseline sgbm and/or stereo_image_proc (training/baselines.py) run in the same process on the
+same pairs. Their invalid pixels are filled from the nearest valid pixel to the left (KITTI devkit
+style) for the main figures; their EPE over their own valid pixels and their density are shown too.
+
+Ground truth counts up to the model's search range D (--max-disparity): pixels beyond it are
+outside what the network can answer and are left out for every method alike.
+
+Data: --data shared (the development scenes of ../shared/data/stereo, the default when present),
+synthetic (a fixed test split of the generator: seeds no training run uses), or any reader of
+data/readers.py with --data-root.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import numpy as np
+import torch
+
+from stereonet_ros.core.checkpoint import CheckpointError
+from stereonet_ros.core.model import pad_to_multiple, upsample_disparity
+from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
+from stereonet_ros.data import readers
+from stereonet_ros.data.readers import StereoSample
+from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+from stereonet_ros.training.baselines import BASELINES
+from stereonet_ros.training.metrics import Accumulator
+
+TEST_SEED = 20_000_000  # synthetic test split; training uses seed + index from 0, validation 10,000,000
+
+
+def shared_root_candidates() -> list[pathlib.Path]:
+    """Where ``--data shared`` looks: beside a source checkout (``<checkout>/../shared``), and
+    beside the working directory, for an installed package run from the checkout or next to it."""
+    relative = pathlib.Path("shared") / "data" / "stereo"
+    places = [pathlib.Path(__file__).resolve().parents[3], pathlib.Path.cwd().parent, pathlib.Path.cwd()]
+    return list(dict.fromkeys(place / relative for place in places))
+
+
+class EvaluationError(RuntimeError):
+    """Data or weights that cannot be evaluated; main() turns it into exit status 2."""
+
+
+def _samples(args):
+    if args.data == "synthetic":
+        height, width = (int(v) for v in args.synthetic_size.split("x"))
+        config = SceneConfig(height=height, width=width, max_disparity=args.synthetic_max_disparity)
+        for index in range(args.count):
+            pair = generate_pair(TEST_SEED + index, config)
+            yield StereoSample(name=f"synthetic/{TEST_SEED + index}", left=pair.left, right=pair.right,
+                               disparity=pair.disparity_left, nonoccluded=~pair.occlusion_left,
+                               max_disparity=config.max_disparity)
+        return
+    if args.data == "shared":
+        candidates = [args.data_root] if args.data_root else shared_root_candidates()
+        root = next((path for path in candidates if path.is_dir()), None)
+        if root is None:
+            raise EvaluationError(f"shared benchmark folder not found at {' or '.join(map(str, candidates))}; "
+                                  f"pass --data-root")
+        yield from readers.read_shared_benchmarks(root)
+        return
+    if args.data_root is None:
+        raise EvaluationError(f"--data {args.data} needs --data-root")
+    if args.data not in readers.READERS:
+        raise EvaluationError(f"unknown --data {args.data}; known: shared, synthetic, {', '.join(readers.READERS)}")
+    yield from readers.READERS[args.data](args.data_root)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stereonet_eval", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--weights", help="checkpoint to evaluate (default: the shipped one of --k/--refinement-levels)")
+    parser.add_argument("--k", type=int, default=None, help="variant (default 3; checked against --weights if given)")
+    parser.add_argument("--refinement-levels", type=int, default=None, help="default: k")
+    parser.add_argument("--data", default="shared", help="shared, synthetic, " + ", ".join(readers.READERS))
+    parser.add_argument("--data-root", type=pathlib.Path)
+    parser.add_argument("--count", type=int, default=20, help="synthetic test scenes")
+    parser.add_argument("--synthetic-size", default="256x512")
+    parser.add_argument("--synthetic-max-disparity", type=float, default=160.0)
+    parser.add_argument("--max-disparity", type=int, default=192, help="model search range D")
+    parser.add_argument("--baseline", action="append", choices=tuple(BASELINES) + ("none",), default=[],
+                        help="a classical matcher to run beside the network (repeat for several)")
+    parser.add_argument("--no-levels", action="store_true", help="skip the per-level figures (one forward pass less)")
+    parser.add_argument("--device", default="auto")
+    parser.add_argument("--precision", default="fp32", choices=("auto", "fp32", "fp16", "bf16"))
+    parser.add_argument("--reference", action="store_true", help="the reference implementation (no fast path)")
+    parser.add_argument("--compile", action="store_true", help="torch.compile the fast path")
+    parser.add_argument("--json", type=pathlib.Path, help="also write the results as JSON here")
+    return parser
+
+
+def load_predictor(args) -> StereoPredictor:
+    k = args.k if args.k is not None or args.weights else 3
+    levels = args.refinement_levels if args.refinement_levels is not None or args.weights else k
+    return StereoPredictor.from_weights(args.weights or "", k=k, refinement_levels=levels,
+                                        max_disparity=args.max_disparity, device=args.device,
+                                        precision=args.precision, optimize=not args.reference,
+                                        compile_model=args.compile)
+
+
+@torch.inference_mode()
+def level_disparities(predictor: StereoPredictor, left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
+    """Every level's disparity (coarse first), bilinearly upsampled to the input size (H, W), in
+    pixels, from the reference network in fp32 on the predictor's device."""
+    model = predictor.model.float()
+    height, width = left.shape[:2]
+    factor = model.config.downsample_factor
+    batch = torch.stack([image_to_tensor(left), image_to_tensor(right)]).to(predictor.device)
+    batch = pad_to_multiple(batch, factor)
+    levels = model(batch[:1], batch[1:])["disparities"]
+    size = tuple(batch.shape[-2:])
+    return [upsample_disparity(level.float(), size)[0, 0, :height, :width].cpu().numpy() for level in levels]
+
+
+class Evaluation:
+    """Accumulates per scene and overall metrics for the network, its levels and the baselines."""
+
+    def __init__(self, predictor: StereoPredictor, baselines: list[str], *, levels: bool) -> None:
+        self.predictor, self.levels = predictor, levels
+        self.methods = {"stereonet": None, **{name: BASELINES[name]() for name in baselines}}
+        self.totals = {name: Accumulator() for name in self.methods}
+        self.valid_only = {name: Accumulator() for name in baselines}
+        self.level_totals: list[Accumulator] = []
+        self.times: dict[str, list[float]] = {name: [] for name in self.methods}
+        self.density: dict[str, list[float]] = {name: [] for name in baselines}
+        self.scenes: list[dict] = []
+
+    def add(self, sample: StereoSample) -> dict:
+        row = {"scene": sample.name}
+        search = sample.max_disparity or float(np.nanmax(sample.disparity)) * 1.1
+        bound = self.predictor.config.max_disparity
+        for name, method in self.methods.items():
+            start = time.perf_counter()
+            if method is None:
+                prediction, valid = self.predictor.predict(sample.left, sample.right).disparity, None
+            else:
+                prediction, valid = method(sample.left, sample.right, search)
+            self.times[name].append(time.perf_counter() - start)
+            scene = Accumulator()
+            scene.add(prediction, sample.disparity, sample.nonoccluded, max_disparity=bound)
+            self.totals[name].merge(scene)
+            row[name] = {**scene.metrics(), "ms": self.times[name][-1] * 1e3}
+            if valid is not None:
+                own = Accumulator()
+                own.add(np.where(valid, prediction, np.nan), sample.disparity, max_disparity=bound)
+                self.valid_only[name].merge(own)
+                self.density[name].append(float(valid.mean()))
+                row[name].update(density=self.density[name][-1], epe_valid_only=own.metrics()["epe"])
+        if self.levels:
+            row["levels"] = self._add_levels(sample, bound)
+        self.scenes.append(row)
+        return row
+
+    def _add_levels(self, sample: StereoSample, bound: float) -> list[dict]:
+        metrics = []
+        for index, disparity in enumerate(level_disparities(self.predictor, sample.left, sample.right)):
+            scene = Accumulator()
+            scene.add(disparity, sample.disparity, max_disparity=bound)
+            if index == len(self.level_totals):
+                self.level_totals.append(Accumulator())
+            self.level_totals[index].merge(scene)
+            metrics.append(scene.metrics())
+        return metrics
+
+    def overall(self) -> dict:
+        overall = {name: {**self.totals[name].metrics(), "ms_median": float(np.median(self.times[name]) * 1e3)}
+                   for name in self.methods}
+        for name in self.valid_only:
+            overall[name].update(density=float(np.mean(self.density[name])),
+                                 epe_valid_only=self.valid_only[name].metrics()["epe"])
+        if self.level_totals:
+            overall["levels"] = [total.metrics() for total in self.level_totals]
+        return overall
+
+
+def evaluate(args) -> dict:
+    """The evaluation the arguments ask for, printed scene by scene; returns the JSON document.
+    Raises EvaluationError, CheckpointError or ValueError for data or weights that cannot be used."""
+    predictor = load_predictor(args)
+    baselines = [name for name in dict.fromkeys(args.baseline) if name != "none"]
+    evaluation = Evaluation(predictor, baselines, levels=not args.no_levels)
+    for sample in _samples(args):
+        _print_row(evaluation.add(sample), evaluation.methods)
+    if not evaluation.scenes:
+        raise EvaluationError("no scenes found")
+    overall = evaluation.overall()
+    _print_row({"scene": "OVERALL (pixel-weighted)", **overall}, evaluation.methods)
+    print(f"weights: {predictor.metadata.get('path')} ({predictor.config.variant_name}, "
+          f"{predictor.metadata.get('iterations', '?')} iterations); {predictor.describe()}; model time per frame "
+          f"median {overall['stereonet']['ms_median']:.0f} ms")
+    return {"weights": predictor.metadata.get("path"), "variant": predictor.config.variant_name, "data": args.data,
+            "scenes": evaluation.scenes, "overall": overall}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        result = evaluate(args)
+    except (EvaluationError, CheckpointError, ValueError) as error:
+        print(f"stereonet_eval: error: {error}", file=sys.stderr)
+        return 2
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+def _print_row(row: dict, methods) -> None:
+    for name in methods:
+        m = row[name]
+        noc = f"{m['epe_noc']:6.2f}" if m.get("epe_noc") is not None else "     -"
+        extra = ""
+        if "density" in m:
+            extra = f" density {m['density'] * 100:5.1f}% EPE(valid) {m['epe_valid_only']:.2f}"
+        timing = f" ms {m['ms']:.0f}" if "ms" in m else ""
+        print(f"{row['scene'][-48:]:48} {name:17} EPE {m['epe']:6.2f} noc {noc} bad1 {m['bad1']:5.1f} "
+              f"bad2 {m['bad2']:5.1f} bad3 {m['bad3']:5.1f} D1 {m['d1']:5.1f} subpx {m['subpixel']:.3f}"
+              f"{timing}{extra}")
+    if row.get("levels"):
+        print(f"{'':48} {'levels (EPE/bad1)':17} " + "  ".join(
+            f"{'coarse' if index == 0 else f'L{index}'} {m['epe']:.2f}/{m['bad1']:.0f}%"
+            for index, m in enumerate(row["levels"])))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

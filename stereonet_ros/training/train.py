@@ -1,0 +1,584 @@
+"""`stereonet_train`: the paper's training recipe (section 3.4), resumable, on one or many processes.
+
+Defaults follow the paper: RMSProp, learning rate 1e-3 with exponential decay, inputs in [-1, 1],
+the hierarchical robust loss over every level, batch size 1 at full resolution (no crops), and
+each pair used with both its left and right disparity (the swapped, mirrored pair is a second
+sample in the same step). --crop trains on random crops instead (the cost volume needs the crop
+wider than the largest disparity).
+
+One process:    stereonet_train --out runs/k3_multi --steps 150000
+Many (torchrun, DistributedDataParallel; NCCL on GPUs, gloo on CPU; rank 0 logs and checkpoints):
+                torchrun --nproc_per_node 4 -m stereonet_ros.training.train --out runs/k3_multi ...
+Resume exactly (model, optimiser, schedule, step, RNG, data position):  --resume runs/k3_multi/train_state.pt
+Fine-tune a trained model on a real set (fresh optimiser, the paper's KITTI step):
+                stereonet_train --finetune runs/k3_multi/model.pt --data kitti2015 --data-root ... --steps 50000
+Start another variant from a trained one (shared layers copied, the rest fresh):
+                stereonet_train --out runs/k4_single --k 4 --refinement-levels 1 --init-from runs/k3_multi/model.pt
+
+Outputs in --out: train_state.pt (everything needed to resume), model.pt (a stereonet_ros
+checkpoint for the node, replay and evaluator), log.csv (step, loss, lr, validation EPE), and
+TensorBoard events when tensorboard is installed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import dataclasses
+import os
+import pathlib
+import sys
+import time
+
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
+
+from stereonet_ros import __version__
+from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from stereonet_ros.core.loss import hierarchical_loss, valid_ground_truth
+from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple
+from stereonet_ros.core.predictor import resolve_precision
+from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, swap_and_flip
+from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
+
+STATE_FORMAT = "stereonet_ros.train_state"
+VALIDATION_SEED = 10_000_000  # scenes no training seed reaches (training uses seed + index)
+
+
+class TrainingError(ValueError):
+    """Arguments, data or checkpoints the trainer cannot use; main() turns it into exit status 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stereonet_train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--out", type=pathlib.Path, required=True, help="run folder")
+    parser.add_argument("--k", type=int, default=3)
+    parser.add_argument("--refinement-levels", type=int, default=None, help="default k (multi)")
+    parser.add_argument("--max-disparity", type=int, default=192, help="training search range D")
+    parser.add_argument("--channels", type=int, default=32)
+    parser.add_argument("--steps", type=int, default=150_000, help="total optimisation steps (paper: ~150k)")
+    parser.add_argument("--time-limit", type=float, default=0.0, metavar="MINUTES",
+                        help="stop (and checkpoint) after this long; resume later")
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--optimizer", choices=("rmsprop", "adamw"), default="rmsprop", help="paper: RMSProp")
+    parser.add_argument("--schedule", choices=("exponential", "onecycle"), default="exponential",
+                        help="exponential decay (paper; --lr-half-life) or one-cycle over --steps")
+    parser.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
+    parser.add_argument("--lr-half-life", type=int, default=50_000, help="steps for the exponential decay to halve "
+                                                                          "the learning rate")
+    parser.add_argument("--batch-size", type=int, default=1, help="pairs per step per process (paper: 1)")
+    parser.add_argument("--no-both-views", action="store_true", help="do not add the swapped, mirrored pair")
+    parser.add_argument("--crop", default="", metavar="HxW", help="random crops of this size (default: none)")
+    parser.add_argument("--data", default="synthetic", help="synthetic, sceneflow, kitti2012, kitti2015, "
+                                                            "middlebury2014, middlebury2003 or folder")
+    parser.add_argument("--data-root", type=pathlib.Path, help="dataset folder (real data)")
+    parser.add_argument("--synthetic-fraction", type=float, default=0.0,
+                        help="with real --data: share of steps on generated scenes (at the crop size), the rest "
+                             "on the real pairs, each scaled (--scale-range) and photometrically changed per view")
+    parser.add_argument("--scale-range", default="1-1", metavar="MIN-MAX",
+                        help="with --synthetic-fraction: real pairs resized by a log-uniform factor in this range")
+    parser.add_argument("--synthetic-size", default="160x320", metavar="HxW", help="generated image size")
+    parser.add_argument("--synthetic-max-disparity", type=float, default=None,
+                        help="largest generated disparity (default: 0.9 x --max-disparity)")
+    parser.add_argument("--synthetic-surfaces", default="", metavar="MIN-MAX",
+                        help="foreground surfaces per generated scene (default: the generator's 5-30)")
+    parser.add_argument("--synthetic-textures", default="", metavar="KIND,KIND,...",
+                        help="texture kinds drawn uniformly, repeats weight them (default: the generator's "
+                             "noise,noise,stripes,checkers,flat,natural,natural)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1, help="data loader processes (generation runs there)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                        help="autocast with fp32 master weights; auto = fp16 on CUDA, bf16 on CPUs "
+                             "with native bf16, else fp32")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--freeze-bn-after", type=int, default=None, metavar="STEP",
+                        help="from this step on, batch norm uses and no longer updates its running statistics, "
+                             "exactly as at inference (default 2000; with --finetune or --init-from: from the start; "
+                             "-1 = never). "
+                             "With one scene per step the batch statistics carry scene-level facts (the mean "
+                             "disparity entering refinement) that inference does not have")
+    parser.add_argument("--checkpoint-every", type=int, default=500)
+    parser.add_argument("--validate-every", type=int, default=500)
+    parser.add_argument("--log-every", type=int, default=50, help="steps per CSV row (mean loss)")
+    parser.add_argument("--validation-size", type=int, default=8, help="fixed synthetic validation scenes")
+    parser.add_argument("--validate-on", default="synthetic", metavar="synthetic|FOLDER",
+                        help="validation scenes: the generator's fixed split, or a folder of benchmark scenes "
+                             "laid out as ../shared/data/stereo (for choosing among runs; never trained on)")
+    parser.add_argument("--reinit-refinement", action="store_true",
+                        help="with --finetune: start the refinement networks afresh (their batch norm frozen, "
+                             "i.e. a learnt affine map with no scene statistics)")
+    parser.add_argument("--resume", type=pathlib.Path, help="train_state.pt to continue from exactly")
+    parser.add_argument("--finetune", type=pathlib.Path, help="model checkpoint to start from (fresh optimiser)")
+    parser.add_argument("--init-from", type=pathlib.Path, metavar="CHECKPOINT",
+                        help="start from another variant's checkpoint: every layer both variants share is copied "
+                             "(see initialise_from_other_variant); the rest starts fresh")
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--report-rank-checksums", action="store_true",
+                        help="at the end, write every rank's weight checksum to rank_checksums.txt (DDP check)")
+    return parser
+
+
+class ResumableDistributedSampler(Sampler):
+    """Endless indices from torch's DistributedSampler, epoch after epoch, starting at any sample
+    position, so a resumed run continues with exactly the samples it would have seen."""
+
+    def __init__(self, dataset: Dataset, *, rank: int, world: int, seed: int, shuffle: bool, start: int) -> None:
+        self.inner = DistributedSampler(dataset, num_replicas=world, rank=rank, shuffle=shuffle, seed=seed,
+                                        drop_last=True)
+        self.start = start
+
+    def __iter__(self):
+        per_epoch = len(self.inner)
+        epoch, offset = divmod(self.start, per_epoch)
+        while True:
+            self.inner.set_epoch(epoch)
+            indices = list(self.inner)
+            yield from indices[offset:]
+            epoch, offset = epoch + 1, 0
+
+    def __len__(self) -> int:
+        return sys.maxsize
+
+
+@dataclasses.dataclass
+class Runtime:
+    rank: int
+    world: int
+    device: torch.device
+    distributed: bool
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_runtime() -> Runtime:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    cuda = torch.cuda.is_available()
+    device = torch.device(f"cuda:{local_rank}" if cuda else "cpu")
+    if cuda:
+        torch.cuda.set_device(device)
+    if world > 1:
+        dist.init_process_group(backend="nccl" if cuda else "gloo")
+    return Runtime(rank=rank, world=world, device=device, distributed=world > 1)
+
+
+def make_dataset(args, config: StereoNetConfig) -> Dataset:
+    if args.data == "synthetic":
+        height, width = (int(v) for v in args.synthetic_size.split("x"))
+        scene = SceneConfig(height=height, width=width,
+                            max_disparity=args.synthetic_max_disparity or 0.9 * config.max_disparity)
+        if args.synthetic_surfaces:
+            low, high = (int(v) for v in args.synthetic_surfaces.split("-"))
+            if not 0 <= low <= high:
+                raise TrainingError(f"--synthetic-surfaces {args.synthetic_surfaces}: expected MIN-MAX with 0 <= MIN <= MAX")
+            scene = dataclasses.replace(scene, min_surfaces=low, max_surfaces=high)
+        if args.synthetic_textures:
+            kinds = tuple(args.synthetic_textures.split(","))
+            unknown = set(kinds) - set(TEXTURE_KINDS)
+            if unknown:
+                raise TrainingError(f"--synthetic-textures: unknown kinds {sorted(unknown)}; known: {', '.join(TEXTURE_KINDS)}")
+            scene = dataclasses.replace(scene, texture_kinds=kinds)
+        return SyntheticStereo(length=10_000_000, seed=args.seed, config=scene)
+    from stereonet_ros.data.readers import open_dataset
+    if args.data_root is None:
+        raise TrainingError(f"--data {args.data} needs --data-root")
+    real = open_dataset(args.data, args.data_root)
+    if not args.synthetic_fraction and args.scale_range == "1-1":
+        return real
+    crop = tuple(int(v) for v in args.crop.split("x")) if args.crop else (0, 0)
+    synthetic = None
+    if args.synthetic_fraction:
+        height, width = crop if args.crop else (int(v) for v in args.synthetic_size.split("x"))
+        synthetic = make_dataset(argparse.Namespace(**{**vars(args), "data": "synthetic",
+                                                       "synthetic_size": f"{height}x{width}"}), config)
+    low, high = (float(v) for v in args.scale_range.split("-"))
+    return MixedStereo(real=real, synthetic=synthetic, real_fraction=1.0 - args.synthetic_fraction, seed=args.seed,
+                       scale_range=(low, high), min_size=crop)
+
+
+def make_optimizer(args, model: torch.nn.Module):
+    """The paper's RMSProp with exponential decay, or AdamW with a one-cycle schedule."""
+    if args.optimizer == "adamw":
+        optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    else:
+        optimizer = torch.optim.RMSprop(model.parameters(), lr=args.lr)
+    if args.schedule == "onecycle":
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=args.lr, total_steps=args.steps + 1,
+                                                        pct_start=0.05)
+    else:
+        scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=0.5 ** (1.0 / args.lr_half_life))
+    return optimizer, scheduler
+
+
+def reinitialise_refinement(model: StereoNet) -> None:
+    """Fresh refinement networks: new weights, and batch norm at its initial running statistics
+    (mean 0, variance 1), which the trainer then keeps frozen, so each acts as a learnt affine map."""
+    torch.manual_seed(12345)
+    for refinement in model.refinements:
+        for module in refinement.modules():
+            if hasattr(module, "reset_parameters"):
+                module.reset_parameters()
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.reset_running_stats()
+
+
+def random_crop(batch: dict, crop: str, generator: torch.Generator) -> dict:
+    height, width = (int(v) for v in crop.split("x"))
+    full_h, full_w = batch["left"].shape[-2:]
+    if height > full_h or width > full_w:
+        raise TrainingError(f"--crop {crop} is larger than the images ({full_w}x{full_h})")
+    y = int(torch.randint(0, full_h - height + 1, (1,), generator=generator))
+    x = int(torch.randint(0, full_w - width + 1, (1,), generator=generator))
+    return {key: value[..., y:y + height, x:x + width] if torch.is_tensor(value) and value.dim() >= 3 else value
+            for key, value in batch.items()}
+
+
+def pad_batch(left: torch.Tensor, right: torch.Tensor, target: torch.Tensor, factor: int):
+    """Images padded by edge replication, ground truth with NaN (unknown: the loss ignores it)."""
+    return (pad_to_multiple(left, factor), pad_to_multiple(right, factor),
+            pad_to_multiple(target, factor, value=float("nan")))
+
+
+def initialise_from_other_variant(model: StereoNet, source_config: StereoNetConfig,
+                                  source_state: dict[str, torch.Tensor]) -> list[str]:
+    """Copy into ``model`` the layers it shares with a trained network of another variant.
+
+    The feature network's first min(K, K') downsampling convolutions, its residual blocks and
+    output, and the whole cost filter have the same shapes in every variant. Refinement networks
+    are matched from the finest scale up (the full-resolution one to the full-resolution one);
+    a target with more levels than the source reuses the source's coarsest for its extra ones.
+    Returns the names of the target tensors left at their fresh initialisation.
+    """
+    if source_config.channels != model.config.channels or source_config.in_channels != model.config.in_channels:
+        raise TrainingError(f"--init-from: channels {source_config.channels}/{source_config.in_channels} differ from "
+                         f"{model.config.channels}/{model.config.in_channels}; no layer can be shared")
+    source_levels, target_levels = source_config.refinement_levels, model.config.refinement_levels
+
+    def source_name(name: str) -> str | None:
+        parts = name.split(".")
+        if parts[0] == "features" and parts[1] == "downsample":
+            return name if int(parts[2]) < source_config.k else None
+        if parts[0] == "refinements":
+            if source_levels == 0:
+                return None
+            from_finest = target_levels - 1 - int(parts[1])
+            parts[1] = str(max(source_levels - 1 - from_finest, 0))
+            return ".".join(parts)
+        return name
+
+    state = model.state_dict()
+    fresh = []
+    for name, tensor in state.items():
+        origin = source_name(name)
+        if origin is not None and origin in source_state and source_state[origin].shape == tensor.shape:
+            state[name] = source_state[origin].clone()
+        else:
+            fresh.append(name)
+    model.load_state_dict(state)
+    return fresh
+
+
+def set_training_mode(model: torch.nn.Module, *, frozen_batchnorm: bool) -> None:
+    """Training mode, with every batch norm in inference mode when ``frozen_batchnorm``: it then
+    normalises with its running statistics and stops updating them, while its scale and shift still
+    learn. A network trained on batch statistics of one scene learns to rely on them (in the
+    refinement, they remove the scene's mean disparity); at inference they are replaced by running
+    averages, and the refined disparity drifts by several pixels. Training the last steps under the
+    inference normalisation removes that mismatch."""
+    model.train()
+    if frozen_batchnorm:
+        for module in model.modules():
+            if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+                module.eval()
+
+
+def batchnorm_frozen_at(args, step: int) -> bool:
+    """Whether step ``step`` (0-based, the one about to run) trains with frozen batch norm."""
+    start = args.freeze_bn_after
+    if start is None:  # a fine-tuned model's running statistics are already right
+        start = 0 if args.finetune or args.init_from else 2000
+    return start >= 0 and step >= start
+
+
+def autocast_dtype(args, device: torch.device):
+    # auto: the inference rule (bf16 only where the CPU has it natively: emulated bf16 is many
+    # times slower than fp32, measured on an AVX2-only EPYC).
+    precision = resolve_precision(args.precision, device)
+    if precision == "fp16" and device.type != "cuda":
+        raise TrainingError("--precision fp16 needs CUDA; use bf16 on the CPU")
+    return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
+
+
+@torch.no_grad()
+def validate(model: StereoNet, dataset: Dataset, device: torch.device, dtype, max_disparity: float) -> list[float]:
+    """Per-level EPE (px), coarse first, each level upsampled to full size, averaged over the
+    validation scenes (pixels with ground truth <= D). The last entry is the network's output."""
+    from stereonet_ros.core.model import upsample_disparity
+    model.eval()
+    errors = []
+    for index in range(len(dataset)):
+        sample = dataset[index]
+        left, right, target = pad_batch(sample["left"][None], sample["right"][None], sample["disparity"][None],
+                                        model.config.downsample_factor)
+        with _autocast(device, dtype):
+            levels = model(left.to(device), right.to(device))["disparities"]
+        target = target.to(device)
+        mask = valid_ground_truth(target, max_disparity)
+        errors.append([(upsample_disparity(level.float(), tuple(target.shape[-2:])) - target).abs()[mask].mean().item()
+                       for level in levels])
+    model.train()
+    return [float(sum(column) / len(column)) for column in zip(*errors)]
+
+
+def make_validation(args, dataset: Dataset) -> Dataset:
+    if args.validate_on == "synthetic":
+        config = getattr(dataset, "config", None) or SceneConfig()
+        return SyntheticStereo(length=args.validation_size, seed=VALIDATION_SEED, config=config, augment=False)
+    from stereonet_ros.data.readers import BenchmarkDataset, read_shared_benchmarks
+    return BenchmarkDataset(list(read_shared_benchmarks(pathlib.Path(args.validate_on))))
+
+
+def _autocast(device: torch.device, dtype):
+    return torch.autocast(device_type=device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    runtime = setup_runtime()
+    try:
+        Trainer(args, runtime).run()
+    except TrainingError as error:
+        print(f"stereonet_train: error: {error}", file=sys.stderr)
+        return 2
+    finally:
+        if runtime.distributed:
+            dist.destroy_process_group()
+    return 0
+
+
+class Trainer:
+    """One training run: model, optimiser, schedule and data, resumable exactly at any checkpoint."""
+
+    def __init__(self, args, runtime: Runtime) -> None:
+        self.args, self.runtime = args, runtime
+        levels = args.k if args.refinement_levels is None else args.refinement_levels
+        self.config = StereoNetConfig(k=args.k, refinement_levels=levels, max_disparity=args.max_disparity,
+                                      channels=args.channels)
+        torch.manual_seed(args.seed)  # identical initial weights on every rank
+        self.model = StereoNet(self.config).to(runtime.device)
+        self._initial_weights()
+        if runtime.device.type == "cuda":
+            self.model = self.model.to(memory_format=torch.channels_last)
+        self.optimizer, self.scheduler = make_optimizer(args, self.model)
+        self.dtype = autocast_dtype(args, runtime.device)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.dtype == torch.float16)
+        self.step = 0
+        self.crop_generator = torch.Generator().manual_seed(args.seed * 1000 + runtime.rank)
+        if args.resume:
+            self._resume(args.resume)
+        self.network = torch.nn.parallel.DistributedDataParallel(self.model) if runtime.distributed else self.model
+        self.dataset = make_dataset(args, self.config)
+        self.validation = make_validation(args, self.dataset)
+        args.out.mkdir(parents=True, exist_ok=True)
+        self.log = _Log(args.out, enabled=runtime.is_main, resume=bool(args.resume))
+
+    def _initial_weights(self) -> None:
+        args = self.args
+        if args.finetune and args.init_from:
+            raise TrainingError("give --finetune (same variant) or --init-from (another variant), not both")
+        if args.finetune:
+            checkpoint = load_checkpoint(args.finetune, expected={"k": self.config.k, "channels": self.config.channels,
+                                                                  "refinement_levels": self.config.refinement_levels})
+            self.model.load_state_dict(checkpoint.state_dict)
+        if args.init_from:
+            source = load_checkpoint(args.init_from)
+            fresh = initialise_from_other_variant(self.model, source.config, source.state_dict)
+            if self.runtime.is_main:
+                print(f"stereonet_train: initialised from {args.init_from} ({source.config.variant_name}); "
+                      f"fresh: {', '.join(sorted({n.rsplit('.', 1)[0] for n in fresh})) or 'nothing'}", flush=True)
+        if args.reinit_refinement:
+            reinitialise_refinement(self.model)
+
+    def _resume(self, path: pathlib.Path) -> None:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        if state.get("format") != STATE_FORMAT:
+            raise TrainingError(f"{path} is not a stereonet_train state file")
+        if StereoNetConfig.from_dict(state["config"]) != self.config:
+            raise TrainingError(f"--resume state has config {state['config']}, the command asks for "
+                                f"{self.config.to_dict()}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        self.step = int(state["step"])
+        torch.set_rng_state(state["torch_rng"])
+        crops = state["crop_rng"]
+        self.crop_generator.set_state(crops[self.runtime.rank] if self.runtime.rank < len(crops) else crops[0])
+
+    def run(self) -> None:
+        args, runtime = self.args, self.runtime
+        sampler = ResumableDistributedSampler(self.dataset, rank=runtime.rank, world=runtime.world, seed=args.seed,
+                                              shuffle=not isinstance(self.dataset, (SyntheticStereo, MixedStereo)),
+                                              start=self.step * args.batch_size)
+        loader = DataLoader(self.dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers,
+                            persistent_workers=args.workers > 0, prefetch_factor=4 if args.workers > 0 else None)
+        if runtime.is_main:
+            print(f"stereonet_train: {self.config.variant_name} ({sum(p.numel() for p in self.model.parameters())} "
+                  f"params), {runtime.world} process(es) on {runtime.device}, autocast {self.dtype}, data {args.data}, "
+                  f"start step {self.step}, target {args.steps}", flush=True)
+        started, self.last_report, losses = time.monotonic(), 0.0, []
+        batches = iter(loader)
+        while self.step < args.steps:
+            loss = self.train_step(next(batches))
+            losses.append(loss)
+            elapsed = time.monotonic() - started
+            out_of_time = bool(args.time_limit and elapsed > args.time_limit * 60)
+            self._report(loss, losses, elapsed, out_of_time)
+            if self.step % args.checkpoint_every == 0 or self.step == args.steps or out_of_time:
+                self.checkpoint()
+            stop = torch.tensor([1.0 if out_of_time else 0.0])
+            if runtime.distributed:
+                dist.all_reduce(stop)  # every rank stops at the same step
+            if float(stop) > 0:
+                break
+        if args.report_rank_checksums:
+            _report_checksums(args.out, self.model, runtime)
+        self.log.close()
+
+    def train_step(self, batch: dict) -> float:
+        """One optimisation step on a loader batch (both views where the source has both); returns the loss."""
+        args, device = self.args, self.runtime.device
+        set_training_mode(self.model, frozen_batchnorm=batchnorm_frozen_at(args, self.step))
+        if args.crop:
+            batch = random_crop(batch, args.crop, self.crop_generator)
+        parts = [batch] if args.no_both_views or "disparity_right" not in batch else [batch, swap_and_flip(batch)]
+        left, right, target = (torch.cat([p[key] for p in parts]) for key in ("left", "right", "disparity"))
+        left, right, target = pad_batch(left, right, target, self.config.downsample_factor)
+        left, right, target = (t.to(device, non_blocking=True) for t in (left, right, target))
+        if device.type == "cuda":
+            left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
+        with _autocast(device, self.dtype):
+            output = self.network(left, right)
+        loss = hierarchical_loss(output["disparities"], target, max_disparity=self.config.max_disparity)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        self.step += 1
+        return loss.item()
+
+    def _report(self, loss: float, losses: list[float], elapsed: float, out_of_time: bool) -> None:
+        """Validation, the CSV row and the progress line, on rank 0, when they are due."""
+        args, step = self.args, self.step
+        if not self.runtime.is_main:
+            return
+        level_epes = None
+        if step % args.validate_every == 0 or step == args.steps or out_of_time:
+            level_epes = validate(self.model, self.validation, self.runtime.device, self.dtype,
+                                  self.config.max_disparity)
+        lr = self.scheduler.get_last_lr()[0]
+        if step % args.log_every == 0 or level_epes is not None:
+            self.log.write(step, sum(losses) / len(losses), lr, level_epes[-1] if level_epes else None, elapsed,
+                           level_epes)
+            losses.clear()
+        if not args.no_progress and (elapsed - self.last_report > 10 or level_epes is not None):
+            self.last_report = elapsed
+            rate = f" {step / elapsed:.2f} steps/s" if not args.resume else ""
+            validation = (f" val EPE {level_epes[-1]:.3f} px (levels {' '.join(f'{e:.2f}' for e in level_epes)})"
+                          if level_epes else "")
+            print(f"step {step}/{args.steps} loss {loss:.3f} lr {lr:.2e}{validation}{rate} {elapsed / 60:.1f} min",
+                  flush=True)
+
+    def checkpoint(self) -> None:
+        """train_state.pt (everything to resume exactly) and model.pt (a checkpoint for the node),
+        each written atomically."""
+        runtime, args = self.runtime, self.args
+        crop_states = [self.crop_generator.get_state()]
+        if runtime.distributed:
+            gathered = [torch.empty_like(crop_states[0]) for _ in range(runtime.world)]
+            dist.all_gather(gathered, crop_states[0])
+            crop_states = gathered
+        if not runtime.is_main:
+            return
+        state = {"format": STATE_FORMAT, "config": self.config.to_dict(), "model": self.model.state_dict(),
+                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                 "scaler": self.scaler.state_dict(), "step": self.step, "torch_rng": torch.get_rng_state(),
+                 "crop_rng": crop_states, "args": _plain_args(args)}
+        temporary = args.out / "train_state.pt.tmp"
+        torch.save(state, temporary)
+        os.replace(temporary, args.out / "train_state.pt")
+        data = args.data if args.data != "synthetic" else f"stereonet_ros synthetic generator {args.synthetic_size}"
+        save_checkpoint(args.out / "model.pt", self.model, metadata={
+            "data": data, "iterations": self.step, "training_command": "stereonet_train " + " ".join(sys.argv[1:]),
+            "last_validation_epe_px": self.log.last_epe, "trainer_version": __version__})
+
+
+def _plain_args(args) -> dict:
+    return {key: str(value) if isinstance(value, pathlib.Path) else value for key, value in vars(args).items()}
+
+
+def _report_checksums(out: pathlib.Path, model: StereoNet, runtime: Runtime) -> None:
+    checksum = torch.tensor([sum(float(p.detach().double().sum()) for p in model.parameters()),
+                             sum(float((p.detach().double() ** 2).sum()) for p in model.parameters())],
+                            dtype=torch.float64)
+    gathered = [torch.empty_like(checksum) for _ in range(runtime.world)]
+    if runtime.distributed:
+        dist.all_gather(gathered, checksum)
+    else:
+        gathered = [checksum]
+    if runtime.is_main:
+        (out / "rank_checksums.txt").write_text("\n".join(f"{g[0].item():.17g} {g[1].item():.17g}" for g in gathered))
+
+
+class _Log:
+    """CSV log (and TensorBoard when installed), rank 0 only."""
+
+    def __init__(self, out: pathlib.Path, *, enabled: bool, resume: bool) -> None:
+        self.enabled, self.last_epe, self.writer, self.file = enabled, None, None, None
+        if not enabled:
+            return
+        path = out / "log.csv"
+        new = not (resume and path.exists())
+        self.file = open(path, "w" if new else "a", newline="")
+        self.csv = csv.writer(self.file)
+        if new:
+            self.csv.writerow(["step", "loss", "lr", "val_epe_px", "minutes", "val_level_epe_px"])
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            self.writer = SummaryWriter(str(out / "tensorboard"))
+        except Exception:  # tensorboard not installed: CSV only
+            self.writer = None
+
+    def write(self, step: int, loss: float, lr: float, epe: float | None, elapsed: float,
+              level_epes: list[float] | None = None) -> None:
+        if not self.enabled:
+            return
+        if epe is not None:
+            self.last_epe = epe
+        levels = "/".join(f"{e:.3f}" for e in level_epes) if level_epes else ""
+        self.csv.writerow([step, f"{loss:.5f}", f"{lr:.3e}", "" if epe is None else f"{epe:.4f}", f"{elapsed / 60:.2f}",
+                           levels])
+        self.file.flush()
+        if self.writer:
+            self.writer.add_scalar("loss", loss, step)
+            if epe is not None:
+                self.writer.add_scalar("val_epe", epe, step)
+
+    def close(self) -> None:
+        if self.file:
+            self.file.close()
+        if self.writer:
+            self.writer.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

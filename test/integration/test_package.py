@@ -1,0 +1,105 @@
+"""The package installs as ROS users expect: ament index entry, share/ files, and
+<prefix>/lib/stereonet_ros/<exe> for `ros2 run`, after a colcon-style build and after pip."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import sysconfig
+import xml.etree.ElementTree as ElementTree
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+
+def console_scripts() -> list[str]:
+    """Every console script setup.py declares (read from it, so a new tool is covered)."""
+    import ast
+    tree = ast.parse((REPO / "setup.py").read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "CONSOLE_SCRIPTS":
+            return list(ast.literal_eval(node.value))
+    raise AssertionError("CONSOLE_SCRIPTS not found in setup.py")
+
+
+EXECUTABLES = console_scripts()
+
+
+@pytest.fixture(scope="module")
+def source_copy(tmp_path_factory):
+    """A clean copy of the source tree, so builds never write into the checkout under test."""
+    target = tmp_path_factory.mktemp("src") / "stereonet_ros"
+    shutil.copytree(REPO, target, ignore=shutil.ignore_patterns(
+        ".venv", "build", "install", "log", "*.egg-info", "__pycache__", ".git", ".pytest_cache", ".hypothesis",
+        "demo_output"))
+    return target
+
+
+def site_packages(prefix: pathlib.Path) -> pathlib.Path:
+    relative = pathlib.Path(sysconfig.get_path("purelib")).relative_to(sysconfig.get_path("data"))
+    return prefix / relative
+
+
+def check_layout(prefix: pathlib.Path) -> None:
+    env = {**os.environ, "AMENT_PREFIX_PATH": str(prefix),
+           "PYTHONPATH": os.pathsep.join([str(site_packages(prefix)), os.environ.get("PYTHONPATH", "")])}
+    env.pop("PYTHONSAFEPATH", None)
+    script = ("from ament_index_python.packages import get_package_prefix, get_package_share_directory;"
+              "print(get_package_prefix('stereonet_ros')); print(get_package_share_directory('stereonet_ros'))")
+    found = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, cwd="/")
+    assert found.returncode == 0, found.stderr
+    package_prefix, share = found.stdout.split()
+    assert pathlib.Path(package_prefix) == prefix
+    assert (pathlib.Path(share) / "package.xml").is_file()
+    assert (pathlib.Path(share) / "config" / "stereonet.yaml").is_file()
+    for name in EXECUTABLES:
+        executable = prefix / "lib" / "stereonet_ros" / name
+        assert executable.is_file() and os.access(executable, os.X_OK), f"{executable} missing or not executable"
+        result = subprocess.run([str(executable), "--help"], env=env, capture_output=True, text=True, cwd="/",
+                                timeout=120)
+        assert result.returncode == 0, result.stderr
+        assert name in result.stdout
+    installed = subprocess.run([sys.executable, "-c", "import stereonet_ros, pathlib; p = pathlib.Path("
+                                "stereonet_ros.__file__).parent; print(p); "
+                                "assert (p / 'sample_data' / 'bedroom_chair_left.png').is_file()"],
+                               env=env, capture_output=True, text=True, cwd="/")
+    assert installed.returncode == 0, installed.stderr
+    assert pathlib.Path(installed.stdout.strip()).is_relative_to(prefix)
+
+
+def test_package_xml_declares_ros_dependencies():
+    root = ElementTree.parse(REPO / "package.xml").getroot()
+    assert root.get("format") == "3" and root.findtext("name") == "stereonet_ros"
+    assert root.find("export/build_type").text == "ament_python"
+    exec_deps = {e.text for e in root.findall("exec_depend")}
+    assert {"rclpy", "sensor_msgs", "stereo_msgs", "std_msgs", "python3-numpy", "python3-opencv",
+            "python3-torch"} <= exec_deps
+    assert "python3-pytest" in {e.text for e in root.findall("test_depend")}
+    assert (REPO / "resource" / "stereonet_ros").is_file()
+
+
+def test_pip_install_layout(source_copy, tmp_path):
+    prefix = tmp_path / "venv_prefix"
+    result = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--ignore-installed",
+                             "--no-warn-script-location", "--prefix", str(prefix), "."],
+                            cwd=source_copy, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert (prefix / "bin" / "stereonet_node").is_file()
+    check_layout(prefix)
+
+
+def test_colcon_style_install_layout(source_copy, tmp_path):
+    # What colcon's ament_python build runs: setup.py install with setup.cfg's install_scripts.
+    prefix = tmp_path / "install" / "stereonet_ros"
+    result = subprocess.run([sys.executable, "setup.py", "-q", "build", "--build-base", str(tmp_path / "build"),
+                             "install", "--prefix", str(prefix), "--record", str(tmp_path / "record.txt"),
+                             "--single-version-externally-managed"],
+                            cwd=source_copy, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr
+    # Under colcon the real console script (not the pip launcher) sits in lib/stereonet_ros.
+    node = (prefix / "lib" / "stereonet_ros" / "stereonet_node").read_text()
+    assert "load_entry_point" in node and "Launcher for" not in node
+    check_layout(prefix)

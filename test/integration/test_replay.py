@@ -1,0 +1,275 @@
+"""Offline replay on real bags written and read by rosbags; play into a running node."""
+
+from __future__ import annotations
+
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+from ros_helpers import BASELINE, CONSTANT_D, CONSTANT_DISPARITY, write_constant_checkpoint
+
+from stereonet_ros.bag import replay
+from stereonet_ros.bag.io import BagError, bag_reader, resolve_topics
+from stereonet_ros.bag.sample_bag import START_NS, write_bag
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+FX, CX0, CX1, CY = 80.0, 48.0, 45.0, 32.0
+CALIBRATION = {"fx": FX, "fy": FX, "cx_left": CX0, "cx_right": CX1, "cy": CY, "baseline": BASELINE}
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    return write_constant_checkpoint(tmp_path_factory.mktemp("w") / "const.pt", levels=3)  # the YAML default variant
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("pairs")
+    rng = np.random.default_rng(0)
+    result = []
+    for index in range(3):
+        left = rng.integers(0, 256, (64, 96), dtype=np.uint8)
+        paths = [folder / f"p{index}_left.png", folder / f"p{index}_right.png"]
+        cv2.imwrite(str(paths[0]), left)
+        cv2.imwrite(str(paths[1]), np.roll(left, -5, axis=1))
+        result.append((f"p{index}", *paths))
+    return result
+
+
+def make_bag(path, pairs, **kwargs):
+    kwargs.setdefault("frames", 5)
+    write_bag(path, pairs, CALIBRATION, **kwargs)
+    return path
+
+
+def read_bag(path):
+    """Topic -> list of (bag time, message) using rosbags."""
+    out = {}
+    with bag_reader(path) as reader:
+        for connection, timestamp, raw in reader.messages():
+            out.setdefault(connection.topic, []).append((timestamp, reader.deserialize(raw, connection.msgtype), raw))
+    return out
+
+
+def run_replay(*args):
+    return replay.main([str(a) for a in args] + ["--no-progress", "--no-compile"])
+
+
+@pytest.mark.parametrize("storage,compress", [("mcap", "none"), ("sqlite3", "none"), ("mcap", "jpeg"),
+                                              ("sqlite3", "png")])
+def test_replay_writes_every_output(tmp_path, pairs, weights, storage, compress):
+    source = make_bag(tmp_path / "in", pairs, storage=storage, compress=compress)
+    before = sorted((p.name, p.stat().st_size) for p in source.iterdir())
+    output = tmp_path / "out"
+    assert run_replay(source, output, "--weights", weights, "--storage", storage,
+                      "--params-file", REPO / "config" / "stereonet.yaml") == 0
+    assert sorted((p.name, p.stat().st_size) for p in source.iterdir()) == before  # input untouched
+    assert not list(tmp_path.glob(".out.partial-*"))
+    bag = read_bag(output)
+    assert set(bag) == {"/stereo/disparity", "/stereo/depth/image", "/stereo/depth/camera_info", "/stereo/confidence"}
+    stamps = [START_NS + int(i * 1e8) for i in range(5)]
+    for topic, messages in bag.items():
+        assert [t for t, _, _ in messages] == stamps, topic  # bag time = input stamp
+        assert [m.header.stamp.sec * 10 ** 9 + m.header.stamp.nanosec for _, m, _ in messages] == stamps
+        assert all(m.header.frame_id == "stereo_left_optical" for _, m, _ in messages)
+    disparity = bag["/stereo/disparity"][0][1]
+    assert disparity.f == pytest.approx(FX) and disparity.t == pytest.approx(BASELINE)
+    assert disparity.min_disparity == pytest.approx(-(CX0 - CX1))
+    assert disparity.max_disparity == pytest.approx(192 - (CX0 - CX1))  # the YAML's D
+    values = np.frombuffer(disparity.image.data, np.float32).reshape(64, 96)
+    # D = 192 from the YAML searches 24 candidates: zero cost gives the mean, 11.5 * 8 = 92 px.
+    np.testing.assert_allclose(values, 92.0 - (CX0 - CX1), atol=1e-3)
+    depth = np.frombuffer(bag["/stereo/depth/image"][0][1].data, np.float32).reshape(64, 96)
+    np.testing.assert_allclose(depth, FX * BASELINE / values, rtol=1e-5)
+
+
+def test_copy_inputs_and_rclpy_can_read_what_we_wrote(tmp_path, pairs, weights):
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import Image
+    from stereo_msgs.msg import DisparityImage
+
+    source = make_bag(tmp_path / "in", pairs, frames=2)
+    output = tmp_path / "out"
+    assert run_replay(source, output, "--weights", weights, "--copy-inputs", "--storage", "sqlite3") == 0
+    bag = read_bag(output)
+    assert len(bag["/stereo/left/image_rect"]) == 2 and len(bag["/stereo/right/camera_info"]) == 2
+    _, ours, raw = bag["/stereo/disparity"][0]
+    theirs = deserialize_message(bytes(raw), DisparityImage)
+    # Compare fields, not bytes: rclpy leaves padding bytes uninitialised.
+    assert (theirs.f, theirs.t, theirs.delta_d) == pytest.approx((ours.f, ours.t, ours.delta_d))
+    assert (theirs.image.width, theirs.image.height, theirs.image.encoding) == (96, 64, "32FC1")
+    assert bytes(theirs.image.data) == ours.image.data.tobytes()
+    assert theirs.valid_window.width == 96 and theirs.header.frame_id == ours.header.frame_id
+    depth = deserialize_message(bytes(bag["/stereo/depth/image"][0][2]), Image)
+    assert depth.encoding == "32FC1" and depth.step == 96 * 4
+
+
+def test_bag_without_camera_info_gives_disparity_only(tmp_path, pairs, weights, capsys):
+    source = make_bag(tmp_path / "in", pairs, frames=3, with_info=False)
+    assert run_replay(source, tmp_path / "out", "--weights", weights) == 0
+    bag = read_bag(tmp_path / "out")
+    assert len(bag["/stereo/disparity"]) == 3 and "/stereo/depth/image" not in bag
+    assert bag["/stereo/disparity"][0][1].f == 0.0
+    assert "no camera_info topic" in capsys.readouterr().err
+
+
+def test_existing_output_is_refused_unless_overwrite(tmp_path, pairs, weights, capsys):
+    source = make_bag(tmp_path / "in", pairs, frames=1)
+    output = tmp_path / "out"
+    output.mkdir()
+    (output / "precious.txt").write_text("keep")
+    assert run_replay(source, output, "--weights", weights) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    assert (output / "precious.txt").read_text() == "keep"
+    assert run_replay(source, output, "--weights", weights, "--overwrite") == 0
+    assert not (output / "precious.txt").exists() and len(read_bag(output)["/stereo/disparity"]) == 1
+    assert not list(tmp_path.glob(".out*"))
+
+
+def test_missing_topics_are_listed_with_a_suggestion(tmp_path, pairs, weights, capsys):
+    source = make_bag(tmp_path / "in", pairs, frames=1, namespace="/cam")
+    assert run_replay(source, tmp_path / "out", "--weights", weights, "--left-image", "/nope") == 2
+    err = capsys.readouterr().err
+    assert "topic /nope (--left-image) is not in the bag" in err
+    assert "image topics in the bag: /cam/left/image_rect, /cam/right/image_rect" in err
+    assert "try: --left-image /cam/left/image_rect" in err
+    assert not (tmp_path / "out").exists()
+    # Defaults find the node's names under any namespace.
+    topics = resolve_topics({"/cam/left/image_rect": "sensor_msgs/msg/Image",
+                             "/cam/right/image_rect": "sensor_msgs/msg/Image",
+                             "/cam/left/camera_info": "sensor_msgs/msg/CameraInfo",
+                             "/cam/right/camera_info": "sensor_msgs/msg/CameraInfo"})
+    assert topics.namespace == "/cam" and topics.output("disparity") == "/cam/disparity"
+    with pytest.raises(BagError, match="no topic ending in 'left/image_rect'"):
+        resolve_topics({"/x": "sensor_msgs/msg/Image"})
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_truncated_bag_fails_clearly_and_writes_nothing(tmp_path, pairs, weights, storage, capsys):
+    source = make_bag(tmp_path / "in", pairs, frames=5, storage=storage)
+    data = next(p for p in source.iterdir() if p.suffix in (".mcap", ".db3"))
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    before = data.read_bytes()
+    code = run_replay(source, tmp_path / "out", "--weights", weights)
+    assert code == 1
+    err = capsys.readouterr().err
+    assert "error:" in err and ("corrupt" in err or "cannot open bag" in err), err
+    assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
+    assert data.read_bytes() == before
+
+
+def test_wrong_weights_and_bad_params(tmp_path, pairs, weights, capsys):
+    source = make_bag(tmp_path / "in", pairs, frames=1)
+    assert run_replay(source, tmp_path / "out", "--weights", tmp_path / "none.pt") == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    params = tmp_path / "p.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    k: 4\n    refinement_levels: 1\n")
+    assert run_replay(source, tmp_path / "out", "--weights", weights, "--params-file", params) == 2
+    assert "k=3 but k=4 was requested" in capsys.readouterr().err
+
+
+def test_per_frame_problems_are_counted(tmp_path, weights, capsys):
+    rng = np.random.default_rng(1)
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a_left.png"), rng.integers(0, 256, (64, 96), dtype=np.uint8))
+    cv2.imwrite(str(folder / "a_right.png"), rng.integers(0, 256, (64, 80), dtype=np.uint8))  # size mismatch
+    source = write_bag(tmp_path / "in", [("a", folder / "a_left.png", folder / "a_right.png")], CALIBRATION, frames=2)
+    assert run_replay(tmp_path / "in", tmp_path / "out", "--weights", weights) == 0
+    out = capsys.readouterr().out
+    assert "pairs found: 2, processed: 0, skipped: 2" in out and "size_mismatch" in out
+    assert source == 2
+
+
+def test_interrupted_run_keeps_a_valid_partial_bag(tmp_path, weights):
+    rng = np.random.default_rng(2)
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    left = rng.integers(0, 256, (240, 320), dtype=np.uint8)
+    cv2.imwrite(str(folder / "a_left.png"), left)
+    cv2.imwrite(str(folder / "a_right.png"), np.roll(left, -4, axis=1))
+    slow = write_constant_checkpoint(tmp_path / "slow.pt", levels=3)
+    source = tmp_path / "in"
+    write_bag(source, [("a", folder / "a_left.png", folder / "a_right.png")], CALIBRATION, frames=400)
+    output = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "stereonet_ros.bag.replay", str(source), str(output),
+                                "--weights", str(slow), "--no-progress", "--no-compile"], cwd=REPO,
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".out.partial-*")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(3.0)
+    process.send_signal(signal.SIGINT)
+    log, _ = process.communicate(timeout=60)
+    assert process.returncode == 130, log
+    partial = tmp_path / "out.interrupted"
+    assert "INTERRUPTED: partial output bag" in log and partial.is_dir()
+    assert not output.exists() and not list(tmp_path.glob(".out.partial-*"))
+    disparities = read_bag(partial)["/stereo/disparity"]
+    assert 0 < len(disparities) < 400
+    stamps = [t for t, _, _ in disparities]
+    assert stamps == sorted(stamps)
+
+
+def test_play_into_running_node_gives_one_disparity_per_pair(tmp_path, pairs, weights):
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from ros_helpers import Collector, Spinner, stamp_ns, wait_until
+
+    from stereonet_ros.ros.node import StereoNetNode
+
+    source = make_bag(tmp_path / "in", pairs, frames=6, compress="png", namespace="/play")
+    context = Context()
+    rclpy.init(context=context)
+    node = StereoNetNode(context=context, parameter_overrides=[
+        Parameter("k", value=3), Parameter("refinement_levels", value=3), Parameter("weights", value=str(weights)),
+        Parameter("device", value="cpu"), Parameter("max_disparity", value=CONSTANT_D),
+        Parameter("compile", value=False)], namespace="/play")
+    peer = Node("play_peer", context=context)
+    out = Collector(peer, prefix="/play/")
+    spinner = Spinner(node, peer, context=context)
+    try:
+        assert wait_until(lambda: all(s.get_publisher_count() for s in out.subscriptions))
+        # 1 s between pairs: the node must see every pair even on a loaded machine (a pair arriving
+        # while the model is busy replaces the waiting one, by design).
+        played = subprocess.run([sys.executable, "-m", "stereonet_ros.ros.play", str(source), "--rate", "0.1"],
+                                cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert played.returncode == 0, played.stderr
+        assert "published 24 messages" in played.stderr
+        assert out.wait_for(6, timeout=30)
+        time.sleep(0.5)
+        stamps = [stamp_ns(m) for m in out.messages["disparity"]]
+        assert stamps == [START_NS + int(i * 1e8) for i in range(6)]
+        values = np.frombuffer(out.messages["disparity"][0].image.data, np.float32)
+        np.testing.assert_allclose(values, CONSTANT_DISPARITY - (CX0 - CX1), atol=1e-3)
+    finally:
+        spinner.stop()
+        node.stop()
+        node.destroy_node()
+        peer.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def test_make_sample_bag_command(tmp_path, capsys):
+    from stereonet_ros.bag import sample_bag as make_sample_bag
+    assert make_sample_bag.main([str(tmp_path / "bag"), "--frames", "2", "--compress", "jpeg"]) == 0
+    bag = read_bag(tmp_path / "bag")
+    assert len(bag["/stereo/left/image_rect/compressed"]) == 2 and len(bag["/stereo/right/camera_info"]) == 2
+    info = bag["/stereo/right/camera_info"][0][1]
+    assert info.p[3] == pytest.approx(-info.p[0] * 0.075)
+    assert make_sample_bag.main([str(tmp_path / "bag"), "--frames", "2"]) == 2  # exists
+
+
+def test_shipped_sample_bag_is_small_and_complete():
+    from stereonet_ros.tools.demo import SAMPLE_BAG
+    size = sum(p.stat().st_size for p in SAMPLE_BAG.iterdir())
+    assert size < 3_000_000
+    bag = read_bag(SAMPLE_BAG)
+    assert len(bag["/stereo/left/image_rect/compressed"]) == 6 and len(bag["/stereo/left/camera_info"]) == 6

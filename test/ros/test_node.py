@@ -1,0 +1,302 @@
+"""The node over real loopback DDS: fields, depth, sync, bad input, load, start-up."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from ros_helpers import (
+    BASELINE,
+    CONSTANT_D,
+    CONSTANT_DISPARITY,
+    CX_LEFT,
+    CX_RIGHT,
+    FX,
+    RELIABLE,
+    Collector,
+    Spinner,
+    make_image,
+    make_info,
+    stamp_ns,
+    wait_until,
+    write_constant_checkpoint,
+)
+from sensor_msgs.msg import CameraInfo, Image
+
+from stereonet_ros.ros.node import StereoNetNode
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return write_constant_checkpoint(tmp_path_factory.mktemp("weights") / "constant_k3_single.pt")
+
+
+@pytest.fixture
+def context():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+class Rig:
+    """A StereoNet node plus a test node that publishes inputs and collects outputs."""
+
+    def __init__(self, context, checkpoint, **params):
+        overrides = {"k": 3, "refinement_levels": 1, "max_disparity": CONSTANT_D, "weights": str(checkpoint),
+                     "device": "cpu", "qos_reliability": "reliable", "qos_depth": 10, "compile": False, **params}
+        self.node = StereoNetNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+        self.peer = Node("test_peer", context=context)
+        qos = RELIABLE
+        self.pubs = {name: self.peer.create_publisher(kind, name, qos) for name, kind in
+                     (("left/image_rect", Image), ("right/image_rect", Image),
+                      ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
+        self.out = Collector(self.peer)
+        self.spinner = Spinner(self.node, self.peer, context=context)
+        assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in self.pubs.values())
+                          and self.node.pub_disparity.get_subscription_count() > 0), "discovery failed"
+
+    def send(self, stamp, *, right_stamp=None, info=True, left=None, right=None, infos=None, **image_kwargs):
+        right_stamp = stamp if right_stamp is None else right_stamp
+        if info:
+            left_info, right_info = infos or (make_info(stamp, side="left"), make_info(right_stamp, side="right"))
+            self.pubs["left/camera_info"].publish(left_info)
+            self.pubs["right/camera_info"].publish(right_info)
+        self.pubs["left/image_rect"].publish(left or make_image(stamp, seed=1, **image_kwargs))
+        self.pubs["right/image_rect"].publish(right or make_image(right_stamp, seed=2, frame_id="right_optical",
+                                                                  **image_kwargs))
+
+    def close(self):
+        self.spinner.stop()
+        self.node.stop()
+        self.node.destroy_node()
+        self.peer.destroy_node()
+
+
+@pytest.fixture
+def rig_factory(context, checkpoint):
+    rigs = []
+
+    def make(**params):
+        rigs.append(Rig(context, checkpoint, **params))
+        return rigs[-1]
+    yield make
+    for rig in rigs:
+        rig.close()
+
+
+def test_outputs_carry_every_field(rig_factory):
+    rig = rig_factory()
+    stamp = 1_700_000_000_123_456_789
+    rig.send(stamp)
+    assert rig.out.wait_for(1, "disparity") and rig.out.wait_for(1, "depth/image")
+    assert rig.out.wait_for(1, "confidence") and rig.out.wait_for(1, "depth/camera_info")
+    disparity = rig.out.messages["disparity"][0]
+    offset = CX_LEFT - CX_RIGHT
+    assert stamp_ns(disparity) == stamp and disparity.header.frame_id == "left_optical"
+    assert disparity.f == pytest.approx(FX) and disparity.t == pytest.approx(BASELINE)
+    assert disparity.min_disparity == pytest.approx(-offset)
+    assert disparity.max_disparity == pytest.approx(CONSTANT_D - offset)
+    assert disparity.delta_d == pytest.approx(0.25)
+    window = disparity.valid_window
+    assert (window.x_offset, window.y_offset, window.width, window.height) == (0, 0, 96, 64)
+    image = disparity.image
+    assert (image.encoding, image.width, image.height, image.step) == ("32FC1", 96, 64, 96 * 4)
+    assert stamp_ns(image) == stamp
+    values = np.frombuffer(image.data, dtype=np.float32).reshape(64, 96)
+    np.testing.assert_allclose(values, CONSTANT_DISPARITY - offset, atol=1e-3)
+
+    depth_msg = rig.out.messages["depth/image"][0]
+    assert depth_msg.encoding == "32FC1" and stamp_ns(depth_msg) == stamp
+    depth = np.frombuffer(depth_msg.data, dtype=np.float32).reshape(64, 96)
+    np.testing.assert_allclose(depth, FX * BASELINE / values, rtol=1e-5)
+    info = rig.out.messages["depth/camera_info"][0]
+    assert stamp_ns(info) == stamp and info.header.frame_id == "left_optical"
+    assert list(info.p) == list(make_info(stamp, side="left").p)
+    confidence_msg = rig.out.messages["confidence"][0]
+    confidence = np.frombuffer(confidence_msg.data, dtype=np.float32)
+    assert stamp_ns(confidence_msg) == stamp and confidence.min() >= 0 and confidence.max() <= 1
+    assert rig.node.status()["frames"] == 1
+
+
+def test_exact_sync_pairs_only_equal_stamps(rig_factory):
+    rig = rig_factory()
+    rig.send(10_000_000_000, right_stamp=10_005_000_000)  # 5 ms apart: no pair when exact
+    rig.send(11_000_000_000)
+    assert rig.out.wait_for(1)
+    time.sleep(0.3)
+    assert [stamp_ns(m) for m in rig.out.messages["disparity"]] == [11_000_000_000]
+
+
+def test_approximate_sync_pairs_within_slop(rig_factory):
+    rig = rig_factory(sync="approximate", slop=0.01)
+    rig.send(20_000_000_000, right_stamp=20_004_000_000)   # 4 ms: pairs, output carries the left stamp
+    assert rig.out.wait_for(1)
+    rig.send(21_000_000_000, right_stamp=21_050_000_000)   # 50 ms: beyond slop, no pair
+    rig.send(22_000_000_000)
+    assert rig.out.wait_for(2)
+    time.sleep(0.3)
+    assert [stamp_ns(m) for m in rig.out.messages["disparity"]] == [20_000_000_000, 22_000_000_000]
+
+
+def test_bad_inputs_are_reported_and_the_next_good_pair_processed(rig_factory):
+    rig = rig_factory()
+    cases = [
+        ("bad_image", lambda s: dict(left=make_image(s, encoding="yuv422"), right=make_image(s, encoding="yuv422"))),
+        ("size_mismatch", lambda s: dict(right=make_image(s, width=80))),
+        ("camera_info", lambda s: dict(infos=(make_info(s, side="left"), make_info(s, side="right", baseline=0.0)))),
+        ("camera_info", lambda s: dict(infos=(make_info(s, side="left", width=640),
+                                              make_info(s, side="right", width=640)))),
+    ]
+    for index, (kind, make_case) in enumerate(cases):
+        stamp = (30 + index) * 1_000_000_000
+        before = rig.node.status()["errors"].get(kind, 0)
+        rig.send(stamp, **make_case(stamp))
+        assert wait_until(lambda: rig.node.status()["errors"].get(kind, 0) > before), kind
+        rig.send(stamp + 500_000_000)  # then a good pair
+        assert wait_until(lambda: rig.out.count("depth/image") >= index + 1), f"no depth after {kind}"
+    # Bad calibration: disparity still published in pixels, marked f = t = 0, never a depth.
+    unknown_scale = [m for m in rig.out.messages["disparity"] if m.f == 0.0 and m.t == 0.0]
+    assert len(unknown_scale) == 2
+    assert len(rig.out.messages["depth/image"]) == len(cases)
+
+
+def test_waits_for_missing_camera_info_then_processes(rig_factory):
+    rig = rig_factory()
+    rig.send(40_000_000_000, info=False)
+    assert wait_until(lambda: rig.node.status()["errors"].get("missing_camera_info", 0) > 0)
+    assert rig.out.count() == 0
+    rig.pubs["left/camera_info"].publish(make_info(40_000_000_000, side="left"))
+    rig.pubs["right/camera_info"].publish(make_info(40_000_000_000, side="right"))
+    assert rig.out.wait_for(1)
+    # Later pairs reuse the latched calibration.
+    rig.send(41_000_000_000, info=False)
+    assert rig.out.wait_for(2)
+
+
+def test_runtime_parameter_policy(rig_factory):
+    rig = rig_factory()
+    refused = rig.node.set_parameters([Parameter("k", value=4)])[0]
+    assert not refused.successful and "restart the node" in refused.reason
+    accepted = rig.node.set_parameters([Parameter("max_depth", value=3.0)])[0]
+    assert accepted.successful and rig.node.params["max_depth"] == 3.0
+    rig.send(50_000_000_000)
+    assert rig.out.wait_for(1, "depth/image")
+    depth = np.frombuffer(rig.out.messages["depth/image"][0].data, dtype=np.float32)
+    expected = FX * BASELINE / (CONSTANT_DISPARITY - (CX_LEFT - CX_RIGHT))  # ~2.0 m, inside the limit
+    assert np.nanmax(depth) == pytest.approx(expected, rel=1e-4)
+    rig.node.set_parameters([Parameter("max_depth", value=1.0)])
+    rig.send(51_000_000_000)
+    assert rig.out.wait_for(2, "depth/image")
+    assert np.isnan(np.frombuffer(rig.out.messages["depth/image"][1].data, dtype=np.float32)).all()
+
+
+def test_load_keeps_newest_and_counts_drops(rig_factory):
+    rig = rig_factory()
+    sent = []
+    start = time.monotonic()
+    stamp = 60_000_000_000
+    while time.monotonic() - start < 3.0:
+        # 320x240 frames at ~100 Hz: faster than this small model runs on two cores.
+        rig.send(stamp, width=320, height=240,
+                 infos=(make_info(stamp, side="left", width=320, height=240),
+                        make_info(stamp, side="right", width=320, height=240)))
+        sent.append(stamp)
+        stamp += 10_000_000
+        time.sleep(0.01)
+    assert rig.out.wait_for(1)
+    time.sleep(1.0)
+    status = rig.node.status()
+    received = [stamp_ns(m) for m in rig.out.messages["disparity"]]
+    assert status["dropped_stale"] > 0, status
+    assert len(received) < len(sent)
+    assert received == sorted(received)
+    # The last output is one of the newest frames, not a frame from a growing backlog.
+    assert received[-1] >= sent[-5]
+
+
+def run_node(args, timeout=60, env_extra=None):
+    env = {**os.environ, **(env_extra or {})}
+    return subprocess.Popen([sys.executable, "-m", "stereonet_ros.ros.node", *args], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_entry_point_with_params_file_across_processes(tmp_path, context):
+    weights = write_constant_checkpoint(tmp_path / "k3_l2.pt", levels=2)
+    params = tmp_path / "params.yaml"
+    params.write_text(f"/**:\n  ros__parameters:\n    k: 3\n    refinement_levels: 2\n    max_disparity: {CONSTANT_D}\n"
+                      f"    weights: {weights}\n    device: cpu\n    qos_reliability: reliable\n    compile: false\n")
+    process = run_node(["--ros-args", "--params-file", str(params), "-r", "__ns:=/cam"])
+    peer = Node("cross_process_peer", context=context)
+    try:
+        pubs = {name: peer.create_publisher(kind, f"/cam/{name}", RELIABLE) for name, kind in
+                (("left/image_rect", Image), ("right/image_rect", Image),
+                 ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
+        out = Collector(peer, prefix="/cam/")
+        spinner = Spinner(peer, context=context)
+        try:
+            assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in pubs.values())
+                              and all(s.get_publisher_count() > 0 for s in out.subscriptions), timeout=60)
+            for index in range(3):
+                # One pair at a time: a pair arriving while the model is busy would (by design)
+                # replace the waiting one, and this test is about pairing across processes.
+                stamp = (70 + index) * 1_000_000_000
+                pubs["left/camera_info"].publish(make_info(stamp, side="left"))
+                pubs["right/camera_info"].publish(make_info(stamp, side="right"))
+                pubs["left/image_rect"].publish(make_image(stamp))
+                pubs["right/image_rect"].publish(make_image(stamp, seed=3))
+                assert out.wait_for(index + 1, timeout=60), f"no output for pair {index}"
+            assert [stamp_ns(m) for m in out.messages["disparity"]] == [70_000_000_000, 71_000_000_000, 72_000_000_000]
+            assert out.messages["disparity"][0].t == pytest.approx(BASELINE)
+        finally:
+            spinner.stop()
+    finally:
+        peer.destroy_node()
+        process.send_signal(2)  # SIGINT: clean shutdown, no hang
+        output, _ = process.communicate(timeout=20)
+    assert process.returncode == 0, output
+    assert "StereoNet k3_l2 (K=3, refinement_levels=2" in output
+
+
+@pytest.mark.parametrize("yaml_line,message", [
+    ("k: 5", "k"),
+    ("precision: fp64", "precision"),
+    ("device: gpu", "device"),
+    ("refinement_levels: 4", "refinement_levels=4 exceeds k=3"),
+])
+def test_invalid_yaml_value_fails_start_up(tmp_path, yaml_line, message):
+    params = tmp_path / "bad.yaml"
+    params.write_text(f"/**:\n  ros__parameters:\n    {yaml_line}\n")
+    process = run_node(["--ros-args", "--params-file", str(params)])
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode != 0
+    assert "start-up failed" in output and message in output, output
+
+
+def test_mismatched_weights_fail_start_up_naming_both(tmp_path, checkpoint):
+    process = run_node(["--ros-args", "-p", "k:=4", "-p", "refinement_levels:=1", "-p", f"weights:={checkpoint}",
+                        "-p", "device:=cpu", "-p", "compile:=false"])
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 2
+    assert "k=3 but k=4 was requested" in output, output
+
+
+def test_sigterm_shuts_down_cleanly(tmp_path, checkpoint):
+    process = run_node(["--ros-args", "-p", "k:=3", "-p", "refinement_levels:=1", "-p", f"weights:={checkpoint}",
+                        "-p", "device:=cpu", "-p", f"max_disparity:={CONSTANT_D}", "-p", "compile:=false"])
+    time.sleep(4.0)
+    process.terminate()
+    output, _ = process.communicate(timeout=20)
+    assert process.returncode in (0, -15), output
+    assert "Traceback" not in output, output

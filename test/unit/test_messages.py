@@ -1,0 +1,120 @@
+"""Image conversion over encodings, sizes, step padding and endianness (property-based)."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
+from stereonet_ros.pipeline.messages import (
+    INPUT_ENCODINGS,
+    ImageConversionError,
+    disparity_fields,
+    float_image_fields,
+    image_to_numpy,
+    stereo_geometry,
+)
+
+
+def encode(pixels, encoding, *, padding=0, bigendian=False):
+    dtype, channels, _ = INPUT_ENCODINGS[encoding]
+    height, width = pixels.shape[:2]
+    wire = pixels.astype(dtype.newbyteorder(">" if bigendian else "<"))
+    rows = wire.reshape(height, -1).view(np.uint8).reshape(height, -1)
+    padded = np.concatenate([rows, np.full((height, padding), 0xAB, np.uint8)], axis=1)
+    return SimpleNamespace(height=height, width=width, encoding=encoding, is_bigendian=int(bigendian),
+                           step=rows.shape[1] + padding, data=padded.tobytes())
+
+
+@settings(max_examples=150, deadline=None)
+@given(encoding=st.sampled_from(sorted(INPUT_ENCODINGS)), height=st.integers(1, 12), width=st.integers(1, 12),
+       padding=st.integers(0, 9), bigendian=st.booleans(), seed=st.integers(0, 2 ** 16))
+def test_round_trip_any_encoding_step_and_endianness(encoding, height, width, padding, bigendian, seed):
+    dtype, channels, order = INPUT_ENCODINGS[encoding]
+    rng = np.random.default_rng(seed)
+    shape = (height, width, channels) if channels > 1 else (height, width)
+    pixels = rng.integers(0, np.iinfo(dtype).max + 1, shape, dtype=np.uint64).astype(dtype)
+    image, colour_order = image_to_numpy(encode(pixels, encoding, padding=padding, bigendian=bigendian))
+    expected = pixels[..., :3] if channels == 4 else pixels
+    assert image.shape == expected.shape and image.dtype == dtype and image.dtype.isnative
+    np.testing.assert_array_equal(image, expected)
+    assert colour_order == (order or "rgb")
+
+
+@settings(max_examples=100, deadline=None)
+@given(height=st.integers(1, 8), width=st.integers(1, 8), step_delta=st.integers(-8, -1),
+       missing=st.integers(1, 30), encoding=st.sampled_from(sorted(INPUT_ENCODINGS)))
+def test_short_step_or_data_is_a_clear_error(height, width, step_delta, missing, encoding):
+    dtype, channels, _ = INPUT_ENCODINGS[encoding]
+    pixels = np.zeros((height, width, channels) if channels > 1 else (height, width), dtype)
+    msg = encode(pixels, encoding)
+    short_step = SimpleNamespace(**{**vars(msg), "step": msg.step + step_delta})
+    with pytest.raises(ImageConversionError, match="step"):
+        image_to_numpy(short_step)
+    truncated = SimpleNamespace(**{**vars(msg), "data": msg.data[:max(0, len(msg.data) - missing)]})
+    with pytest.raises(ImageConversionError, match="data holds"):
+        image_to_numpy(truncated)
+
+
+@pytest.mark.parametrize("encoding", ["yuv422", "32FC1", "bayer_rggb8", "", "16SC1"])
+def test_unsupported_encodings_are_named(encoding):
+    msg = SimpleNamespace(height=2, width=2, encoding=encoding, is_bigendian=0, step=8, data=bytes(16))
+    with pytest.raises(ImageConversionError, match=f"unsupported image encoding '{encoding}'"):
+        image_to_numpy(msg)
+
+
+def test_last_row_without_padding_is_accepted():
+    msg = encode(np.arange(12, dtype=np.uint8).reshape(3, 4), "mono8", padding=4)
+    msg.data = msg.data[:-4]
+    np.testing.assert_array_equal(image_to_numpy(msg)[0], np.arange(12).reshape(3, 4))
+
+
+def test_empty_image_is_an_error():
+    with pytest.raises(ImageConversionError, match="empty"):
+        image_to_numpy(SimpleNamespace(height=0, width=4, encoding="mono8", is_bigendian=0, step=4, data=b""))
+
+
+def test_float_image_fields():
+    fields = float_image_fields(np.array([[1.5, np.nan]], np.float32))
+    assert (fields.height, fields.width, fields.encoding, fields.step) == (1, 2, "32FC1", 8)
+    assert np.frombuffer(fields.data, np.float32)[0] == 1.5
+
+
+def info(side, *, fx=500.0, cx=320.0, cy=240.0, baseline=0.1, width=640, height=480, d=(0.0,) * 5, rectified=True):
+    tx = 0.0 if side == "left" else -fx * baseline
+    k = [fx, 0, cx, 0, fx, cy, 0, 0, 1]
+    r = [1, 0, 0, 0, 1, 0, 0, 0, 1] if not rectified else [0.9998, 0.02, 0, -0.02, 0.9998, 0, 0, 0, 1]
+    return SimpleNamespace(width=width, height=height, d=list(d), k=k, r=r,
+                           p=[fx, 0, cx, tx, 0, fx, cy, 0, 0, 0, 1, 0])
+
+
+def test_geometry_from_camera_info():
+    geometry = stereo_geometry(info("left", cx=322.0), info("right", cx=318.0), image_size=(480, 640))
+    assert geometry.fx == 500.0 and geometry.baseline == pytest.approx(0.1) and geometry.cx_offset == 4.0
+    depth = geometry.disparity_to_depth(np.array([[50.0, 0.0, -1.0, 5.0]]), max_depth=5.0)
+    assert depth[0, 0] == pytest.approx(1.0) and np.isnan(depth[0, 1:]).all()
+
+
+@pytest.mark.parametrize("left,right,message", [
+    (info("left"), info("right", baseline=0.0), "baseline must be positive"),
+    (info("left"), info("right", baseline=-0.1), "baseline must be positive"),
+    (info("left", width=320), info("right"), "left CameraInfo is 320x480 but the image is 640x480"),
+    (info("left"), info("right", cy=250.0), "rows are not aligned"),
+    (info("left", d=(0.1, 0, 0, 0, 0), rectified=False), info("right"), "looks unrectified"),
+    (info("right"), info("left"), "left .* swapped"),
+])
+def test_inconsistent_camera_info_is_rejected(left, right, message):
+    with pytest.raises(CameraInfoError, match=message):
+        stereo_geometry(left, right, image_size=(480, 640))
+
+
+def test_disparity_fields_correct_for_principal_point_offset():
+    geometry = StereoGeometry(fx=500.0, baseline=0.1, cx_offset=4.0)
+    fields = disparity_fields(np.full((2, 3), 24.0, np.float32), geometry=geometry, max_search=192, delta_d=0.1)
+    assert np.frombuffer(fields.image.data, np.float32).tolist() == [20.0] * 6
+    assert (fields.f, fields.t, fields.min_disparity, fields.max_disparity) == (500.0, 0.1, -4.0, 188.0)
+    assert fields.valid_window == (0, 0, 3, 2)
+    unknown = disparity_fields(np.ones((2, 2), np.float32), geometry=None, max_search=192, delta_d=0.1)
+    assert unknown.f == 0.0 and unknown.t == 0.0

@@ -1,0 +1,45 @@
+import pathlib
+
+import pytest
+
+from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+
+
+def test_shipped_yaml_is_valid_and_complete():
+    values = load_params_file(REPO / "config" / "stereonet.yaml")
+    assert values["k"] == 3 and values["refinement_levels"] == 3 and values["weights"] == ""
+    assert set(values) == {spec.name for spec in PARAMETERS}
+
+
+def write(tmp_path, body):
+    path = tmp_path / "p.yaml"
+    path.write_text(body)
+    return path
+
+
+def test_node_section_and_wildcard_are_read(tmp_path):
+    path = write(tmp_path, "/**:\n  ros__parameters:\n    k: 4\n    refinement_levels: 1\n"
+                           "/cam/stereonet_node:\n  ros__parameters:\n    precision: bf16\n    slop: 1\n"
+                           "other_node:\n  ros__parameters:\n    k: 3\n")
+    values = load_params_file(path)
+    assert (values["k"], values["refinement_levels"], values["precision"], values["slop"]) == (4, 1, "bf16", 1.0)
+
+
+@pytest.mark.parametrize("body,message", [
+    ("k: 5", "'k' = 5 is invalid: integer in \\[3, 4\\]"),
+    ("precision: fp64", "one of: auto, fp32, fp16, bf16"),
+    ("device: gpu", "auto, cpu, cuda or cuda:N"),
+    ("k: three", "expected int"),
+    ("kay: 3", "unknown parameter 'kay'"),
+    ("refinement_levels: 4", "exceeds k=3"),
+])
+def test_invalid_values_name_the_problem(tmp_path, body, message):
+    with pytest.raises(ValueError, match=message):
+        load_params_file(write(tmp_path, f"/**:\n  ros__parameters:\n    {body}\n"))
+
+
+def test_unreadable_file(tmp_path):
+    with pytest.raises(ValueError, match="cannot read parameter file"):
+        load_params_file(tmp_path / "absent.yaml")

@@ -1,0 +1,152 @@
+"""The trainer: loss falls, exact resume, two-process DDP with gloo, fine-tuning from a checkpoint."""
+
+from __future__ import annotations
+
+import csv
+import os
+import pathlib
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from stereonet_ros.core.checkpoint import load_checkpoint
+from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+from stereonet_ros.training import train
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+TINY = ["--k", "3", "--refinement-levels", "1", "--channels", "8", "--max-disparity", "31", "--workers", "0",
+        "--no-progress", "--validation-size", "1", "--threads", "1"]
+
+
+def log_rows(out):
+    with open(out / "log.csv") as handle:
+        return list(csv.DictReader(handle))
+
+
+def one_pair_folder(tmp_path):
+    pair = generate_pair(3, SceneConfig(height=48, width=96, max_disparity=24))
+    for folder in ("left", "right", "disparity"):
+        (tmp_path / "data" / folder).mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "data" / "left" / "a.png"), pair.left[..., ::-1])
+    cv2.imwrite(str(tmp_path / "data" / "right" / "a.png"), pair.right[..., ::-1])
+    np.save(tmp_path / "data" / "disparity" / "a.npy", pair.disparity_left)
+    return tmp_path / "data"
+
+
+def test_loss_falls_on_a_fixed_batch(tmp_path):
+    out = tmp_path / "run"
+    assert train.main(["--out", str(out), "--data", "folder", "--data-root", str(one_pair_folder(tmp_path)),
+                       "--steps", "80", "--log-every", "10", "--validate-every", "1000", "--precision", "fp32",
+                       *TINY]) == 0
+    losses = [float(row["loss"]) for row in log_rows(out)]
+    assert len(losses) == 8
+    assert losses[-1] < 0.6 * losses[0], losses
+    checkpoint = load_checkpoint(out / "model.pt", expected={"k": 3, "refinement_levels": 1})
+    assert checkpoint.metadata["iterations"] == 80 and checkpoint.metadata["data"] == "folder"
+
+
+def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+    common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--checkpoint-every", "6",
+              "--validate-every", "1000", "--log-every", "3", "--precision", "bf16", *TINY]
+    straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
+    assert train.main(["--out", str(straight), "--steps", "12", *common]) == 0
+    assert train.main(["--out", str(interrupted), "--steps", "6", *common]) == 0
+    assert train.main(["--out", str(interrupted), "--steps", "12", "--resume", str(interrupted / "train_state.pt"),
+                       *common]) == 0
+    a = load_checkpoint(straight / "model.pt").state_dict
+    b = load_checkpoint(interrupted / "model.pt").state_dict
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[key], b[key]) for key in a), "resumed run diverged from the uninterrupted one"
+    assert [row["loss"] for row in log_rows(straight)] == [row["loss"] for row in log_rows(interrupted)]
+
+
+def test_two_process_ddp_with_gloo_ends_with_identical_weights(tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
+    result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                             "-m", "stereonet_ros.training.train", "--out", str(out), "--steps", "4", "--synthetic-size", "32x64",
+                             "--synthetic-max-disparity", "20", "--checkpoint-every", "4", "--validate-every", "1000",
+                             "--report-rank-checksums", *TINY], cwd=REPO, env=env, capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "2 process(es)" in result.stdout
+    checksums = (out / "rank_checksums.txt").read_text().splitlines()
+    assert len(checksums) == 2 and checksums[0] == checksums[1], checksums
+    assert load_checkpoint(out / "model.pt").metadata["iterations"] == 4
+
+
+def test_finetune_starts_from_a_checkpoint(tmp_path):
+    base = tmp_path / "base"
+    common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--validate-every", "1000",
+              "--precision", "fp32", *TINY]
+    assert train.main(["--out", str(base), "--steps", "2", *common]) == 0
+    tuned = tmp_path / "tuned"
+    assert train.main(["--out", str(tuned), "--steps", "1", "--finetune", str(base / "model.pt"), "--data", "folder",
+                       "--data-root", str(one_pair_folder(tmp_path)), *common]) == 0
+    before = load_checkpoint(base / "model.pt").state_dict
+    after = load_checkpoint(tuned / "model.pt").state_dict
+    # One step from the base weights: close to them, far from a fresh initialisation.
+    weights = [k for k in before if "running_" not in k and "num_batches" not in k]
+    drift = max(float((before[k] - after[k]).abs().max()) for k in weights)
+    assert 0 < drift < 0.1
+
+
+def test_frozen_batchnorm_keeps_running_statistics_while_weights_learn(tmp_path):
+    common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--validate-every", "1000",
+              "--checkpoint-every", "2", "--precision", "fp32", *TINY]
+    runs = {}
+    for name, freeze in (("frozen", "2"), ("never", "-1")):
+        out = tmp_path / name
+        assert train.main(["--out", str(out), "--steps", "2", "--freeze-bn-after", freeze, *common]) == 0
+        early = load_checkpoint(out / "model.pt").state_dict
+        assert train.main(["--out", str(out), "--steps", "4", "--freeze-bn-after", freeze,
+                           "--resume", str(out / "train_state.pt"), *common]) == 0
+        runs[name] = (early, load_checkpoint(out / "model.pt").state_dict)
+    early, late = runs["frozen"]
+    statistics = [k for k in early if k.endswith(("running_mean", "running_var"))]
+    learned = [k for k in early if k.endswith(".weight")]
+    assert statistics and all(torch.equal(early[k], late[k]) for k in statistics)
+    assert any(not torch.equal(early[k], late[k]) for k in learned)
+    early, late = runs["never"]
+    assert any(not torch.equal(early[k], late[k]) for k in statistics)
+
+
+def test_init_from_another_variant_copies_the_shared_layers():
+    from stereonet_ros.core.model import StereoNet, StereoNetConfig
+    source = StereoNet(StereoNetConfig(k=3, refinement_levels=3, channels=8, max_disparity=31))
+    target = StereoNet(StereoNetConfig(k=4, refinement_levels=1, channels=8, max_disparity=63))
+    fresh = train.initialise_from_other_variant(target, source.config, source.state_dict())
+    copied = target.state_dict()
+    assert all(name.startswith("features.downsample.3.") for name in fresh) and fresh
+    for name in ("features.downsample.2.weight", "features.residual.5.body.0.weight", "cost_filter.layers.12.weight"):
+        assert torch.equal(copied[name], source.state_dict()[name])
+    # The single full-resolution refinement comes from the source's full-resolution one (the last).
+    assert torch.equal(copied["refinements.0.output.weight"], source.state_dict()["refinements.2.output.weight"])
+
+
+def test_synthetic_scene_options_reach_the_generator():
+    from stereonet_ros.core.model import StereoNetConfig
+    args = train.build_parser().parse_args(["--out", "unused", "--synthetic-surfaces", "2-12",
+                                            "--synthetic-textures", "natural,natural,noise"])
+    dataset = train.make_dataset(args, StereoNetConfig(max_disparity=96))
+    assert (dataset.config.min_surfaces, dataset.config.max_surfaces) == (2, 12)
+    assert dataset.config.texture_kinds == ("natural", "natural", "noise")
+    assert dataset.config.max_disparity == 0.9 * 96
+    for bad in (["--synthetic-surfaces", "9-3"], ["--synthetic-textures", "marble"]):
+        with pytest.raises(train.TrainingError, match="synthetic"):
+            train.make_dataset(train.build_parser().parse_args(["--out", "unused", *bad]), StereoNetConfig())
+
+
+def test_auto_precision_uses_bf16_only_where_the_cpu_has_it_natively():
+    from argparse import Namespace
+
+    from stereonet_ros.core.predictor import native_bf16_cpu
+    chosen = train.autocast_dtype(Namespace(precision="auto"), torch.device("cpu"))
+    assert chosen == (torch.bfloat16 if native_bf16_cpu() else None)  # None: plain fp32, no autocast
+    assert train.autocast_dtype(Namespace(precision="bf16"), torch.device("cpu")) == torch.bfloat16
+    with pytest.raises(train.TrainingError, match="fp16 needs CUDA"):
+        train.autocast_dtype(Namespace(precision="fp16"), torch.device("cpu"))
