@@ -18,8 +18,10 @@ CONSOLE_SCRIPTS = {
     "stereonet_replay_bench": "stereonet_ros.tools.replay_bench:main",
     "stereonet_train": "stereonet_ros.training.train:main",
     "stereonet_eval": "stereonet_ros.training.evaluate:main",
+    "stereonet_ship_weights": "stereonet_ros.training.ship:main",
     "stereonet_bench": "stereonet_ros.tools.bench:main",
     "stereonet_export": "stereonet_ros.tools.export:main",
+    "stereonet_dds_bench": "stereonet_ros.tools.dds_bench:main",
 }
 
 

@@ -10,3 +10,14 @@
     device: auto            # auto | cpu | cuda | cuda:N
     precision: auto         # auto (bf16 on CPUs with native bf16, fp16 on CUDA) | fp32 | fp16 | bf16
     compile: true           # torch.compile for the camera's size; the first frame waits ~10-40 s on a CPU
+    sync: exact             # exact | approximate: pair left/right by equal stamps or within slop
+    slop: 0.01              # approximate sync: largest left/right stamp gap in seconds
+    queue_size: 5           # unpaired images kept per side
+    qos_reliability: best_effort  # input QoS: best_effort (sensor data) | reliable
+    qos_depth: 5            # input and output QoS history depth
+    publish_disparity: true # stereo_msgs/DisparityImage on 'disparity' (changeable at run time)
+    publish_depth: true     # 'depth/image' (32FC1 metres) and 'depth/camera_info' (run time)
+    publish_confidence: true  # 'confidence' (32FC1, 0..1) (run time)
+    min_depth: 0.0          # metres; nearer depth becomes NaN; 0 = no limit (run time)
+    max_depth: 0.0          # metres; farther depth becomes NaN; 0 = no limit (run time)
+    status_period: 5.0      # seconds between status summaries (log and '~/status')

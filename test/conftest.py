@@ -19,6 +19,7 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 # The helpers beside this file (ros_helpers) are shared by the tests of every layer folder.
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 SHARED_STEREO = REPO_ROOT.parent / "shared" / "data" / "stereo"
+SHARED_TRAIN = REPO_ROOT.parent / "shared" / "data" / "train"
 
 
 @pytest.fixture
@@ -27,3 +28,11 @@ def shared_stereo() -> pathlib.Path:
     if not SHARED_STEREO.is_dir():
         pytest.skip(f"shared stereo data not present at {SHARED_STEREO}")
     return SHARED_STEREO
+
+
+@pytest.fixture
+def shared_train() -> pathlib.Path:
+    """The shared training pairs (pairs.csv and its files); skips cleanly where absent."""
+    if not (SHARED_TRAIN / "pairs.csv").is_file():
+        pytest.skip(f"shared training data not present at {SHARED_TRAIN}")
+    return SHARED_TRAIN

@@ -134,7 +134,14 @@ def _listing(topics: dict[str, str]) -> str:
 
 
 def decode_image(msg: Any) -> tuple[np.ndarray, str]:
-    """sensor_msgs/Image (any supported encoding) or CompressedImage (jpeg/png) -> (array, order)."""
+    """sensor_msgs/Image (any supported encoding) or CompressedImage (jpeg/png) -> (array, order).
+
+    Not rosbags-image (compared, version 0.10.4): its raw path ignores ``step`` row padding, and
+    its compressed path decodes with IMREAD_ANYCOLOR, which turns a 16-bit PNG into 8 bits, and
+    reports a corrupt payload by a bare ``assert`` (nothing at all under ``python -O``). Here a
+    raw image goes through the node's own checks (image_to_numpy) and a compressed one keeps its
+    depth and fails with an ImageConversionError that says what was wrong.
+    """
     if not hasattr(msg, "format"):
         return image_to_numpy(msg)
     form = str(msg.format).lower()

@@ -270,7 +270,7 @@ class _Replayer:
             self.summary.note(self.summary.skipped, "missing_camera_info", "an image pair never got a CameraInfo on "
                               + ", ".join(self.sync.missing_info_sides()))
         self.run_batch()
-        unmatched = self.sync.counters.unmatched_images
+        unmatched = self.sync.unmatched_images
         if unmatched:
             rule = self.params["sync"] + (f", slop {self.params['slop']:g}s"
                                           if self.params["sync"] == "approximate" else "")

@@ -128,7 +128,8 @@ def _write_pairs(writer, factory: MessageFactory, pairs, calibration: dict, *, c
                 if not ok:
                     raise RuntimeError(f"could not encode {name} as {compress}")
                 encoding = "bgr8" if image.ndim == 3 else "mono8"
-                msg = factory.compressed_image(header, encoded.tobytes(), f"{encoding}; {compress} compressed {encoding}")
+                form = f"{encoding}; {compress} compressed {encoding}"
+                msg = factory.compressed_image(header, encoded.tobytes(), form)
             writer.write(connections[f"{side}_image"], stamp, factory.serialize(msg))
             if with_info:
                 tx = 0.0 if side == "left" else -calibration["fx"] * calibration["baseline"]

@@ -53,7 +53,8 @@ class Checkpoint:
         return model.eval()
 
 
-def save_checkpoint(path: str | os.PathLike, model: StereoNet, *, metadata: dict[str, Any] | None = None) -> pathlib.Path:
+def save_checkpoint(path: str | os.PathLike, model: StereoNet, *,
+                    metadata: dict[str, Any] | None = None) -> pathlib.Path:
     """Write ``model`` to ``path`` atomically (temporary file + rename), so a crash never leaves a
     half-written checkpoint under the real name. Tensors are stored contiguous, on the CPU, fp32."""
     path = pathlib.Path(path)
@@ -146,4 +147,5 @@ def shipped_or_random_weights(*, k: int, refinement_levels: int, folder: str | o
     torch.manual_seed(0)
     model = StereoNet(StereoNetConfig(k=k, refinement_levels=refinement_levels, max_disparity=max_disparity))
     untrained = pathlib.Path(folder) / f"untrained_{model.config.variant_name}.pt"
-    return save_checkpoint(untrained, model, metadata={"data": "untrained (seed 0): for timing and pipeline checks only"}), False
+    note = "untrained (seed 0): for timing and pipeline checks only"
+    return save_checkpoint(untrained, model, metadata={"data": note}), False

@@ -188,7 +188,8 @@ class StereoPredictor:
         if color_order not in COLOR_ORDERS:
             raise ValueError(f"color_order must be one of {COLOR_ORDERS}, got {color_order!r}")
         if len(lefts) != len(rights) or not lefts:
-            raise ValueError(f"need equally many left and right images, at least one (got {len(lefts)} and {len(rights)})")
+            raise ValueError(f"need equally many left and right images, at least one (got {len(lefts)} and "
+                             f"{len(rights)})")
         shape = lefts[0].shape[:2]
         for index, (left, right) in enumerate(zip(lefts, rights)):
             if left.shape[:2] != right.shape[:2]:

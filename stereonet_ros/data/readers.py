@@ -1,8 +1,9 @@
 """Readers for the stereo benchmarks users have, each in its own layout and format.
 
-Every reader yields StereoSample (numpy, left-image disparity convention x_right = x_left - d,
-NaN = no ground truth). open_dataset() wraps a reader as a torch Dataset for the trainer and
-evaluator.
+Every reader lists what it finds as SampleFile (a name and a loader) without reading pixels;
+``load()`` gives a StereoSample (numpy, left-image disparity convention x_right = x_left - d,
+NaN = no ground truth). open_dataset() wraps a reader as a lazy torch Dataset for the trainer
+and evaluator, so Scene Flow's 35,000 pairs cost a file list, not 100 GB of memory.
 
 * Scene Flow (FlyingThings3D, Driving, Monkaa): frames_cleanpass|frames_finalpass/**/left/*.png
   with disparity/**/left/*.pfm (and right/*.pfm when present). Dense float PFM.
@@ -19,8 +20,10 @@ evaluator.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import pathlib
 import re
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -89,53 +92,70 @@ def _kitti_disparity(path: pathlib.Path) -> np.ndarray:
     return disparity
 
 
+@dataclasses.dataclass(frozen=True)
+class SampleFile:
+    """One pair found on disk and not read yet: listing a dataset costs a directory scan, and
+    ``load()`` reads the pair's files (StereoSample) when it is used."""
+
+    name: str
+    load: Callable[[], StereoSample]
+
+
 def read_sceneflow(root: pathlib.Path, *, passes: tuple[str, ...] = ("frames_cleanpass", "frames_finalpass")):
     for pass_name in passes:
         for left in sorted((root / pass_name).rglob("left/*.png")):
             relative = left.relative_to(root / pass_name)
             disparity_path = (root / "disparity" / relative).with_suffix(".pfm")
-            if not disparity_path.is_file():
-                continue
-            right_disparity = pathlib.Path(str(disparity_path).replace("/left/", "/right/"))
-            yield StereoSample(
-                name=f"sceneflow/{pass_name}/{relative.with_suffix('')}", left=_rgb(left),
-                right=_rgb(pathlib.Path(str(left).replace("/left/", "/right/"))),
-                disparity=read_pfm(disparity_path),
-                disparity_right=read_pfm(right_disparity) if right_disparity.is_file() else None)
+            if disparity_path.is_file():
+                name = f"sceneflow/{pass_name}/{relative.with_suffix('')}"
+                yield SampleFile(name, functools.partial(_load_sceneflow, name, left, disparity_path))
+
+
+def _load_sceneflow(name: str, left: pathlib.Path, disparity_path: pathlib.Path) -> StereoSample:
+    right_disparity = pathlib.Path(str(disparity_path).replace("/left/", "/right/"))
+    return StereoSample(name=name, left=_rgb(left), right=_rgb(pathlib.Path(str(left).replace("/left/", "/right/"))),
+                        disparity=read_pfm(disparity_path),
+                        disparity_right=read_pfm(right_disparity) if right_disparity.is_file() else None)
 
 
 def read_kitti(root: pathlib.Path, *, year: int):
     training = root / "training" if (root / "training").is_dir() else root
-    left_dir, right_dir, occ, noc = (("colored_0", "colored_1", "disp_occ", "disp_noc") if year == 2012 else
-                                     ("image_2", "image_3", "disp_occ_0", "disp_noc_0"))
-    for disparity_path in sorted((training / occ).glob("*_10.png")):
-        disparity = _kitti_disparity(disparity_path)
-        noc_path = training / noc / disparity_path.name
-        nonoccluded = np.isfinite(_kitti_disparity(noc_path)) if noc_path.is_file() else None
-        yield StereoSample(name=f"kitti{year}/{disparity_path.stem}", left=_rgb(training / left_dir / disparity_path.name),
-                           right=_rgb(training / right_dir / disparity_path.name), disparity=disparity,
-                           nonoccluded=nonoccluded, max_disparity=None)
+    folders = (("colored_0", "colored_1", "disp_occ", "disp_noc") if year == 2012 else
+               ("image_2", "image_3", "disp_occ_0", "disp_noc_0"))
+    for disparity_path in sorted((training / folders[2]).glob("*_10.png")):
+        name = f"kitti{year}/{disparity_path.stem}"
+        yield SampleFile(name, functools.partial(_load_kitti, name, training, folders, disparity_path.name))
+
+
+def _load_kitti(name: str, training: pathlib.Path, folders: tuple[str, ...], filename: str) -> StereoSample:
+    left_dir, right_dir, occ, noc = folders
+    noc_path = training / noc / filename
+    return StereoSample(name=name, left=_rgb(training / left_dir / filename),
+                        right=_rgb(training / right_dir / filename),
+                        disparity=_kitti_disparity(training / occ / filename),
+                        nonoccluded=np.isfinite(_kitti_disparity(noc_path)) if noc_path.is_file() else None)
 
 
 def read_middlebury2014(root: pathlib.Path):
     for scene in sorted(p for p in [root, *root.iterdir()] if p.is_dir() and (p / "im0.png").is_file()):
         ground_truth = next((scene / n for n in ("disp0GT.pfm", "disp0.pfm") if (scene / n).is_file()), None)
-        if ground_truth is None:
-            continue
-        disparity = read_pfm(ground_truth)
-        disparity[~np.isfinite(disparity)] = np.nan
-        max_disparity = None
-        calib = scene / "calib.txt"
-        if calib.is_file():
-            match = re.search(r"ndisp\s*=\s*(\d+)", calib.read_text())
-            max_disparity = float(match.group(1)) if match else None
-        mask_path = scene / "mask0nocc.png"
-        nonoccluded = None
-        if mask_path.is_file():
-            nonoccluded = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) == 255
-        yield StereoSample(name=f"middlebury2014/{scene.name}", left=_rgb(scene / "im0.png"),
-                           right=_rgb(scene / "im1.png"), disparity=disparity, nonoccluded=nonoccluded,
-                           max_disparity=max_disparity)
+        if ground_truth is not None:
+            name = f"middlebury2014/{scene.name}"
+            yield SampleFile(name, functools.partial(_load_middlebury2014, name, scene, ground_truth))
+
+
+def _load_middlebury2014(name: str, scene: pathlib.Path, ground_truth: pathlib.Path) -> StereoSample:
+    disparity = read_pfm(ground_truth)
+    disparity[~np.isfinite(disparity)] = np.nan
+    max_disparity = None
+    calib = scene / "calib.txt"
+    if calib.is_file():
+        match = re.search(r"ndisp\s*=\s*(\d+)", calib.read_text())
+        max_disparity = float(match.group(1)) if match else None
+    mask_path = scene / "mask0nocc.png"
+    nonoccluded = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE) == 255 if mask_path.is_file() else None
+    return StereoSample(name=name, left=_rgb(scene / "im0.png"), right=_rgb(scene / "im1.png"), disparity=disparity,
+                        nonoccluded=nonoccluded, max_disparity=max_disparity)
 
 
 def read_middlebury_scaled(root: pathlib.Path):
@@ -145,47 +165,64 @@ def read_middlebury_scaled(root: pathlib.Path):
         right = next((scene / n for n in ("imR.png", "view5.png", "im6.png") if (scene / n).is_file()), None)
         ground_truth = next((scene / n for n in ("groundtruth.png", "disp1.png", "disp2.png")
                              if (scene / n).is_file()), None)
-        if not (left and right and ground_truth):
-            continue
-        info = scene / "info.txt"
-        scale = float(info.read_text().split()[0]) if info.is_file() else 4.0
-        raw = cv2.imread(str(ground_truth), cv2.IMREAD_GRAYSCALE)
-        disparity = raw.astype(np.float32) / scale
-        disparity[raw == 0] = np.nan
-        mask = scene / "nonocc.png"
-        nonoccluded = cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) == 255 if mask.is_file() else None
-        yield StereoSample(name=f"middlebury/{scene.name}", left=_rgb(left), right=_rgb(right), disparity=disparity,
-                           nonoccluded=nonoccluded, max_disparity=255.0 / scale)
+        if left and right and ground_truth:
+            name = f"middlebury/{scene.name}"
+            yield SampleFile(name, functools.partial(_load_middlebury_scaled, name, scene, left, right, ground_truth))
+
+
+def _load_middlebury_scaled(name: str, scene: pathlib.Path, left: pathlib.Path, right: pathlib.Path,
+                            ground_truth: pathlib.Path) -> StereoSample:
+    info = scene / "info.txt"
+    scale = float(info.read_text().split()[0]) if info.is_file() else 4.0
+    raw = cv2.imread(str(ground_truth), cv2.IMREAD_GRAYSCALE)
+    if raw is None:
+        raise ValueError(f"cannot read disparity {ground_truth}")
+    disparity = raw.astype(np.float32) / scale
+    disparity[raw == 0] = np.nan
+    mask = scene / "nonocc.png"
+    nonoccluded = cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE) == 255 if mask.is_file() else None
+    return StereoSample(name=name, left=_rgb(left), right=_rgb(right), disparity=disparity, nonoccluded=nonoccluded,
+                        max_disparity=255.0 / scale)
 
 
 def read_motorcycle_npz(root: pathlib.Path):
     """The scikit-image copy of Middlebury 2014 Motorcycle (quarter size): *_left.png, *_right.png,
     *_disp.npz (key arr_0, inf = unknown)."""
     for disparity_path in sorted(root.glob("*_disp.npz")):
-        stem = disparity_path.name[: -len("_disp.npz")]
-        disparity = np.load(disparity_path)["arr_0"].astype(np.float32)
-        disparity[~np.isfinite(disparity)] = np.nan
-        yield StereoSample(name=f"middlebury2014/{root.name}", left=_rgb(root / f"{stem}_left.png"),
-                           right=_rgb(root / f"{stem}_right.png"), disparity=disparity)
+        name = f"middlebury2014/{root.name}"
+        yield SampleFile(name, functools.partial(_load_motorcycle_npz, name, root, disparity_path))
+
+
+def _load_motorcycle_npz(name: str, root: pathlib.Path, disparity_path: pathlib.Path) -> StereoSample:
+    stem = disparity_path.name[: -len("_disp.npz")]
+    disparity = np.load(disparity_path)["arr_0"].astype(np.float32)
+    disparity[~np.isfinite(disparity)] = np.nan
+    return StereoSample(name=name, left=_rgb(root / f"{stem}_left.png"), right=_rgb(root / f"{stem}_right.png"),
+                        disparity=disparity)
 
 
 def read_folder(root: pathlib.Path):
     for left in sorted((root / "left").iterdir()):
         candidates = [root / "disparity" / (left.stem + suffix) for suffix in (".pfm", ".npy", ".png")]
         disparity_path = next((c for c in candidates if c.is_file()), None)
-        if disparity_path is None:
-            continue
-        if disparity_path.suffix == ".pfm":
-            disparity = read_pfm(disparity_path)
-        elif disparity_path.suffix == ".npy":
-            disparity = np.load(disparity_path).astype(np.float32)
-        else:
-            raw = cv2.imread(str(disparity_path), cv2.IMREAD_UNCHANGED)
-            disparity = raw.astype(np.float32) / (256.0 if raw.dtype == np.uint16 else 1.0)
-            disparity[raw == 0] = np.nan
-        disparity[~np.isfinite(disparity)] = np.nan
-        yield StereoSample(name=f"folder/{left.stem}", left=_rgb(left), right=_rgb(root / "right" / left.name),
-                           disparity=disparity)
+        if disparity_path is not None:
+            name = f"folder/{left.stem}"
+            yield SampleFile(name, functools.partial(_load_folder, name, root, left, disparity_path))
+
+
+def _load_folder(name: str, root: pathlib.Path, left: pathlib.Path, disparity_path: pathlib.Path) -> StereoSample:
+    if disparity_path.suffix == ".pfm":
+        disparity = read_pfm(disparity_path)
+    elif disparity_path.suffix == ".npy":
+        disparity = np.load(disparity_path).astype(np.float32)
+    else:
+        raw = cv2.imread(str(disparity_path), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise ValueError(f"cannot read disparity {disparity_path}")
+        disparity = raw.astype(np.float32) / (256.0 if raw.dtype == np.uint16 else 1.0)
+        disparity[raw == 0] = np.nan
+    disparity[~np.isfinite(disparity)] = np.nan
+    return StereoSample(name=name, left=_rgb(left), right=_rgb(root / "right" / left.name), disparity=disparity)
 
 
 def _scaled_disparity(path: pathlib.Path, scale_text: str) -> np.ndarray:
@@ -214,14 +251,17 @@ def read_pairs_csv(root: pathlib.Path):
     with open(root / "pairs.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
     for row in rows:
-        disparity_path = root / row["disp_left"]
-        right_path = disparity_path.with_name("disp5.png") if disparity_path.name == "disp1.png" else None
-        yield StereoSample(
-            name=f"train/{row['left']}",
-            left=_rgb(root / row["left"]), right=_rgb(root / row["right"]),
-            disparity=_scaled_disparity(disparity_path, row["disp_scale"]),
-            disparity_right=(_scaled_disparity(right_path, row["disp_scale"])
-                             if right_path is not None and right_path.is_file() else None))
+        name = f"train/{row['left']}"
+        yield SampleFile(name, functools.partial(_load_pairs_csv_row, name, root, row))
+
+
+def _load_pairs_csv_row(name: str, root: pathlib.Path, row: dict) -> StereoSample:
+    disparity_path = root / row["disp_left"]
+    right_path = disparity_path.with_name("disp5.png") if disparity_path.name == "disp1.png" else None
+    return StereoSample(name=name, left=_rgb(root / row["left"]), right=_rgb(root / row["right"]),
+                        disparity=_scaled_disparity(disparity_path, row["disp_scale"]),
+                        disparity_right=(_scaled_disparity(right_path, row["disp_scale"])
+                                         if right_path is not None and right_path.is_file() else None))
 
 
 READERS = {
@@ -229,7 +269,7 @@ READERS = {
     "sceneflow": read_sceneflow,
     "kitti2012": lambda root: read_kitti(root, year=2012),
     "kitti2015": lambda root: read_kitti(root, year=2015),
-    "middlebury2014": lambda root: (list(read_middlebury2014(root)) or list(read_motorcycle_npz(root))),
+    "middlebury2014": lambda root: list(read_middlebury2014(root)) or list(read_motorcycle_npz(root)),
     "middlebury2003": read_middlebury_scaled,
     "folder": read_folder,
 }
@@ -248,18 +288,24 @@ def read_shared_benchmarks(root: pathlib.Path):
 
 
 class BenchmarkDataset(Dataset):
-    """A list of StereoSample as training/evaluation tensors (see datasets.py for the keys)."""
+    """Listed pairs (SampleFile) as training/evaluation tensors (see datasets.py for the keys),
+    each read from disk when it is used. ``cache``: keep what was read (small real sets that a
+    trainer revisits thousands of times; each DataLoader worker holds its own copy)."""
 
-    def __init__(self, samples: list[StereoSample]) -> None:
-        if not samples:
+    def __init__(self, files: list[SampleFile], *, cache: bool = False) -> None:
+        if not files:
             raise ValueError("no samples found")
-        self.samples = samples
+        self.files = files
+        self._load = functools.lru_cache(maxsize=None)(self._read) if cache else self._read
 
     def __len__(self) -> int:
-        return len(self.samples)
+        return len(self.files)
+
+    def _read(self, index: int) -> StereoSample:
+        return self.files[index].load()
 
     def __getitem__(self, index: int) -> dict:
-        sample = self.samples[index]
+        sample = self._load(int(index))
         item = {"left": image_to_tensor(sample.left), "right": image_to_tensor(sample.right),
                 "disparity": disparity_tensor(sample.disparity), "name": sample.name}
         if sample.disparity_right is not None:
@@ -269,10 +315,11 @@ class BenchmarkDataset(Dataset):
         return item
 
 
-def open_dataset(name: str, root: pathlib.Path) -> BenchmarkDataset:
+def open_dataset(name: str, root: pathlib.Path, *, cache: bool = False) -> BenchmarkDataset:
+    """The pairs a reader lists under ``root``, read lazily (see BenchmarkDataset)."""
     if name not in READERS:
         raise ValueError(f"unknown dataset {name!r}; known: {', '.join(READERS)}")
-    samples = list(READERS[name](pathlib.Path(root)))
-    if not samples:
+    files = list(READERS[name](pathlib.Path(root)))
+    if not files:
         raise ValueError(f"no {name} samples under {root}")
-    return BenchmarkDataset(samples)
+    return BenchmarkDataset(files, cache=cache)

@@ -181,7 +181,8 @@ def _scene(rng: np.random.Generator, config: SceneConfig) -> list[_Surface]:
     # Background: far, gently slanted, covering everything.
     c = rng.uniform(0.5, 0.25 * config.max_disparity)
     a, b = rng.uniform(-0.05, 0.05) * c / width * 4, rng.uniform(-0.2, 0.4) * c / height
-    surfaces.append(_Surface(a, b, c, "everywhere", (), _texture(rng, height, width + margin, config.texture_kinds), margin))
+    texture = _texture(rng, height, width + margin, config.texture_kinds)
+    surfaces.append(_Surface(a, b, c, "everywhere", (), texture, margin))
     for _ in range(int(rng.integers(config.min_surfaces, config.max_surfaces + 1))):
         centre = rng.uniform(2.0, config.max_disparity)
         slanted = rng.random() < 0.5
@@ -190,7 +191,8 @@ def _scene(rng: np.random.Generator, config: SceneConfig) -> list[_Surface]:
         shape, params = _shape(rng, height, width)
         sx, sy = (params[0], params[1]) if shape == "ellipse" else tuple(params[0].mean(axis=0))
         c = centre - a * sx - b * sy
-        surfaces.append(_Surface(a, b, c, shape, params, _texture(rng, height, width + margin, config.texture_kinds), margin))
+        texture = _texture(rng, height, width + margin, config.texture_kinds)
+        surfaces.append(_Surface(a, b, c, shape, params, texture, margin))
     return surfaces
 
 

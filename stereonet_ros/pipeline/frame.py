@@ -93,7 +93,8 @@ class StereoPipeline:
         try:
             geometry, problem = stereo_geometry(frame.left_info, frame.right_info, image_size=left.shape[:2]), None
         except CameraInfoError as error:
-            geometry, problem = None, f"CameraInfo at stamp {stamp} ns unusable, disparity without f/T, no depth: {error}"
+            geometry = None
+            problem = f"CameraInfo at stamp {stamp} ns unusable, disparity without f/T, no depth: {error}"
         return PreparedFrame(frame=frame, left=left, right=right, color_order=order, geometry=geometry,
                              calibration_error=problem)
 

@@ -34,13 +34,6 @@ class StereoFrame:
     right_info: Any
 
 
-@dataclasses.dataclass
-class SyncCounters:
-    paired: int = 0
-    unmatched_images: int = 0        # images dropped without a partner
-    waiting_for_info_replaced: int = 0  # complete pairs replaced while no CameraInfo had arrived
-
-
 class StereoSynchronizer:
     """slop_ns = 0: exact stamps; > 0: approximate, nearest partner within slop_ns nanoseconds."""
 
@@ -61,7 +54,7 @@ class StereoSynchronizer:
         self._latest_info: dict[str, Any] = dict.fromkeys(SIDES)
         self._in_step = dict.fromkeys(SIDES, False)
         self._waiting: tuple[int, Any, Any] | None = None
-        self.counters = SyncCounters()
+        self.unmatched_images = 0  # images dropped without a partner
 
     def add_image(self, side: str, stamp_ns: int, msg: Any) -> StereoFrame | None:
         """Offer one image; returns the completed frame, if this image completes one."""
@@ -72,13 +65,13 @@ class StereoSynchronizer:
             queue.append((stamp_ns, msg))
             while len(queue) > self.queue_size:
                 queue.popleft()
-                self.counters.unmatched_images += 1
+                self.unmatched_images += 1
             return None
         partner_stamp, partner = self._images[other][partner_index]
         # Everything up to the partner on the other side, and older on this side, can never pair now.
         for _ in range(partner_index + 1):
             self._images[other].popleft()
-        self.counters.unmatched_images += partner_index
+        self.unmatched_images += partner_index
         self._drop_older(side, stamp_ns)
         left_stamp, left, right = (stamp_ns, msg, partner) if side == "left" else (partner_stamp, partner, msg)
         if self._waiting is not None:
@@ -89,7 +82,6 @@ class StereoSynchronizer:
                 if waiting_stamp not in self._infos[info_side]:
                     self._in_step[info_side] = False
             self._waiting = None
-            self.counters.waiting_for_info_replaced += 1
         return self._with_infos(left_stamp, left, right)
 
     def add_info(self, side: str, stamp_ns: int, msg: Any) -> StereoFrame | None:
@@ -128,7 +120,6 @@ class StereoSynchronizer:
 
     def _with_infos(self, stamp_ns: int, left: Any, right: Any) -> StereoFrame | None:
         if not self.require_info:
-            self.counters.paired += 1
             return StereoFrame(stamp_ns=stamp_ns, left_image=left, right_image=right, left_info=None, right_info=None)
         infos = []
         for side in SIDES:
@@ -143,7 +134,6 @@ class StereoSynchronizer:
         if infos[0] is None or infos[1] is None:
             self._waiting = (stamp_ns, left, right)
             return None
-        self.counters.paired += 1
         return StereoFrame(stamp_ns=stamp_ns, left_image=left, right_image=right, left_info=infos[0],
                            right_info=infos[1])
 
@@ -158,7 +148,7 @@ class StereoSynchronizer:
     def _drop_older(self, side: str, stamp_ns: int) -> None:
         queue = self._images[side]
         kept = [(stamp, msg) for stamp, msg in queue if stamp > stamp_ns]
-        self.counters.unmatched_images += len(queue) - len(kept)
+        self.unmatched_images += len(queue) - len(kept)
         queue.clear()
         queue.extend(kept)
 

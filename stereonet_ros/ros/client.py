@@ -157,5 +157,6 @@ class NodeClient:
 
 
 def _assignable(fields: dict) -> dict:
-    """Make field values assignable: rclpy's CameraInfo takes its matrices as sequences of float; numpy arrays become lists."""
+    """Make field values assignable: rclpy's CameraInfo takes its matrices as sequences of
+    float, so numpy arrays become lists."""
     return {key: value.tolist() if isinstance(value, np.ndarray) else value for key, value in fields.items()}

@@ -67,8 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(args=["stereonet_node", *argv])
     node = None
     try:
+        executor = SingleThreadedExecutor()  # first: it is what turns SIGINT/SIGTERM into a shutdown
         node = StereoNetNode()
-        executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
     except StartupError as error:
@@ -76,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError:  # rcl's errors once the context is gone
+        if rclpy.ok():
+            raise
+        # SIGINT or SIGTERM shut the context down while the node was still starting: a clean stop.
     finally:
         if node is not None:
             node.stop()
@@ -117,6 +121,8 @@ class StereoNetNode(Node):
         self.create_timer(self.params["status_period"], self._report_status)
         # A pair waiting for its own CameraInfo gets at most ~INFO_WAIT_S before the latched one is used.
         self.create_timer(INFO_WAIT_S, self._flush_waiting_pair)
+        self.get_logger().info(f"ready: waiting for {self.resolve_topic_name('left/image_rect')} and "
+                               f"{self.resolve_topic_name('right/image_rect')}")
 
     # ---- set-up -------------------------------------------------------------------------------
     def _declare_parameters(self) -> dict[str, Any]:
@@ -243,8 +249,9 @@ class StereoNetNode(Node):
         if not (want_disparity or want_depth or want_confidence):
             self.stats.skipped_no_subscriber += 1
             return
+        decode_s = time.perf_counter() - started
         try:
-            (prediction,), _ = self.pipeline.infer([prepared])
+            (prediction,), inference_s = self.pipeline.infer([prepared])
         except ValueError as error:
             self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}")
             return
@@ -252,7 +259,6 @@ class StereoNetNode(Node):
             self._error("inference", f"frame at stamp {frame.stamp_ns} ns skipped, inference failed: {error}")
             _release_cuda_memory()
             return
-        model_s = time.perf_counter() - started
         outputs = self.pipeline.outputs(prepared, prediction, depth=want_depth, min_depth=self.params["min_depth"],
                                         max_depth=self.params["max_depth"])
         header = frame.left_image.header
@@ -265,7 +271,8 @@ class StereoNetNode(Node):
             self.pub_depth_info.publish(info)
         if want_confidence:
             self.pub_confidence.publish(_image_msg(header, outputs.confidence))
-        self.stats.record(model_s, time.monotonic() - queued_at, _stamp_age_s(self, header.stamp))
+        self.stats.record(decode_s=decode_s, inference_s=inference_s, frame_s=time.perf_counter() - started,
+                          pipeline_s=time.monotonic() - queued_at, latency_s=_stamp_age_s(self, header.stamp))
 
     # ---- reporting ----------------------------------------------------------------------------
     def _error(self, kind: str, message: str) -> None:
@@ -277,7 +284,7 @@ class StereoNetNode(Node):
             self.get_logger().error(message)
 
     def status(self) -> dict[str, Any]:
-        return {**self.stats.summary(), "unmatched_images": self.sync.counters.unmatched_images,
+        return {**self.stats.summary(), "unmatched_images": self.sync.unmatched_images,
                 "variant": self.predictor.config.variant_name, "device": str(self.predictor.device),
                 "precision": self.predictor.precision}
 
@@ -286,7 +293,8 @@ class StereoNetNode(Node):
         self.pub_status.publish(String(data=json.dumps(status)))
         if status["frames"]:
             self.get_logger().info(
-                f"{status['fps']:.1f} fps, median: model {status['model_ms_median']:.0f} ms, pair-to-publish "
+                f"{status['fps']:.1f} fps, median: decode+checks {status['decode_ms_median']:.0f} ms, inference "
+                f"{status['inference_ms_median']:.0f} ms, frame {status['frame_ms_median']:.0f} ms, pair-to-publish "
                 f"{status['pipeline_ms_median']:.0f} ms, stamp-to-publish {status['latency_ms_median']:.0f} ms; "
                 f"dropped {status['dropped_stale']} stale / "
                 f"{status['unmatched_images']} unmatched, errors {status['errors'] or 'none'}",
@@ -299,6 +307,16 @@ class StereoNetNode(Node):
         self._worker.join(timeout=10.0)
 
 
+# What each timer measures (node status keys are <name>_ms_median):
+TIMINGS = {
+    "decode": "image conversion and the size, encoding and CameraInfo checks",
+    "inference": "the network alone (normalisation, padding, forward pass, copy back)",
+    "frame": "the worker's whole frame: decode, inference, outputs and publishing",
+    "pipeline": "pair complete -> published, waiting in the mailbox included",
+    "latency": "camera stamp -> published (meaningful when camera and node clocks agree)",
+}
+
+
 class _Stats:
     """Counters and recent timings, shared by the worker (writes) and the status timer (reads)."""
 
@@ -309,19 +327,15 @@ class _Stats:
         self.skipped_no_subscriber = 0
         self.errors: dict[str, int] = {}
         self.received = {"left": 0, "right": 0}
-        self.model_s: deque = deque(maxlen=window)
-        self.pipeline_s: deque = deque(maxlen=window)
-        self.latency_s: deque = deque(maxlen=window)
+        self.timings = {name: deque(maxlen=window) for name in TIMINGS}
         self.done_at: deque = deque(maxlen=window)
 
-    def record(self, model_s: float, pipeline_s: float, latency_s: float) -> None:
-        """model_s: conversion + inference; pipeline_s: pair complete -> published;
-        latency_s: camera stamp -> published (meaningful when camera and node clocks agree)."""
+    def record(self, **seconds: float) -> None:
+        """One published frame's timings, in seconds, named as in TIMINGS."""
         with self.lock:
             self.frames += 1
-            self.model_s.append(model_s)
-            self.pipeline_s.append(pipeline_s)
-            self.latency_s.append(latency_s)
+            for name, value in seconds.items():
+                self.timings[name].append(value)
             self.done_at.append(time.monotonic())
 
     def summary(self) -> dict[str, Any]:
@@ -330,9 +344,8 @@ class _Stats:
             return {
                 "frames": self.frames,
                 "fps": (len(self.done_at) - 1) / span if span > 0 else 0.0,
-                "model_ms_median": statistics.median(self.model_s) * 1e3 if self.model_s else 0.0,
-                "pipeline_ms_median": statistics.median(self.pipeline_s) * 1e3 if self.pipeline_s else 0.0,
-                "latency_ms_median": statistics.median(self.latency_s) * 1e3 if self.latency_s else 0.0,
+                **{f"{name}_ms_median": statistics.median(values) * 1e3 if values else 0.0
+                   for name, values in self.timings.items()},
                 "dropped_stale": self.dropped_stale,
                 "skipped_no_subscriber": self.skipped_no_subscriber,
                 "received": dict(self.received),

@@ -36,6 +36,7 @@ from stereonet_ros.core.model import (
 )
 from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor, resolve_device
 from stereonet_ros.data.sample import load_sample_pair
+from stereonet_ros.training.baselines import sgbm_matcher, stereo_image_proc_matcher
 
 ALL_VARIANTS = ("k3_single", "k3_multi", "k4_single", "k4_multi")
 
@@ -98,13 +99,13 @@ def _peak_memory_mb(device: torch.device) -> float:
     return float("nan")
 
 
-def sgbm_matchers(max_disparity: int) -> dict:
-    disparities = int(np.ceil(max_disparity / 16) * 16)
-    common = dict(minDisparity=0, numDisparities=disparities, blockSize=5, P1=8 * 25, P2=32 * 25, disp12MaxDiff=1,
-                  uniquenessRatio=10, speckleWindowSize=100, speckleRange=2)
-    # stereo_image_proc's SGBM uses MODE_SGBM unless full_dp is set; 3WAY is OpenCV's faster variant.
-    return {"sgbm": cv2.StereoSGBM_create(**common, mode=cv2.STEREO_SGBM_MODE_SGBM),
-            "sgbm-3way": cv2.StereoSGBM_create(**common, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)}
+def classical_matchers(max_disparity: int) -> dict:
+    """The matchers the network is compared with (training/baselines.py): SGBM as stereo_image_proc
+    runs it in its SGBM mode (MODE_SGBM unless full_dp is set), OpenCV's faster 3-way variant,
+    and stereo_image_proc's default block matcher."""
+    return {"sgbm": sgbm_matcher(max_disparity, mode=cv2.STEREO_SGBM_MODE_SGBM),
+            "sgbm-3way": sgbm_matcher(max_disparity),
+            "stereo_image_proc-bm": stereo_image_proc_matcher(max_disparity)}
 
 
 def stage_breakdown(predictor: StereoPredictor, left: np.ndarray, right: np.ndarray, *, repeats: int) -> dict:
@@ -150,65 +151,87 @@ def main(argv: list[str] | None = None) -> int:
     options = [o for o in args.options.split(",") if o] or default_options(device)
     sizes = [tuple(int(v) for v in size.split("x")) for size in args.sizes.split(",")]
     variants = [v for v in args.variants.split(",") if v]
-    sync = (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
     sample = load_sample_pair()
     rows, breakdowns = [], {}
-    print(f"stereonet_bench on {device}{' (' + torch.cuda.get_device_name(device) + ')' if device.type == 'cuda' else ''}"
+    device_name = f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""
+    print(f"stereonet_bench on {device}{device_name}"
           f", torch {torch.__version__}, {torch.get_num_threads()} threads; batch 1, {args.repeats} repeats after "
           f"{args.warmup} warm-up; D = {args.max_disparity}; random weights (speed does not depend on values)",
           flush=True)
     for width, height in sizes:
         left = cv2.resize(sample.left, (width, height), interpolation=cv2.INTER_AREA)
         right = cv2.resize(sample.right, (width, height), interpolation=cv2.INTER_AREA)
-        sgbm_ms = {}
-        if not args.no_sgbm:
-            for name, matcher in sgbm_matchers(args.max_disparity).items():
-                summary = _summary(_time(lambda m=matcher: m.compute(left, right), repeats=args.repeats,
-                                         warmup=1, sync=lambda: None))
-                sgbm_ms[name] = summary["median_ms"]
-                rows.append({"variant": name, "size": f"{width}x{height}", "option": "opencv", **summary,
-                             "peak_memory_mb": _peak_memory_mb(torch.device("cpu")), "ratio_to_sgbm": None})
-                _print_row(rows[-1])
+        sgbm_ms = {} if args.no_sgbm else _bench_classical(args, left, right, rows)
         for variant in variants:
             k, levels = parse_variant(variant)
             torch.manual_seed(0)
             model = build_stereonet(k=k, refinement_levels=levels, max_disparity=args.max_disparity)
             for option in options:
-                precision = option.replace("reference-", "").replace("+compile", "")
-                if (precision == "fp16" and device.type != "cuda") or (precision == "bf16" and device.type == "cuda"
-                                                                        and not torch.cuda.is_bf16_supported()):
+                row, predictor = _bench_option(args, model, variant, option, device, left, right)
+                if row is None:
                     continue
-                if device.type == "cuda":
-                    torch.cuda.reset_peak_memory_stats(device)
-                if option.endswith("+compile"):
-                    torch._dynamo.reset()  # a fresh compile per row: one model, many sizes, no recompile limit
-                try:
-                    predictor = StereoPredictor(model, device=str(device), precision=precision,
-                                                optimize=not option.startswith("reference"),
-                                                compile_model=option.endswith("+compile"))
-                    summary = _summary(_time(lambda: predictor.predict(left, right), repeats=args.repeats,
-                                             warmup=args.warmup + (2 if option.endswith("+compile") else 0),
-                                             sync=sync))
-                except Exception as error:  # an option this machine cannot run: report, go on
-                    print(f"  {variant} {option} at {width}x{height} failed: {type(error).__name__}: {error}",
-                          file=sys.stderr)
-                    continue
-                row = {"variant": variant, "size": f"{width}x{height}", "option": option, **summary,
-                       "peak_memory_mb": _peak_memory_mb(device),
-                       "ratio_to_sgbm": summary["median_ms"] / sgbm_ms["sgbm"] if sgbm_ms else None}
+                row["ratio_to_sgbm"] = row["median_ms"] / sgbm_ms["sgbm"] if sgbm_ms else None
                 rows.append(row)
                 _print_row(row)
-                if args.breakdown and option == options[-1].replace("+compile", "") and (variant, width) not in breakdowns:
-                    stages = stage_breakdown(predictor, left, right, repeats=max(3, args.repeats // 2))
-                    breakdowns[(variant, width)] = {"size": f"{width}x{height}", "option": option, "stages_ms": stages}
-                    total = sum(stages.values())
-                    print("    breakdown: " + ", ".join(f"{n} {ms:.1f} ms ({100 * ms / total:.0f}%)"
-                                                         for n, ms in stages.items()), flush=True)
+                last_eager = option == options[-1].replace("+compile", "")
+                if args.breakdown and last_eager and (variant, width) not in breakdowns:
+                    breakdowns[(variant, width)] = _breakdown(predictor, left, right, option, args.repeats)
     if args.json:
         args.json.write_text(json.dumps({"device": str(device), "torch": torch.__version__, "rows": rows,
                                          "breakdowns": [{"variant": v, **b} for (v, _), b in breakdowns.items()]},
                                         indent=2))
     return 0
+
+
+def _bench_classical(args, left: np.ndarray, right: np.ndarray, rows: list) -> dict[str, float]:
+    """Time each classical matcher on the pair; returns their median ms by name."""
+    medians = {}
+    height, width = left.shape
+    for name, matcher in classical_matchers(args.max_disparity).items():
+        summary = _summary(_time(lambda m=matcher: m.compute(left, right), repeats=args.repeats, warmup=1,
+                                 sync=lambda: None))
+        medians[name] = summary["median_ms"]
+        rows.append({"variant": name, "size": f"{width}x{height}", "option": "opencv", **summary,
+                     "peak_memory_mb": _peak_memory_mb(torch.device("cpu")), "ratio_to_sgbm": None})
+        _print_row(rows[-1])
+    return medians
+
+
+def _bench_option(args, model, variant: str, option: str, device: torch.device, left: np.ndarray,
+                  right: np.ndarray) -> tuple[dict | None, StereoPredictor | None]:
+    """One row: the variant with one option (precision, fast path or reference, compiled or not);
+    (None, None) where this machine cannot run the option."""
+    precision = option.replace("reference-", "").replace("+compile", "")
+    if (precision == "fp16" and device.type != "cuda") or (precision == "bf16" and device.type == "cuda"
+                                                            and not torch.cuda.is_bf16_supported()):
+        return None, None
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    if option.endswith("+compile"):
+        torch._dynamo.reset()  # a fresh compile per row: one model, many sizes, no recompile limit
+    sync = (lambda: torch.cuda.synchronize(device)) if device.type == "cuda" else (lambda: None)
+    try:
+        predictor = StereoPredictor(model, device=str(device), precision=precision,
+                                    optimize=not option.startswith("reference"),
+                                    compile_model=option.endswith("+compile"))
+        summary = _summary(_time(lambda: predictor.predict(left, right), repeats=args.repeats,
+                                 warmup=args.warmup + (2 if option.endswith("+compile") else 0), sync=sync))
+    except Exception as error:  # an option this machine cannot run: report, go on
+        height, width = left.shape
+        print(f"  {variant} {option} at {width}x{height} failed: {type(error).__name__}: {error}", file=sys.stderr)
+        return None, None
+    height, width = left.shape
+    return {"variant": variant, "size": f"{width}x{height}", "option": option, **summary,
+            "peak_memory_mb": _peak_memory_mb(device)}, predictor
+
+
+def _breakdown(predictor: StereoPredictor, left: np.ndarray, right: np.ndarray, option: str, repeats: int) -> dict:
+    stages = stage_breakdown(predictor, left, right, repeats=max(3, repeats // 2))
+    total = sum(stages.values())
+    print("    breakdown: " + ", ".join(f"{n} {ms:.1f} ms ({100 * ms / total:.0f}%)" for n, ms in stages.items()),
+          flush=True)
+    height, width = left.shape
+    return {"size": f"{width}x{height}", "option": option, "stages_ms": stages}
 
 
 def _print_row(row: dict) -> None:

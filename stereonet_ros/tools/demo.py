@@ -211,8 +211,8 @@ def _compare(live, offline_bag: pathlib.Path) -> None:
         for connection, _, raw in reader.messages(connections=connections):
             msg = reader.deserialize(raw, connection.msgtype)
             offline[stamp_to_ns(msg.header.stamp)] = np.frombuffer(msg.image.data, dtype=np.float32)
-    differences = [float(np.abs(np.frombuffer(m.image.data, dtype=np.float32) - offline[stamp_to_ns(m.header.stamp)]).max())
-                   for m in live if stamp_to_ns(m.header.stamp) in offline]
+    differences = [float(np.abs(np.frombuffer(m.image.data, dtype=np.float32) - offline[stamp]).max())
+                   for m in live if (stamp := stamp_to_ns(m.header.stamp)) in offline]
     print(f"[offline] {len(offline)} disparities; live vs offline, same stamps: {len(differences)} compared, max "
           f"difference {max(differences) if differences else float('nan'):.2e} px")
 

@@ -40,7 +40,8 @@ class ExportWrapper(torch.nn.Module):
 
 
 def export_onnx(checkpoint_path, output: pathlib.Path, *, max_disparity: int | None = None,
-                fixed_size: tuple[int, int] | None = None, opset: int = 17, expected: dict | None = None) -> ExportWrapper:
+                fixed_size: tuple[int, int] | None = None, opset: int = 17,
+                expected: dict | None = None) -> ExportWrapper:
     checkpoint = load_checkpoint(checkpoint_path, expected=expected)
     wrapper = ExportWrapper(fold_batchnorm(checkpoint.build_model(max_disparity=max_disparity))).eval()
     for parameter in wrapper.parameters():
@@ -87,7 +88,8 @@ def check_against_torch(wrapper: ExportWrapper, onnx_path: pathlib.Path, *, size
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="stereonet_export", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--weights", default="", help="checkpoint (default: the shipped one for --k/--refinement-levels)")
+    parser.add_argument("--weights", default="",
+                        help="checkpoint (default: the shipped one for --k/--refinement-levels)")
     parser.add_argument("--k", type=int, default=3)
     parser.add_argument("--refinement-levels", type=int, default=None)
     parser.add_argument("--max-disparity", type=int, default=192)

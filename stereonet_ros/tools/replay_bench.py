@@ -66,7 +66,8 @@ def _bench_size(args, weights, folder: pathlib.Path, width: int, height: int) ->
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         code = replay.main([str(folder / "in"), str(folder / "out"), "--weights", str(weights), "--device", "cpu",
-                            "--precision", args.precision, "--no-progress"] + (["--no-compile"] if args.no_compile else []))
+                            "--precision", args.precision, "--no-progress",
+                            *(["--no-compile"] if args.no_compile else [])])
     wall = time.perf_counter() - start
     return None if code != 0 else (model_ms, args.frames / wall, wall / args.frames * 1e3)
 

@@ -44,38 +44,47 @@ def _grey(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
 
 
-class SGBMBaseline:
-    """OpenCV StereoSGBM, 3-way (see the module docstring). Returns (filled disparity, valid mask)."""
+def sgbm_matcher(max_disparity: float, *, mode: int = cv2.STEREO_SGBM_MODE_SGBM_3WAY, block_size: int = 5):
+    """OpenCV StereoSGBM as the ``sgbm`` baseline runs it (module docstring), for this range."""
+    return cv2.StereoSGBM_create(minDisparity=0, numDisparities=_search_range(max_disparity), blockSize=block_size,
+                                 P1=8 * block_size ** 2, P2=32 * block_size ** 2, disp12MaxDiff=1, uniquenessRatio=10,
+                                 speckleWindowSize=100, speckleRange=2, mode=mode)
 
-    def __init__(self, *, block_size: int = 5) -> None:
-        self.block_size = block_size
+
+def stereo_image_proc_matcher(max_disparity: float):
+    """OpenCV StereoBM with stereo_image_proc's default parameters (module docstring)."""
+    matcher = cv2.StereoBM_create(numDisparities=_search_range(max_disparity), blockSize=15)
+    matcher.setPreFilterSize(9)
+    matcher.setPreFilterCap(31)
+    matcher.setTextureThreshold(10)
+    matcher.setUniquenessRatio(15)
+    matcher.setSpeckleWindowSize(100)
+    matcher.setSpeckleRange(4)
+    matcher.setDisp12MaxDiff(-1)  # stereo_image_proc's 0 applies to its SGBM mode only
+    return matcher
+
+
+class MatcherBaseline:
+    """A classical matcher on grey images; returns (disparity with holes filled from the left,
+    the mask of pixels it computed), both (H, W), pixels."""
+
+    def __init__(self, make_matcher) -> None:
+        self.make_matcher = make_matcher
 
     def __call__(self, left: np.ndarray, right: np.ndarray, max_disparity: float) -> tuple[np.ndarray, np.ndarray]:
-        matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=_search_range(max_disparity),
-                                        blockSize=self.block_size, P1=8 * self.block_size ** 2,
-                                        P2=32 * self.block_size ** 2, disp12MaxDiff=1, uniquenessRatio=10,
-                                        speckleWindowSize=100, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-        raw = matcher.compute(_grey(left), _grey(right)).astype(np.float32) / 16.0
+        raw = self.make_matcher(max_disparity).compute(_grey(left), _grey(right)).astype(np.float32) / 16.0
         valid = raw > 0
         return fill_from_left(raw, valid), valid
 
 
-class StereoImageProcBaseline:
-    """stereo_image_proc's default block matcher (see the module docstring). Returns (filled
-    disparity, valid mask)."""
+class SGBMBaseline(MatcherBaseline):
+    def __init__(self) -> None:
+        super().__init__(sgbm_matcher)
 
-    def __call__(self, left: np.ndarray, right: np.ndarray, max_disparity: float) -> tuple[np.ndarray, np.ndarray]:
-        matcher = cv2.StereoBM_create(numDisparities=_search_range(max_disparity), blockSize=15)
-        matcher.setPreFilterSize(9)
-        matcher.setPreFilterCap(31)
-        matcher.setTextureThreshold(10)
-        matcher.setUniquenessRatio(15)
-        matcher.setSpeckleWindowSize(100)
-        matcher.setSpeckleRange(4)
-        matcher.setDisp12MaxDiff(-1)  # stereo_image_proc's 0 applies to its SGBM mode only
-        raw = matcher.compute(_grey(left), _grey(right)).astype(np.float32) / 16.0
-        valid = raw > 0
-        return fill_from_left(raw, valid), valid
+
+class StereoImageProcBaseline(MatcherBaseline):
+    def __init__(self) -> None:
+        super().__init__(stereo_image_proc_matcher)
 
 
 BASELINES = {"sgbm": SGBMBaseline, "stereo_image_proc": StereoImageProcBaseline}

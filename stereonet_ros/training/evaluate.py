@@ -68,19 +68,20 @@ def _samples(args):
         if root is None:
             raise EvaluationError(f"shared benchmark folder not found at {' or '.join(map(str, candidates))}; "
                                   f"pass --data-root")
-        yield from readers.read_shared_benchmarks(root)
+        yield from (found.load() for found in readers.read_shared_benchmarks(root))
         return
     if args.data_root is None:
         raise EvaluationError(f"--data {args.data} needs --data-root")
     if args.data not in readers.READERS:
         raise EvaluationError(f"unknown --data {args.data}; known: shared, synthetic, {', '.join(readers.READERS)}")
-    yield from readers.READERS[args.data](args.data_root)
+    yield from (found.load() for found in readers.READERS[args.data](args.data_root))
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_eval", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--weights", help="checkpoint to evaluate (default: the shipped one of --k/--refinement-levels)")
+    parser.add_argument("--weights",
+                        help="checkpoint to evaluate (default: the shipped one of --k/--refinement-levels)")
     parser.add_argument("--k", type=int, default=None, help="variant (default 3; checked against --weights if given)")
     parser.add_argument("--refinement-levels", type=int, default=None, help="default: k")
     parser.add_argument("--data", default="shared", help="shared, synthetic, " + ", ".join(readers.READERS))

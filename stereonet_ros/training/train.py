@@ -55,6 +55,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=pathlib.Path, required=True, help="run folder")
+    _model_and_schedule_arguments(parser.add_argument_group("model and optimisation"))
+    _data_arguments(parser.add_argument_group("data"))
+    _run_arguments(parser.add_argument_group("run, checkpoints and validation"))
+    return parser
+
+
+def _model_and_schedule_arguments(parser) -> None:
     parser.add_argument("--k", type=int, default=3)
     parser.add_argument("--refinement-levels", type=int, default=None, help="default k (multi)")
     parser.add_argument("--max-disparity", type=int, default=192, help="training search range D")
@@ -70,6 +77,25 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lr-half-life", type=int, default=50_000, help="steps for the exponential decay to halve "
                                                                           "the learning rate")
     parser.add_argument("--batch-size", type=int, default=1, help="pairs per step per process (paper: 1)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
+                        help="autocast with fp32 master weights; auto = fp16 on CUDA, bf16 on CPUs "
+                             "with native bf16, else fp32")
+    parser.add_argument("--freeze-bn-after", type=int, default=None, metavar="STEP",
+                        help="from this step on, batch norm uses and no longer updates its running statistics, "
+                             "exactly as at inference (default 2000; with --finetune or --init-from: from the start; "
+                             "-1 = never). "
+                             "With one scene per step the batch statistics carry scene-level facts (the mean "
+                             "disparity entering refinement) that inference does not have")
+    parser.add_argument("--reinit-refinement", action="store_true",
+                        help="with --finetune: start the refinement networks afresh (their batch norm frozen, "
+                             "i.e. a learnt affine map with no scene statistics)")
+    parser.add_argument("--finetune", type=pathlib.Path, help="model checkpoint to start from (fresh optimiser)")
+    parser.add_argument("--init-from", type=pathlib.Path, metavar="CHECKPOINT",
+                        help="start from another variant's checkpoint: every layer both variants share is copied "
+                             "(see initialise_from_other_variant); the rest starts fresh")
+
+
+def _data_arguments(parser) -> None:
     parser.add_argument("--no-both-views", action="store_true", help="do not add the swapped, mirrored pair")
     parser.add_argument("--crop", default="", metavar="HxW", help="random crops of this size (default: none)")
     parser.add_argument("--data", default="synthetic", help="synthetic, sceneflow, kitti2012, kitti2015, "
@@ -90,16 +116,10 @@ def build_parser() -> argparse.ArgumentParser:
                              "noise,noise,stripes,checkers,flat,natural,natural)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=1, help="data loader processes (generation runs there)")
-    parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
-                        help="autocast with fp32 master weights; auto = fp16 on CUDA, bf16 on CPUs "
-                             "with native bf16, else fp32")
+
+
+def _run_arguments(parser) -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
-    parser.add_argument("--freeze-bn-after", type=int, default=None, metavar="STEP",
-                        help="from this step on, batch norm uses and no longer updates its running statistics, "
-                             "exactly as at inference (default 2000; with --finetune or --init-from: from the start; "
-                             "-1 = never). "
-                             "With one scene per step the batch statistics carry scene-level facts (the mean "
-                             "disparity entering refinement) that inference does not have")
     parser.add_argument("--checkpoint-every", type=int, default=500)
     parser.add_argument("--validate-every", type=int, default=500)
     parser.add_argument("--log-every", type=int, default=50, help="steps per CSV row (mean loss)")
@@ -107,18 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--validate-on", default="synthetic", metavar="synthetic|FOLDER",
                         help="validation scenes: the generator's fixed split, or a folder of benchmark scenes "
                              "laid out as ../shared/data/stereo (for choosing among runs; never trained on)")
-    parser.add_argument("--reinit-refinement", action="store_true",
-                        help="with --finetune: start the refinement networks afresh (their batch norm frozen, "
-                             "i.e. a learnt affine map with no scene statistics)")
     parser.add_argument("--resume", type=pathlib.Path, help="train_state.pt to continue from exactly")
-    parser.add_argument("--finetune", type=pathlib.Path, help="model checkpoint to start from (fresh optimiser)")
-    parser.add_argument("--init-from", type=pathlib.Path, metavar="CHECKPOINT",
-                        help="start from another variant's checkpoint: every layer both variants share is copied "
-                             "(see initialise_from_other_variant); the rest starts fresh")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--report-rank-checksums", action="store_true",
                         help="at the end, write every rank's weight checksum to rank_checksums.txt (DDP check)")
-    return parser
 
 
 class ResumableDistributedSampler(Sampler):
@@ -176,19 +188,21 @@ def make_dataset(args, config: StereoNetConfig) -> Dataset:
         if args.synthetic_surfaces:
             low, high = (int(v) for v in args.synthetic_surfaces.split("-"))
             if not 0 <= low <= high:
-                raise TrainingError(f"--synthetic-surfaces {args.synthetic_surfaces}: expected MIN-MAX with 0 <= MIN <= MAX")
+                raise TrainingError(f"--synthetic-surfaces {args.synthetic_surfaces}: expected MIN-MAX with "
+                                    "0 <= MIN <= MAX")
             scene = dataclasses.replace(scene, min_surfaces=low, max_surfaces=high)
         if args.synthetic_textures:
             kinds = tuple(args.synthetic_textures.split(","))
             unknown = set(kinds) - set(TEXTURE_KINDS)
             if unknown:
-                raise TrainingError(f"--synthetic-textures: unknown kinds {sorted(unknown)}; known: {', '.join(TEXTURE_KINDS)}")
+                raise TrainingError(f"--synthetic-textures: unknown kinds {sorted(unknown)}; known: "
+                                    f"{', '.join(TEXTURE_KINDS)}")
             scene = dataclasses.replace(scene, texture_kinds=kinds)
         return SyntheticStereo(length=10_000_000, seed=args.seed, config=scene)
     from stereonet_ros.data.readers import open_dataset
     if args.data_root is None:
         raise TrainingError(f"--data {args.data} needs --data-root")
-    real = open_dataset(args.data, args.data_root)
+    real = open_dataset(args.data, args.data_root, cache=True)
     if not args.synthetic_fraction and args.scale_range == "1-1":
         return real
     crop = tuple(int(v) for v in args.crop.split("x")) if args.crop else (0, 0)

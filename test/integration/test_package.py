@@ -83,7 +83,8 @@ def test_package_xml_declares_ros_dependencies():
 
 def test_pip_install_layout(source_copy, tmp_path):
     prefix = tmp_path / "venv_prefix"
-    result = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--ignore-installed",
+    result = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation",
+                             "--ignore-installed",
                              "--no-warn-script-location", "--prefix", str(prefix), "."],
                             cwd=source_copy, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr

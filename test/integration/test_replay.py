@@ -186,24 +186,39 @@ def test_per_frame_problems_are_counted(tmp_path, weights, capsys):
     assert source == 2
 
 
-def test_interrupted_run_keeps_a_valid_partial_bag(tmp_path, weights):
-    rng = np.random.default_rng(2)
-    folder = tmp_path / "pairs"
-    folder.mkdir()
-    left = rng.integers(0, 256, (240, 320), dtype=np.uint8)
-    cv2.imwrite(str(folder / "a_left.png"), left)
-    cv2.imwrite(str(folder / "a_right.png"), np.roll(left, -4, axis=1))
-    slow = write_constant_checkpoint(tmp_path / "slow.pt", levels=3)
-    source = tmp_path / "in"
-    write_bag(source, [("a", folder / "a_left.png", folder / "a_right.png")], CALIBRATION, frames=400)
-    output = tmp_path / "out"
-    process = subprocess.Popen([sys.executable, "-m", "stereonet_ros.bag.replay", str(source), str(output),
-                                "--weights", str(slow), "--no-progress", "--no-compile"], cwd=REPO,
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + 60
-    while not list(tmp_path.glob(".out.partial-*")) and time.monotonic() < deadline:
+# The replay in a process of its own whose model is slow on purpose: after two frames it signals
+# (a marker file) and then blocks until interrupted, so the test knows exactly what was processed.
+HELD_REPLAY = """
+import pathlib, sys, time
+from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.bag import replay
+marker = pathlib.Path(sys.argv[1])
+calls = []
+original = StereoPredictor.predict_batch
+def held(self, *args, **kwargs):
+    calls.append(1)
+    if len(calls) > 2:
+        marker.write_text("two frames done")
+        while True:
+            time.sleep(0.05)
+    return original(self, *args, **kwargs)
+StereoPredictor.predict_batch = held
+sys.exit(replay.main(sys.argv[2:]))
+"""
+
+
+def test_interrupted_run_keeps_a_valid_partial_bag(tmp_path, pairs, weights):
+    """SIGINT from outside while the third frame is in the model: exit 130, and a valid bag named
+    OUTPUT.interrupted with exactly the two finished frames; nothing else is left behind."""
+    source, output, marker = tmp_path / "in", tmp_path / "out", tmp_path / "marker"
+    write_bag(source, pairs, CALIBRATION, frames=6)
+    process = subprocess.Popen([sys.executable, "-c", HELD_REPLAY, str(marker), str(source), str(output),
+                                "--weights", str(weights), "--device", "cpu", "--no-progress", "--no-compile"],
+                               cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120
+    while not marker.exists() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(3.0)
+    assert marker.exists(), process.communicate(timeout=10)[0]
     process.send_signal(signal.SIGINT)
     log, _ = process.communicate(timeout=60)
     assert process.returncode == 130, log
@@ -211,9 +226,7 @@ def test_interrupted_run_keeps_a_valid_partial_bag(tmp_path, weights):
     assert "INTERRUPTED: partial output bag" in log and partial.is_dir()
     assert not output.exists() and not list(tmp_path.glob(".out.partial-*"))
     disparities = read_bag(partial)["/stereo/disparity"]
-    assert 0 < len(disparities) < 400
-    stamps = [t for t, _, _ in disparities]
-    assert stamps == sorted(stamps)
+    assert [t for t, _, _ in disparities] == [START_NS, START_NS + 100_000_000]
 
 
 def test_play_into_running_node_gives_one_disparity_per_pair(tmp_path, pairs, weights):

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import os
 import pathlib
+import queue
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -56,7 +58,8 @@ class Rig:
     def __init__(self, context, checkpoint, **params):
         overrides = {"k": 3, "refinement_levels": 1, "max_disparity": CONSTANT_D, "weights": str(checkpoint),
                      "device": "cpu", "qos_reliability": "reliable", "qos_depth": 10, "compile": False, **params}
-        self.node = StereoNetNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+        self.node = StereoNetNode(context=context,
+                                  parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
         self.peer = Node("test_peer", context=context)
         qos = RELIABLE
         self.pubs = {name: self.peer.create_publisher(kind, name, qos) for name, kind in
@@ -203,27 +206,32 @@ def test_runtime_parameter_policy(rig_factory):
 
 
 def test_load_keeps_newest_and_counts_drops(rig_factory):
+    """Inputs faster than the model: while the worker is busy, each new pair replaces the waiting
+    one (counted as dropped), so the next output is the newest pair, never a backlog. The model is
+    held busy on purpose (an event), so the test does not depend on how fast this machine is."""
     rig = rig_factory()
-    sent = []
-    start = time.monotonic()
-    stamp = 60_000_000_000
-    while time.monotonic() - start < 3.0:
-        # 320x240 frames at ~100 Hz: faster than this small model runs on two cores.
-        rig.send(stamp, width=320, height=240,
-                 infos=(make_info(stamp, side="left", width=320, height=240),
-                        make_info(stamp, side="right", width=320, height=240)))
-        sent.append(stamp)
-        stamp += 10_000_000
-        time.sleep(0.01)
-    assert rig.out.wait_for(1)
-    time.sleep(1.0)
-    status = rig.node.status()
-    received = [stamp_ns(m) for m in rig.out.messages["disparity"]]
-    assert status["dropped_stale"] > 0, status
-    assert len(received) < len(sent)
-    assert received == sorted(received)
-    # The last output is one of the newest frames, not a frame from a growing backlog.
-    assert received[-1] >= sent[-5]
+    infer = rig.node.pipeline.infer
+    busy, release = threading.Event(), threading.Event()
+
+    def held_infer(prepared):
+        if not busy.is_set():
+            busy.set()
+            assert release.wait(timeout=30), "the test never released the worker"
+        return infer(prepared)
+    rig.node.pipeline.infer = held_infer
+    first = 60_000_000_000
+    rig.send(first)
+    assert busy.wait(timeout=20), "the first pair never reached the model"
+    # While the worker holds the first pair, 20 more arrive; only the newest may wait.
+    stamps = [first + (i + 1) * 10_000_000 for i in range(20)]
+    for index, stamp in enumerate(stamps):
+        rig.send(stamp)
+        assert wait_until(lambda: rig.node.status()["received"]["right"] >= index + 2), "pair not received"
+    assert wait_until(lambda: rig.node.status()["dropped_stale"] == len(stamps) - 1), rig.node.status()
+    release.set()
+    assert rig.out.wait_for(2)
+    assert [stamp_ns(m) for m in rig.out.messages["disparity"]] == [first, stamps[-1]]
+    assert rig.node.status()["dropped_stale"] == len(stamps) - 1
 
 
 def run_node(args, timeout=60, env_extra=None):
@@ -270,7 +278,7 @@ def test_entry_point_with_params_file_across_processes(tmp_path, context):
 
 
 @pytest.mark.parametrize("yaml_line,message", [
-    ("k: 5", "k"),
+    ("k: 5", "Parameter k out of range"),
     ("precision: fp64", "precision"),
     ("device: gpu", "device"),
     ("refinement_levels: 4", "refinement_levels=4 exceeds k=3"),
@@ -292,11 +300,24 @@ def test_mismatched_weights_fail_start_up_naming_both(tmp_path, checkpoint):
     assert "k=3 but k=4 was requested" in output, output
 
 
-def test_sigterm_shuts_down_cleanly(tmp_path, checkpoint):
+@pytest.mark.parametrize("when", ["ready", "starting"])
+def test_sigterm_shuts_down_cleanly(tmp_path, checkpoint, when):
+    """SIGTERM (what systemd, docker and launch send) ends the node through its own shutdown path,
+    once it is ready and while it is still creating its topics: exit status 0, no traceback; death
+    by the signal's default action would give -15 and fail here."""
     process = run_node(["--ros-args", "-p", "k:=3", "-p", "refinement_levels:=1", "-p", f"weights:={checkpoint}",
                         "-p", "device:=cpu", "-p", f"max_disparity:={CONSTANT_D}", "-p", "compile:=false"])
-    time.sleep(4.0)
+    lines: queue.Queue = queue.Queue()
+    reader = threading.Thread(target=lambda: [lines.put(line) for line in process.stdout], daemon=True)
+    reader.start()
+    marker = "ready: waiting for /left/image_rect" if when == "ready" else "StereoNet k3_single"
+    seen = []
+    while not any(marker in line for line in seen):
+        seen.append(lines.get(timeout=60))  # queue.Empty fails the test if the node never gets there
+    assert process.poll() is None, "".join(seen)
     process.terminate()
-    output, _ = process.communicate(timeout=20)
-    assert process.returncode in (0, -15), output
+    process.wait(timeout=20)
+    reader.join(timeout=10)  # it ends at the end of the node's output
+    output = "".join(seen) + "".join(lines.queue)
+    assert process.returncode == 0, output
     assert "Traceback" not in output, output

@@ -53,7 +53,8 @@ def test_cli_on_synthetic_split_with_sgbm_and_json(tmp_path, capsys):
     weights = write_constant_checkpoint(tmp_path / "c.pt", levels=3)
     out = tmp_path / "r.json"
     assert evaluate.main(["--weights", str(weights), "--data", "synthetic", "--count", "2", "--synthetic-size",
-                          "64x128", "--synthetic-max-disparity", "30", "--baseline", "sgbm", "--baseline", "stereo_image_proc",
+                          "64x128", "--synthetic-max-disparity", "30", "--baseline", "sgbm",
+                          "--baseline", "stereo_image_proc",
                           "--device", "cpu",
                           "--json", str(out)]) == 0
     printed = capsys.readouterr().out

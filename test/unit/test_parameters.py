@@ -2,15 +2,18 @@ import pathlib
 
 import pytest
 
-from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file
+from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file, read_params_file
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
 def test_shipped_yaml_is_valid_and_complete():
-    values = load_params_file(REPO / "config" / "stereonet.yaml")
-    assert values["k"] == 3 and values["refinement_levels"] == 3 and values["weights"] == ""
-    assert set(values) == {spec.name for spec in PARAMETERS}
+    """Every parameter is written out in the shipped YAML (read without defaults filled in, so a
+    parameter missing from the file fails here), with the values the node declares by default."""
+    written = read_params_file(REPO / "config" / "stereonet.yaml")
+    assert set(written) == {spec.name for spec in PARAMETERS}
+    assert written == {spec.name: spec.default for spec in PARAMETERS}
+    assert load_params_file(REPO / "config" / "stereonet.yaml") == written
 
 
 def write(tmp_path, body):

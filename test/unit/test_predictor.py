@@ -89,4 +89,5 @@ def test_batch_matches_single(predictor):
     for (left, right), out in zip(pairs, batch):
         np.testing.assert_allclose(predictor.predict(left, right).disparity, out.disparity, atol=1e-4)
     with pytest.raises(ValueError, match="one size"):
-        predictor.predict_batch([pairs[0][0], np.zeros((16, 16), np.uint8)], [pairs[0][1], np.zeros((16, 16), np.uint8)])
+        other = np.zeros((16, 16), np.uint8)
+        predictor.predict_batch([pairs[0][0], other], [pairs[0][1], other])

@@ -30,7 +30,8 @@ EXPECTED = {  # name: (shape, valid fraction range, disparity range)
 
 
 def test_shared_samples_values_scales_and_invalid_markers(shared_stereo):
-    samples = {s.name: s for s in readers.read_shared_benchmarks(shared_stereo)}
+    samples = {found.name: found.load() for found in readers.read_shared_benchmarks(shared_stereo)}
+    assert all(sample.name == name for name, sample in samples.items())
     assert set(samples) == set(EXPECTED)
     for name, (shape, (lo_valid, hi_valid), (lo, hi)) in EXPECTED.items():
         sample = samples[name]
@@ -73,7 +74,8 @@ def test_kitti_layout_written_here(tmp_path):
     noc[2, 3] = 0  # occluded: only in the occ map
     cv2.imwrite(str(training / "disp_occ_0" / "000001_10.png"), occ)
     cv2.imwrite(str(training / "disp_noc_0" / "000001_10.png"), noc)
-    (sample,) = readers.read_kitti(tmp_path, year=2015)
+    (found,) = readers.read_kitti(tmp_path, year=2015)
+    sample = found.load()
     assert sample.disparity[1, 2] == 10.5 and sample.disparity[2, 3] == 3.0
     assert np.isnan(sample.disparity[0, 0])
     assert sample.nonoccluded[1, 2] and not sample.nonoccluded[2, 3]
@@ -93,3 +95,31 @@ def test_folder_layout_and_dataset(tmp_path):
     assert np.isnan(float(item["disparity"][0, 0, 0]))
     with pytest.raises(ValueError, match="unknown dataset"):
         readers.open_dataset("nope", tmp_path)
+
+
+def test_open_dataset_lists_thousands_of_pairs_without_reading_them(tmp_path):
+    """Listing reads no pixel: every file here is garbage, so any read would raise. Only the item
+    that is asked for is read, and its error names the file."""
+    count = 3000
+    for folder in ("left", "right", "disparity"):
+        (tmp_path / folder).mkdir()
+    for index in range(count):
+        for folder, suffix in (("left", ".png"), ("right", ".png"), ("disparity", ".png")):
+            (tmp_path / folder / f"{index:05d}{suffix}").write_bytes(b"not an image")
+    dataset = readers.open_dataset("folder", tmp_path)
+    assert len(dataset) == count
+    assert dataset.files[1234].name == "folder/01234"
+    with pytest.raises(ValueError, match="01234.png"):
+        dataset[1234]
+
+
+def test_training_pairs_csv_reader(shared_train):
+    """The labelled training pairs: every row of pairs.csv, at its stated scale, with Middlebury's
+    right-view maps; lazily listed."""
+    files = list(readers.read_pairs_csv(shared_train))
+    assert len(files) == 35
+    middlebury = next(f for f in files if "middlebury2006/ThirdSize/Baby1" in f.name).load()
+    assert middlebury.disparity_right is not None and middlebury.left.shape == (370, 413, 3)
+    assert 10 < np.nanmax(middlebury.disparity) <= 255 / 3
+    kitti = next(f for f in files if "kitti2015" in f.name).load()
+    assert 0.05 < np.isfinite(kitti.disparity).mean() < 0.5 and np.nanmax(kitti.disparity) < 256

@@ -24,7 +24,7 @@ def test_approximate_picks_nearest_within_slop_and_drops_older():
     sync.add_image("right", 1 * S + 3_000_000, "r_near")
     frame = sync.add_image("left", 1 * S, "l")
     assert frame.right_image == "r_near" and frame.stamp_ns == 1 * S
-    assert sync.counters.unmatched_images == 1  # r_far can never pair now
+    assert sync.unmatched_images == 1  # r_far can never pair now
     assert sync.add_image("left", 2 * S, "l2") is None
     assert sync.add_image("right", 2 * S + 20_000_000, "r2") is None  # beyond slop
 
@@ -34,7 +34,7 @@ def test_queues_are_bounded():
     for index in range(10):
         sync.add_image("left", index * S, index)
     assert len(sync._images["left"]) == 3
-    assert sync.counters.unmatched_images == 7
+    assert sync.unmatched_images == 7
 
 
 def test_info_with_own_stamp_is_preferred_and_latest_is_latched():

@@ -80,7 +80,8 @@ def test_photometric_augmentation_changes_views_independently():
 def test_dataset_and_swap_flip():
     dataset = SyntheticStereo(length=3, seed=11, config=CONFIG)
     sample = dataset[1]
-    assert sample["left"].shape == (3, 96, 192) and -1 <= float(sample["left"].min()) <= float(sample["left"].max()) <= 1
+    assert sample["left"].shape == (3, 96, 192)
+    assert -1 <= float(sample["left"].min()) <= float(sample["left"].max()) <= 1
     assert sample["disparity"].shape == (1, 96, 192) and sample["valid_noc"].dtype.is_floating_point is False
     batch = {k: v[None] for k, v in sample.items() if k != "name"}
     swapped = swap_and_flip(batch)

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from stereonet_ros.core.checkpoint import load_checkpoint
+from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from stereonet_ros.core.model import build_stereonet
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 from stereonet_ros.training import train
 
@@ -68,7 +69,8 @@ def test_two_process_ddp_with_gloo_ends_with_identical_weights(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1"}
     result = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                             "-m", "stereonet_ros.training.train", "--out", str(out), "--steps", "4", "--synthetic-size", "32x64",
+                             "-m", "stereonet_ros.training.train", "--out", str(out), "--steps", "4",
+                             "--synthetic-size", "32x64",
                              "--synthetic-max-disparity", "20", "--checkpoint-every", "4", "--validate-every", "1000",
                              "--report-rank-checksums", *TINY], cwd=REPO, env=env, capture_output=True, text=True,
                             timeout=300)
@@ -150,3 +152,57 @@ def test_auto_precision_uses_bf16_only_where_the_cpu_has_it_natively():
     assert train.autocast_dtype(Namespace(precision="bf16"), torch.device("cpu")) == torch.bfloat16
     with pytest.raises(train.TrainingError, match="fp16 needs CUDA"):
         train.autocast_dtype(Namespace(precision="fp16"), torch.device("cpu"))
+
+
+def _write_pairs_csv(root: pathlib.Path, count: int = 2) -> None:
+    """A pairs.csv folder as ../shared/data/train lays it out: generated scenes saved as real
+    benchmarks store them (views as PNG, left and right ground truth as uint8 PNG of d x 4)."""
+    rows = ["benchmark,scene,left,right,disp_left,width,height,gt_format,disp_scale,source_repo"]
+    for index in range(count):
+        pair = generate_pair(index, SceneConfig(height=48, width=96, max_disparity=20.0))
+        scene = root / "middlebury2006" / "ThirdSize" / f"s{index}"
+        scene.mkdir(parents=True)
+        cv2.imwrite(str(scene / "view1.png"), pair.left[..., ::-1])
+        cv2.imwrite(str(scene / "view5.png"), pair.right[..., ::-1])
+        for name, disparity in (("disp1.png", pair.disparity_left), ("disp5.png", pair.disparity_right)):
+            cv2.imwrite(str(scene / name), np.clip(np.round(disparity * 4), 1, 255).astype(np.uint8))
+        folder = f"middlebury2006/ThirdSize/s{index}"
+        rows.append(f"middlebury2006,s{index},{folder}/view1.png,{folder}/view5.png,{folder}/disp1.png,96,48,"
+                    f"\"uint8 png, 0=unknown\",disparity=value/4,test")
+    (root / "pairs.csv").write_text("\n".join(rows) + "\n")
+
+
+def test_mixed_real_and_generated_recipe_trains_and_logs_every_level(tmp_path):
+    """The campaign's recipe in seconds: real pairs (pairs.csv) mixed with generated scenes, scale
+    and photometric augmentation, AdamW, refinement started afresh, per-level validation."""
+    data = tmp_path / "train"
+    _write_pairs_csv(data)
+    start = tmp_path / "start.pt"
+    torch.manual_seed(0)
+    save_checkpoint(start, build_stereonet(k=3, refinement_levels=3, max_disparity=31, channels=8))
+    out = tmp_path / "run"
+    assert train.main(["--out", str(out), "--finetune", str(start), "--data", "pairs_csv", "--data-root", str(data),
+                       "--synthetic-fraction", "0.5", "--scale-range", "0.8-1.25", "--crop", "32x64",
+                       "--max-disparity", "31", "--channels", "8", "--optimizer", "adamw", "--lr", "1e-3",
+                       "--reinit-refinement", "--steps", "6", "--validate-every", "6", "--checkpoint-every", "6",
+                       "--log-every", "3", "--workers", "0", "--no-progress"]) == 0
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    levels = [float(v) for v in rows[-1]["val_level_epe_px"].split("/")]
+    assert len(levels) == 4 and all(np.isfinite(levels))  # coarse + three refinement levels
+    assert load_checkpoint(out / "model.pt").metadata["iterations"] == 6
+
+
+def test_mixed_dataset_is_deterministic_and_mixes_as_asked(tmp_path):
+    from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo
+    from stereonet_ros.data.readers import open_dataset
+    _write_pairs_csv(tmp_path)
+    real = open_dataset("pairs_csv", tmp_path, cache=True)
+    synthetic = SyntheticStereo(length=1000, config=SceneConfig(height=32, width=64, max_disparity=10.0))
+    mixed = MixedStereo(real=real, synthetic=synthetic, real_fraction=0.75, seed=3, scale_range=(0.8, 1.25),
+                        min_size=(32, 64))
+    names = [mixed[i]["name"] for i in range(200)]
+    share = sum(name.startswith("train/") for name in names) / len(names)
+    assert 0.6 < share < 0.9
+    again = mixed[7]
+    assert again["name"] == names[7] and torch.equal(again["left"], mixed[7]["left"])
+    assert all(mixed[i]["left"].shape[-2] >= 32 and mixed[i]["left"].shape[-1] >= 64 for i in range(20))

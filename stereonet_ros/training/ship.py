@@ -1,0 +1,116 @@
+"""`stereonet_ship_weights`: turn a training run's model.pt into the package's default weights for
+its variant, with the figures measured on the spot, so a shipped file always says how good it is.
+
+It evaluates the run's checkpoint (fp32 reference) on the development scenes (``--data-root``,
+default ../shared/data/stereo) beside SGBM and stereo_image_proc's block matcher, and on the
+generator's fixed test split; writes ``stereonet_ros/weights/stereonet_<variant>.pt`` atomically
+with those metrics, the training history (earlier stages kept, this run appended with its
+command, data, steps and hardware) and a status line; and copies the run's log.csv beside it.
+
+    stereonet_ship_weights --run runs/k3_multi --stage "real + synthetic mix" --hardware "2-core EPYC, fp32"
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import platform
+import shutil
+import sys
+
+from stereonet_ros.core.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+    shipped_weights_path,
+)
+from stereonet_ros.training import evaluate
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stereonet_ship_weights", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--run", type=pathlib.Path, required=True, help="training run folder (model.pt, log.csv)")
+    parser.add_argument("--stage", required=True, help="what this run was, for the training history")
+    parser.add_argument("--hardware", default=f"{platform.machine()} CPU", help="where it ran")
+    parser.add_argument("--status", default="", help="one line on how far the file is from its targets")
+    parser.add_argument("--data-root", type=pathlib.Path, help="development scenes (default: ../shared/data/stereo)")
+    parser.add_argument("--synthetic-count", type=int, default=20, help="synthetic test scenes")
+    parser.add_argument("--output", type=pathlib.Path, help="default: the shipped file of the run's variant")
+    return parser
+
+
+def measure(model_path: pathlib.Path, args) -> dict:
+    """The metrics a shipped file carries: development set (network, its levels, both baselines)
+    and the synthetic test split; pixels and percent."""
+    common = ["--weights", str(model_path), "--device", "cpu", "--precision", "fp32", "--reference"]
+    shared = evaluate.evaluate(evaluate.build_parser().parse_args(
+        [*common, "--data", "shared", "--baseline", "sgbm", "--baseline", "stereo_image_proc",
+         *(["--data-root", str(args.data_root)] if args.data_root else [])]))["overall"]
+    synthetic = evaluate.evaluate(evaluate.build_parser().parse_args(
+        [*common, "--data", "synthetic", "--count", str(args.synthetic_count), "--baseline", "sgbm", "--no-levels"]
+    ))["overall"]
+    metrics = {"synthetic_test_epe_px": synthetic["stereonet"]["epe"],
+               "synthetic_test_bad2_pct": synthetic["stereonet"]["bad2"],
+               "sgbm_synthetic_test_epe_px": synthetic["sgbm"]["epe"],
+               "subpixel_precision_px": shared["stereonet"]["subpixel"],
+               "shared_real_level_epe_px": [level["epe"] for level in shared["levels"]],
+               "shared_real_level_bad1_pct": [level["bad1"] for level in shared["levels"]]}
+    for method, prefix in (("stereonet", ""), ("sgbm", "sgbm_"), ("stereo_image_proc", "stereo_image_proc_")):
+        figures = shared[method]
+        metrics.update({f"{prefix}shared_real_epe_px": figures["epe"], f"{prefix}shared_real_bad2_pct": figures["bad2"],
+                        f"{prefix}shared_real_d1_pct": figures["d1"]})
+    return metrics
+
+
+def ship(args) -> pathlib.Path:
+    run_model = args.run / "model.pt"
+    checkpoint = load_checkpoint(run_model)
+    config = checkpoint.config
+    target = args.output or shipped_weights_path(k=config.k, refinement_levels=config.refinement_levels)
+    history = []
+    if target.is_file():
+        history = list(load_checkpoint(target).metadata.get("training_history") or [])
+    metrics = measure(run_model, args)
+    stage = {"stage": len(history) + 1, "name": args.stage, "variant": config.variant_name,
+             "steps": checkpoint.metadata.get("iterations"), "command": checkpoint.metadata.get("training_command"),
+             "data": checkpoint.metadata.get("data"), "hardware": args.hardware}
+    if history and history[-1].get("command") == stage["command"]:
+        history[-1] = {**stage, "stage": history[-1]["stage"]}  # the same run, shipped again further on
+    else:
+        history.append(stage)
+    metadata = {**checkpoint.metadata, "metrics": metrics, "training_history": history,
+                "status": args.status or _status(metrics)}
+    model = checkpoint.build_model()
+    save_checkpoint(target, model, metadata=metadata)
+    if (args.run / "log.csv").is_file():
+        shutil.copyfile(args.run / "log.csv", target.with_name(target.stem + "_log.csv"))
+    return target
+
+
+def _status(metrics: dict) -> str:
+    better = (metrics["shared_real_epe_px"] < metrics["sgbm_shared_real_epe_px"]
+              and metrics["shared_real_bad2_pct"] < metrics["sgbm_shared_real_bad2_pct"])
+    return ("better than SGBM on the development set in EPE and bad-2" if better else
+            f"not yet better than SGBM on the development set (EPE {metrics['shared_real_epe_px']:.2f} vs "
+            f"{metrics['sgbm_shared_real_epe_px']:.2f} px, bad-2 {metrics['shared_real_bad2_pct']:.1f} vs "
+            f"{metrics['sgbm_shared_real_bad2_pct']:.1f} %)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        target = ship(args)
+    except (CheckpointError, evaluate.EvaluationError, ValueError, OSError) as error:
+        print(f"stereonet_ship_weights: error: {error}", file=sys.stderr)
+        return 2
+    metrics = load_checkpoint(target).metadata["metrics"]
+    print(f"shipped {target}: development EPE {metrics['shared_real_epe_px']:.2f} px, bad-2 "
+          f"{metrics['shared_real_bad2_pct']:.1f} % (SGBM {metrics['sgbm_shared_real_epe_px']:.2f} px, "
+          f"{metrics['sgbm_shared_real_bad2_pct']:.1f} %); levels "
+          + " / ".join(f"{e:.2f}" for e in metrics["shared_real_level_epe_px"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
