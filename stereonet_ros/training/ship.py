@@ -18,12 +18,7 @@ import platform
 import shutil
 import sys
 
-from stereonet_ros.core.checkpoint import (
-    CheckpointError,
-    load_checkpoint,
-    save_checkpoint,
-    shipped_weights_path,
-)
+from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, shipped_weights_path
 from stereonet_ros.training import evaluate
 
 
