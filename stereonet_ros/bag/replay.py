@@ -3,8 +3,9 @@
 Needs only `rosbags` and this package (no ROS). Shares pairing (sync.py), decoding and checks
 (pipeline.py, messages.py) and the model (predictor.py) with the live node.
 
-Nothing half-written: the output is written under a hidden temporary name beside OUTPUT_BAG
-and renamed at the end. On Ctrl-C (SIGINT) or SIGTERM the bag of what was processed so far is
+Nothing half-written: the output is written in a hidden staging folder beside OUTPUT_BAG and
+renamed at the end; the finished folder holds OUTPUT_BAG_0.mcap (or .db3) and metadata.yaml,
+as rosbag2 names them. On Ctrl-C (SIGINT) or SIGTERM the bag of what was processed so far is
 closed properly and kept as OUTPUT_BAG.interrupted (a valid, readable bag whose name says it is
 partial); on any other error the temporary bag is deleted and nothing is left. The input bag is
 only read.
@@ -19,6 +20,7 @@ import argparse
 import collections
 import contextlib
 import dataclasses
+import glob
 import os
 import pathlib
 import shutil
@@ -184,20 +186,42 @@ class OutputTarget:
 
 @contextlib.contextmanager
 def atomic_bag(output: pathlib.Path, storage: str) -> Iterator[OutputTarget]:
-    """A bag writer on a hidden temporary folder beside ``output``. When the body ends normally,
-    the finished bag is renamed to ``target.final`` (an existing bag there is replaced only then);
-    when it raises, the temporary bag is deleted and nothing is left."""
-    temporary = output.parent / f".{output.name}.partial-{os.getpid()}"
-    shutil.rmtree(temporary, ignore_errors=True)
-    output.parent.mkdir(parents=True, exist_ok=True)
+    """A bag writer in a hidden staging folder beside ``output``. When the body ends normally, the
+    finished bag is renamed to ``target.final`` (an existing bag there is replaced only then);
+    when it raises, the staging folder is deleted and nothing is left.
+
+    The bag is written as ``<staging>/<output name>_0`` so that rosbags names its data file
+    ``<output name>_0.mcap`` (or ``.db3``), as rosbag2 does, and the finished folder reads like
+    any recording. Staging folders left by a replay that was killed (SIGKILL, power loss) are
+    removed first, once their process is gone."""
+    _remove_stale_staging(output)
+    staging = output.parent / f".{output.name}.partial-{os.getpid()}"
+    shutil.rmtree(staging, ignore_errors=True)
+    staging.mkdir(parents=True)
     try:
-        with bag_writer(temporary, storage) as writer:
+        with bag_writer(staging / f"{output.name}_0", storage) as writer:
             target = OutputTarget(writer=writer, final=output)
             yield target
-    except BaseException:
-        shutil.rmtree(temporary, ignore_errors=True)
-        raise
-    _move_into_place(temporary, target.final)
+        _move_into_place(staging / f"{output.name}_0", target.final)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _remove_stale_staging(output: pathlib.Path) -> None:
+    for staging in output.parent.glob(f".{glob.escape(output.name)}.partial-*"):
+        pid = staging.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not _process_alive(int(pid)):
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
 
 
 @contextlib.contextmanager

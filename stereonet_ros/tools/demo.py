@@ -1,5 +1,6 @@
 """`stereonet_demo`: the main job on built-in defaults, end to end.
 
+0. Runs the model once on the bundled pair: a PNG of left | StereoNet | SGBM | confidence.
 1. Starts `stereonet_node` (own process) with config/stereonet.yaml and the shipped weights.
 2. Plays the bundled sample bag (six OAK-D Lite pairs, MIT) into it with `stereonet_play`,
    discovery on loopback, at a rate the model can follow on this machine.
@@ -40,6 +41,7 @@ from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_p
 from stereonet_ros.pipeline.resources import default_params_file, fastdds_profile
 from stereonet_ros.tools.node_process import start_node, stop_node
 from stereonet_ros.tools.visualize import colorize_confidence, colorize_disparity, side_by_side
+from stereonet_ros.training.baselines import sgbm_matcher
 
 SAMPLE_BAG = SAMPLE_DIR / "sample_bag"
 NAMESPACE = "/stereo"
@@ -100,7 +102,11 @@ def _single_pair(predictor: StereoPredictor, output: pathlib.Path, trained: bool
     geometry = StereoGeometry(fx=sample.fx, baseline=sample.baseline, cx_offset=sample.cx_left - sample.cx_right)
     depth = geometry.disparity_to_depth(prediction.disparity - geometry.cx_offset)
     out = output / f"{sample.name}_{predictor.config.variant_name}.png"
-    cv2.imwrite(str(out), side_by_side(sample.left, colorize_disparity(prediction.disparity),
+    # SGBM (the classical matcher the network must beat) on the same colour scale, holes black.
+    sgbm = sgbm_matcher(predictor.config.max_disparity).compute(sample.left, sample.right).astype(np.float32) / 16.0
+    scale = float(np.percentile(prediction.disparity, 99))
+    cv2.imwrite(str(out), side_by_side(sample.left, colorize_disparity(prediction.disparity, max_disparity=scale),
+                                       colorize_disparity(np.where(sgbm > 0, sgbm, np.nan), max_disparity=scale),
                                        colorize_confidence(prediction.confidence)))
     height, width = sample.left.shape
     finite = np.isfinite(depth)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import pathlib
 import signal
 import subprocess
@@ -11,6 +12,7 @@ import time
 import cv2
 import numpy as np
 import pytest
+import yaml
 from ros_helpers import BASELINE, CONSTANT_D, CONSTANT_DISPARITY, write_constant_checkpoint
 
 from stereonet_ros.bag import replay
@@ -86,6 +88,45 @@ def test_replay_writes_every_output(tmp_path, pairs, weights, storage, compress)
     np.testing.assert_allclose(values, 92.0 - (CX0 - CX1), atol=1e-3)
     depth = np.frombuffer(bag["/stereo/depth/image"][0][1].data, np.float32).reshape(64, 96)
     np.testing.assert_allclose(depth, FX * BASELINE / values, rtol=1e-5)
+    # Named as rosbag2 names a recording: OUTPUT/OUTPUT_0.<ext> beside metadata.yaml.
+    suffix = ".mcap" if storage == "mcap" else ".db3"
+    assert sorted(p.name for p in output.iterdir()) == sorted(["metadata.yaml", f"out_0{suffix}"])
+    metadata = yaml.safe_load((output / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["relative_file_paths"] == [f"out_0{suffix}"]
+
+
+def test_an_independent_mcap_reader_decodes_our_output(tmp_path, pairs, weights):
+    """The mcap package (not rosbags) reads the finished file and decodes its messages with the
+    schemas stored in it: the values are those rosbags reads."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    output = tmp_path / "out"
+    assert run_replay(make_bag(tmp_path / "in", pairs, frames=2), output, "--weights", weights) == 0
+    expected = read_bag(output)
+    with open(output / "out_0.mcap", "rb") as handle:
+        decoded = [(channel.topic, message.log_time, ros)
+                   for _, channel, message, ros in make_reader(handle, decoder_factories=[DecoderFactory()])
+                   .iter_decoded_messages()]
+    assert sorted({topic for topic, _, _ in decoded}) == sorted(expected)
+    for topic, log_time, ros in decoded:
+        if topic == "/stereo/disparity":
+            ours = next(m for t, m, _ in expected[topic] if t == log_time)
+            assert (ros.f, ros.t, ros.image.width, ros.image.encoding) == (ours.f, ours.t, 96, "32FC1")
+            assert bytes(ros.image.data) == bytes(ours.image.data)
+
+
+def test_staging_left_by_a_killed_replay_is_removed(tmp_path, pairs, weights):
+    """A replay killed with SIGKILL leaves its hidden staging folder; the next run removes it (its
+    process is gone) and succeeds; a folder of a live process is left alone."""
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".out.partial-{dead.pid}"
+    (stale / "out_0").mkdir(parents=True)
+    alive = tmp_path / f".out.partial-{os.getppid()}"  # another replay, still running
+    alive.mkdir()
+    assert run_replay(make_bag(tmp_path / "in", pairs, frames=1), tmp_path / "out", "--weights", weights) == 0
+    assert not stale.exists() and (tmp_path / "out" / "out_0.mcap").is_file()
+    assert alive.is_dir()
 
 
 def test_copy_inputs_and_rclpy_can_read_what_we_wrote(tmp_path, pairs, weights):
