@@ -318,9 +318,15 @@ def _replay(reader, writer, stereo: StereoTopics, predictor, params, args, summa
             for connection, timestamp, raw in reader.messages(connections=inputs):
                 if connection.id in copies:
                     writer.write(copies[connection.id], timestamp, raw)
-                msg = reader.deserialize(raw, connection.msgtype)
+                try:
+                    msg = reader.deserialize(raw, connection.msgtype)
+                    stamp = stamp_to_ns(msg.header.stamp)
+                except Exception as error:  # rosbags raises several kinds for a damaged payload
+                    # One damaged message costs its pair, not the recording: the pairs around it go on.
+                    summary.note(summary.skipped, "undecodable_message", f"{connection.topic} at bag time "
+                                 f"{timestamp} ns: {type(error).__name__}: {error}")
+                    continue
                 kind, side = roles[connection.topic]
-                stamp = stamp_to_ns(msg.header.stamp)
                 sync = replayer.sync
                 replayer.offer(sync.add_image(side, stamp, msg) if kind == "image" else sync.add_info(side, stamp, msg))
         except Interrupted:

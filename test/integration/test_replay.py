@@ -16,7 +16,7 @@ import yaml
 from ros_helpers import BASELINE, CONSTANT_D, CONSTANT_DISPARITY, write_constant_checkpoint
 
 from stereonet_ros.bag import replay
-from stereonet_ros.bag.io import BagError, bag_reader, resolve_topics
+from stereonet_ros.bag.io import BagError, bag_reader, bag_writer, resolve_topics
 from stereonet_ros.bag.sample_bag import START_NS, write_bag
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -202,6 +202,26 @@ def test_truncated_bag_fails_clearly_and_writes_nothing(tmp_path, pairs, weights
     assert "error:" in err and ("corrupt" in err or "cannot open bag" in err), err
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
     assert data.read_bytes() == before
+
+
+def test_one_damaged_message_costs_only_its_pair(tmp_path, pairs, weights, capsys):
+    """A truncated CDR payload in the middle of an otherwise good bag: that pair is skipped and
+    named (topic, bag time, reason) in the summary; the pairs before and after it are processed."""
+    good = make_bag(tmp_path / "good", pairs, frames=5)
+    damaged_time = START_NS + 2 * 100_000_000
+    with bag_reader(good) as reader, bag_writer(tmp_path / "damaged", "mcap") as writer:
+        copies = {c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest,
+                                              serialization_format="cdr") for c in reader.connections}
+        for connection, timestamp, raw in reader.messages():
+            if connection.topic == "/stereo/left/image_rect" and timestamp == damaged_time:
+                raw = raw[: len(raw) // 3]  # the camera's message cut short
+            writer.write(copies[connection.id], timestamp, raw)
+    output = tmp_path / "out"
+    assert run_replay(tmp_path / "damaged", output, "--weights", weights) == 0
+    out = capsys.readouterr().out
+    assert "undecodable_message" in out and f"/stereo/left/image_rect at bag time {damaged_time} ns" in out
+    stamps = [t for t, _, _ in read_bag(output)["/stereo/disparity"]]
+    assert stamps == [START_NS + i * 100_000_000 for i in (0, 1, 3, 4)]
 
 
 def test_wrong_weights_and_bad_params(tmp_path, pairs, weights, capsys):
