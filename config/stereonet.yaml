@@ -21,3 +21,5 @@
     min_depth: 0.0          # metres; nearer depth becomes NaN; 0 = no limit (run time)
     max_depth: 0.0          # metres; farther depth becomes NaN; 0 = no limit (run time)
     status_period: 5.0      # seconds between status summaries (log and '~/status')
+    publish_points: false   # 'points2' (PointCloud2, organised x, y, z, rgb; NaN invalid) (run time)
+    confidence_threshold: 0.0  # confidence below this = invalid in disparity/depth/points; 0 = off (run time)

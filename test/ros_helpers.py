@@ -81,12 +81,13 @@ class Collector:
     """Subscribes to the node's outputs and records what arrives."""
 
     def __init__(self, node, *, prefix=""):
+        from sensor_msgs.msg import PointCloud2
         from stereo_msgs.msg import DisparityImage
 
         self.lock = threading.Lock()
-        self.messages = {"disparity": [], "depth/image": [], "depth/camera_info": [], "confidence": []}
+        self.messages = {"disparity": [], "depth/image": [], "depth/camera_info": [], "confidence": [], "points2": []}
         types = {"disparity": DisparityImage, "depth/image": Image, "depth/camera_info": CameraInfo,
-                 "confidence": Image}
+                 "confidence": Image, "points2": PointCloud2}
         self.subscriptions = [node.create_subscription(types[t], prefix + t, self._store(t), RELIABLE)
                               for t in self.messages]
 

@@ -16,9 +16,12 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
 from stereonet_ros.pipeline.messages import (
+    POINT_FIELDS,
+    POINTFIELD_FLOAT32,
     DisparityFields,
     ImageConversionError,
     ImageFields,
+    PointCloudFields,
     image_to_numpy,
     rectified_camera_info_fields,
 )
@@ -31,6 +34,7 @@ DEFAULT_SUFFIXES = {"left_image": "left/image_rect", "right_image": "right/image
                     "left_info": "left/camera_info", "right_info": "right/camera_info"}
 OUTPUT_TOPICS = {"disparity": "stereo_msgs/msg/DisparityImage", "depth/image": "sensor_msgs/msg/Image",
                  "depth/camera_info": INFO_TYPE, "confidence": "sensor_msgs/msg/Image"}
+POINTS_TOPIC = ("points2", "sensor_msgs/msg/PointCloud2")  # written only when publish_points asks for it
 
 
 class BagError(RuntimeError):
@@ -179,6 +183,15 @@ class MessageFactory:
     def compressed_image(self, header, encoded: bytes, fmt: str):
         return self.types["sensor_msgs/msg/CompressedImage"](header=header, format=fmt,
                                                               data=np.frombuffer(encoded, dtype=np.uint8))
+
+    def point_cloud(self, header, fields: PointCloudFields):
+        point_field = self.types["sensor_msgs/msg/PointField"]
+        return self.types["sensor_msgs/msg/PointCloud2"](
+            header=header, height=fields.height, width=fields.width,
+            fields=[point_field(name=name, offset=offset, datatype=POINTFIELD_FLOAT32, count=1)
+                    for name, offset in POINT_FIELDS],
+            is_bigendian=fields.is_bigendian, point_step=fields.point_step, row_step=fields.row_step,
+            data=np.frombuffer(fields.data, dtype=np.uint8), is_dense=fields.is_dense)
 
     def disparity(self, header, fields: DisparityFields):
         x, y, width, height = fields.valid_window

@@ -34,6 +34,7 @@ import tqdm
 
 from stereonet_ros.bag.io import (
     OUTPUT_TOPICS,
+    POINTS_TOPIC,
     STORAGES,
     BagError,
     MessageFactory,
@@ -249,8 +250,9 @@ class _Replayer:
         slop_ns = int(params["slop"] * 1e9) if params["sync"] == "approximate" else 0
         self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=params["queue_size"],
                                        require_info=stereo.left_info is not None)
+        topics = {**OUTPUT_TOPICS, **(dict([POINTS_TOPIC]) if params["publish_points"] else {})}
         self.outputs = {name: writer.add_connection(stereo.output(name), msgtype, typestore=self.factory.typestore)
-                        for name, msgtype in OUTPUT_TOPICS.items()}
+                        for name, msgtype in topics.items()}
         self.pending: list[PreparedFrame] = []
 
     def offer(self, frame) -> None:
@@ -341,7 +343,8 @@ def _replay(reader, writer, stereo: StereoTopics, predictor, params, args, summa
 def _write_outputs(writer, outputs, factory: MessageFactory, pipeline: StereoPipeline, prepared: PreparedFrame,
                    prediction, params) -> None:
     frame = prepared.frame
-    result = pipeline.outputs(prepared, prediction, min_depth=params["min_depth"], max_depth=params["max_depth"])
+    result = pipeline.outputs(prepared, prediction, points=params["publish_points"], min_depth=params["min_depth"],
+                              max_depth=params["max_depth"], confidence_threshold=params["confidence_threshold"])
     header = frame.left_image.header
     stamp = frame.stamp_ns  # bag time = input stamp, so outputs line up with inputs on replay
     if params["publish_disparity"]:
@@ -354,6 +357,8 @@ def _write_outputs(writer, outputs, factory: MessageFactory, pipeline: StereoPip
     if params["publish_confidence"]:
         writer.write(outputs["confidence"], stamp,
                      factory.serialize(factory.image(header, float_image_fields(result.confidence))))
+    if result.points is not None:
+        writer.write(outputs[POINTS_TOPIC[0]], stamp, factory.serialize(factory.point_cloud(header, result.points)))
 
 
 def _print_summary(summary: Summary, stereo: StereoTopics, final: pathlib.Path, wall_s: float, *,

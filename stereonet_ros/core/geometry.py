@@ -18,11 +18,16 @@ class CameraInfoError(ValueError):
 class StereoGeometry:
     """fx: focal length in pixels (rectified, both views). baseline: metres, positive.
     cx_offset: cx_left - cx_right in pixels (non-zero for verged principal points), so that the
-    disparity of a point at depth Z is d = fx * baseline / Z = (x_l - x_r) - cx_offset."""
+    disparity of a point at depth Z is d = fx * baseline / Z = (x_l - x_r) - cx_offset.
+    fy, cx, cy: the left (reference) camera's, pixels, for points in its optical frame (0 = not
+    known: points() refuses)."""
 
     fx: float
     baseline: float
     cx_offset: float = 0.0
+    fy: float = 0.0
+    cx: float = 0.0
+    cy: float = 0.0
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.fx) or self.fx <= 0:
@@ -46,7 +51,24 @@ class StereoGeometry:
         if not np.isclose(left[0, 0], fx, rtol=1e-3):
             raise CameraInfoError(f"left and right fx differ ({left[0, 0]} vs {fx}): not a rectified pair")
         baseline = -right[0, 3] / fx
-        return cls(fx=float(fx), baseline=float(baseline), cx_offset=float(left[0, 2] - right[0, 2]))
+        return cls(fx=float(fx), baseline=float(baseline), cx_offset=float(left[0, 2] - right[0, 2]),
+                   fy=float(left[1, 1]), cx=float(left[0, 2]), cy=float(left[1, 2]))
+
+    def points(self, depth: np.ndarray) -> np.ndarray:
+        """(H, W) depth in metres (NaN = none) -> (H, W, 3) float32 X, Y, Z in the left optical
+        frame (x right, y down, z forward): X = (u - cx) Z / fx, Y = (v - cy) Z / fy, NaN where
+        the depth is NaN. One vectorised pass."""
+        if not self.fy > 0:
+            raise CameraInfoError("no fy for the left camera: points need the left projection matrix")
+        depth = np.asarray(depth, dtype=np.float32)
+        height, width = depth.shape
+        u = (np.arange(width, dtype=np.float32) - np.float32(self.cx)) / np.float32(self.fx)
+        v = (np.arange(height, dtype=np.float32) - np.float32(self.cy)) / np.float32(self.fy)
+        points = np.empty((height, width, 3), dtype=np.float32)
+        np.multiply(depth, u[None, :], out=points[..., 0])
+        np.multiply(depth, v[:, None], out=points[..., 1])
+        points[..., 2] = depth
+        return points
 
     def disparity_to_depth(self, disparity: np.ndarray, *, min_depth: float = 0.0,
                            max_depth: float = 0.0) -> np.ndarray:

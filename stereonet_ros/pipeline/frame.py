@@ -17,8 +17,10 @@ from stereonet_ros.core.predictor import Prediction, StereoPredictor
 from stereonet_ros.pipeline.messages import (
     DisparityFields,
     ImageConversionError,
+    PointCloudFields,
     disparity_fields,
     image_to_numpy,
+    point_cloud_fields,
     stereo_geometry,
 )
 from stereonet_ros.pipeline.sync import StereoFrame
@@ -54,11 +56,13 @@ class PreparedFrame:
 @dataclasses.dataclass
 class FrameOutputs:
     """disparity: DisparityImage fields; depth: (H, W) float32 metres with NaN, or None when the
-    calibration is unusable or not asked for; confidence: (H, W) float32 in 0..1."""
+    calibration is unusable or not asked for; confidence: (H, W) float32 in 0..1, never masked;
+    points: the organised cloud, or None when not asked for or without calibration."""
 
     disparity: DisparityFields
     depth: np.ndarray | None
     confidence: np.ndarray
+    points: PointCloudFields | None = None
 
 
 class StereoPipeline:
@@ -106,15 +110,26 @@ class StereoPipeline:
         return predictions, time.perf_counter() - start
 
     def outputs(self, prepared: PreparedFrame, prediction: Prediction, *, depth: bool = True,
-                min_depth: float = 0.0, max_depth: float = 0.0) -> FrameOutputs:
+                points: bool = False, min_depth: float = 0.0, max_depth: float = 0.0,
+                confidence_threshold: float = 0.0) -> FrameOutputs:
+        """The frame's outputs. Pixels whose confidence is below ``confidence_threshold`` are
+        invalid in every output (disparity min_disparity - 1, depth and points NaN); the
+        confidence image itself is never masked. ``points`` needs depth, so it computes it."""
         geometry = prepared.geometry
+        invalid = prediction.confidence < confidence_threshold if confidence_threshold > 0 else None
         depth_image = None
-        if depth and geometry is not None:
+        if (depth or points) and geometry is not None:
             depth_image = geometry.disparity_to_depth(prediction.disparity - geometry.cx_offset,
                                                       min_depth=min_depth, max_depth=max_depth)
-        fields = disparity_fields(prediction.disparity, geometry=geometry,
+            if invalid is not None:
+                depth_image[invalid] = np.nan
+        fields = disparity_fields(prediction.disparity, geometry=geometry, invalid=invalid,
                                   max_search=float(self.predictor.config.max_disparity), delta_d=self.delta_d)
-        return FrameOutputs(disparity=fields, depth=depth_image, confidence=prediction.confidence)
+        cloud = None
+        if points and depth_image is not None:
+            cloud = point_cloud_fields(geometry.points(depth_image), prepared.left, prepared.color_order)
+        return FrameOutputs(disparity=fields, depth=depth_image if depth else None, confidence=prediction.confidence,
+                            points=cloud)
 
 
 def batchable(first: PreparedFrame, other: PreparedFrame) -> bool:

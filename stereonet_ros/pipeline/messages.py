@@ -116,6 +116,44 @@ def rectified_camera_info_fields(*, width: int, height: int, fx: float, cx: floa
             "p": np.array([fx, 0, cx, tx, 0, fy, cy, 0, 0, 0, 1, 0], dtype=np.float64)}
 
 
+POINT_FIELDS = (("x", 0), ("y", 4), ("z", 8), ("rgb", 12))  # name, byte offset; all FLOAT32, count 1
+POINTFIELD_FLOAT32 = 7  # sensor_msgs/PointField.FLOAT32
+
+
+@dataclasses.dataclass(frozen=True)
+class PointCloudFields:
+    """Field values of an organised sensor_msgs/PointCloud2 (the header is the caller's): fields
+    x, y, z (float32 metres) and rgb (float32-packed 0x00RRGGBB, as stereo_image_proc writes it),
+    16 bytes a point, row-major, NaN coordinates for invalid points (so is_dense is False)."""
+
+    height: int
+    width: int
+    point_step: int
+    row_step: int
+    data: bytes
+    is_bigendian: bool = False
+    is_dense: bool = False
+
+
+def point_cloud_fields(points: np.ndarray, colour: np.ndarray, color_order: str) -> PointCloudFields:
+    """points: (H, W, 3) float32 X, Y, Z in metres (NaN = invalid); colour: the left image, (H, W)
+    grey (grey points) or (H, W, 3) in ``color_order`` ("rgb" or "bgr"), uint8 or uint16."""
+    height, width = points.shape[:2]
+    if colour.shape[:2] != (height, width):
+        raise ValueError(f"colour image {colour.shape[:2]} and points {(height, width)} differ in size")
+    if colour.dtype == np.uint16:
+        colour = (colour >> 8).astype(np.uint8)
+    colour = colour.astype(np.uint32)
+    if colour.ndim == 2:
+        red = green = blue = colour
+    else:
+        red, green, blue = (colour[..., i] for i in ((0, 1, 2) if color_order == "rgb" else (2, 1, 0)))
+    cloud = np.empty((height, width), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
+    cloud["x"], cloud["y"], cloud["z"] = points[..., 0], points[..., 1], points[..., 2]
+    cloud["rgb"] = (red << 16) | (green << 8) | blue
+    return PointCloudFields(height=height, width=width, point_step=16, row_step=16 * width, data=cloud.tobytes())
+
+
 @dataclasses.dataclass(frozen=True)
 class DisparityFields:
     """Field values of a stereo_msgs/DisparityImage (the header is the caller's)."""
@@ -130,16 +168,20 @@ class DisparityFields:
 
 
 def disparity_fields(disparity: np.ndarray, *, geometry: StereoGeometry | None, max_search: float,
-                     delta_d: float) -> DisparityFields:
+                     delta_d: float, invalid: np.ndarray | None = None) -> DisparityFields:
     """The DisparityImage for a model output.
 
     disparity: (H, W) float32 x_l - x_r in pixels, as the network predicts it. The message holds
     d = x_l - x_r - (cx_l - cx_r) (its definition), so the principal-point offset is subtracted.
     geometry None (calibration unusable) gives f = t = 0: consumers computing Z = f*T/d get 0,
-    never a wrong scale. max_search: the model's search range D in pixels.
+    never a wrong scale. max_search: the model's search range D in pixels. invalid: (H, W) bool,
+    pixels to mark invalid: they hold min_disparity - 1, outside [min, max] as the message
+    definition says, as stereo_image_proc marks its own.
     """
     offset = geometry.cx_offset if geometry is not None else 0.0
     corrected = disparity - np.float32(offset) if offset else disparity
+    if invalid is not None and invalid.any():
+        corrected = np.where(invalid, np.float32(-offset - 1.0), corrected).astype(np.float32)
     height, width = disparity.shape
     return DisparityFields(
         image=float_image_fields(corrected),

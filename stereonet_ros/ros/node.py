@@ -27,13 +27,13 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
-from sensor_msgs.msg import CameraInfo, Image, RegionOfInterest
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField, RegionOfInterest
 from std_msgs.msg import String
 from stereo_msgs.msg import DisparityImage
 
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
-from stereonet_ros.pipeline.messages import float_image_fields, stamp_to_ns
+from stereonet_ros.pipeline.messages import POINT_FIELDS, POINTFIELD_FLOAT32, float_image_fields, stamp_to_ns
 from stereonet_ros.pipeline.parameters import PARAMETERS, check_consistency, predictor_from_params
 from stereonet_ros.pipeline.sync import StereoSynchronizer
 
@@ -50,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "  ros2 run stereonet_ros stereonet_node --ros-args --params-file config/stereonet.yaml\n\n"
                     "Subscribes left/image_rect, right/image_rect (sensor_msgs/Image), left/camera_info, "
                     "right/camera_info;\npublishes disparity (stereo_msgs/DisparityImage), depth/image, "
-                    "depth/camera_info, confidence, ~/status.\n\nParameters (--ros-args -p name:=value):\n"
+                    "depth/camera_info, confidence, points2 (with publish_points), ~/status.\n\n"
+                    "Parameters (--ros-args -p name:=value):\n"
                     + "\n".join(lines))
 
 
@@ -163,6 +164,7 @@ class StereoNetNode(Node):
         self.pub_depth = self.create_publisher(Image, "depth/image", qos_out)
         self.pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", qos_out)
         self.pub_confidence = self.create_publisher(Image, "confidence", qos_out)
+        self.pub_points = self.create_publisher(PointCloud2, "points2", qos_out)
         self.pub_status = self.create_publisher(String, "~/status", 10)
 
     def _on_set_parameters(self, parameters):
@@ -241,12 +243,8 @@ class StereoNetNode(Node):
             return
         if prepared.calibration_error:
             self._error("camera_info", prepared.calibration_error)
-        want_disparity = self.params["publish_disparity"] and self.pub_disparity.get_subscription_count() > 0
-        want_depth = (self.params["publish_depth"] and prepared.geometry is not None
-                      and (self.pub_depth.get_subscription_count() > 0
-                           or self.pub_depth_info.get_subscription_count() > 0))
-        want_confidence = self.params["publish_confidence"] and self.pub_confidence.get_subscription_count() > 0
-        if not (want_disparity or want_depth or want_confidence):
+        wanted = self._wanted_outputs(prepared)
+        if not any(wanted.values()):
             self.stats.skipped_no_subscriber += 1
             return
         decode_s = time.perf_counter() - started
@@ -259,20 +257,39 @@ class StereoNetNode(Node):
             self._error("inference", f"frame at stamp {frame.stamp_ns} ns skipped, inference failed: {error}")
             _release_cuda_memory()
             return
-        outputs = self.pipeline.outputs(prepared, prediction, depth=want_depth, min_depth=self.params["min_depth"],
-                                        max_depth=self.params["max_depth"])
+        outputs = self.pipeline.outputs(prepared, prediction, depth=wanted["depth"], points=wanted["points"],
+                                        min_depth=self.params["min_depth"], max_depth=self.params["max_depth"],
+                                        confidence_threshold=self.params["confidence_threshold"])
         header = frame.left_image.header
-        if want_disparity:
+        self._publish(header, frame, outputs, wanted)
+        self.stats.record(decode_s=decode_s, inference_s=inference_s, frame_s=time.perf_counter() - started,
+                          pipeline_s=time.monotonic() - queued_at, latency_s=_stamp_age_s(self, header.stamp))
+
+    def _wanted_outputs(self, prepared) -> dict[str, bool]:
+        """Which outputs to compute: switched on, and somebody subscribes (depth and points also
+        need usable calibration)."""
+        calibrated = prepared.geometry is not None
+        return {
+            "disparity": self.params["publish_disparity"] and self.pub_disparity.get_subscription_count() > 0,
+            "depth": (self.params["publish_depth"] and calibrated
+                      and (self.pub_depth.get_subscription_count() > 0
+                           or self.pub_depth_info.get_subscription_count() > 0)),
+            "confidence": self.params["publish_confidence"] and self.pub_confidence.get_subscription_count() > 0,
+            "points": self.params["publish_points"] and calibrated and self.pub_points.get_subscription_count() > 0,
+        }
+
+    def _publish(self, header, frame, outputs, wanted: dict[str, bool]) -> None:
+        if wanted["disparity"]:
             self.pub_disparity.publish(_disparity_msg(header, outputs.disparity))
-        if want_depth:
+        if wanted["depth"]:
             self.pub_depth.publish(_image_msg(header, outputs.depth))
             info = _copy_camera_info(frame.left_info)
             info.header = header
             self.pub_depth_info.publish(info)
-        if want_confidence:
+        if wanted["confidence"]:
             self.pub_confidence.publish(_image_msg(header, outputs.confidence))
-        self.stats.record(decode_s=decode_s, inference_s=inference_s, frame_s=time.perf_counter() - started,
-                          pipeline_s=time.monotonic() - queued_at, latency_s=_stamp_age_s(self, header.stamp))
+        if wanted["points"] and outputs.points is not None:
+            self.pub_points.publish(_points_msg(header, outputs.points))
 
     # ---- reporting ----------------------------------------------------------------------------
     def _error(self, kind: str, message: str) -> None:
@@ -375,6 +392,16 @@ def _disparity_msg(header, fields):
     msg.valid_window = RegionOfInterest(x_offset=x, y_offset=y, width=width, height=height, do_rectify=False)
     msg.min_disparity, msg.max_disparity = fields.min_disparity, fields.max_disparity
     msg.delta_d = fields.delta_d
+    return msg
+
+
+def _points_msg(header, fields):
+    msg = PointCloud2(height=fields.height, width=fields.width, is_bigendian=fields.is_bigendian,
+                      point_step=fields.point_step, row_step=fields.row_step, is_dense=fields.is_dense,
+                      fields=[PointField(name=name, offset=offset, datatype=POINTFIELD_FLOAT32, count=1)
+                              for name, offset in POINT_FIELDS])
+    msg.header = header
+    msg.data = array.array("B", fields.data)
     return msg
 
 

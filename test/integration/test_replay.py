@@ -95,6 +95,26 @@ def test_replay_writes_every_output(tmp_path, pairs, weights, storage, compress)
     assert metadata["relative_file_paths"] == [f"out_0{suffix}"]
 
 
+def test_replay_writes_the_cloud_and_masks_by_confidence_when_the_yaml_asks(tmp_path, pairs, weights):
+    params = tmp_path / "p.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    publish_points: true\n    confidence_threshold: 1.0\n"
+                      f"    max_disparity: 192\n    weights: {weights}\n")
+    output = tmp_path / "out"
+    assert run_replay(make_bag(tmp_path / "in", pairs, frames=2), output, "--params-file", params) == 0
+    bag = read_bag(output)
+    clouds = bag["/stereo/points2"]
+    assert [t for t, _, _ in clouds] == [t for t, _, _ in bag["/stereo/disparity"]]
+    cloud = clouds[0][1]
+    assert (cloud.height, cloud.width, cloud.point_step) == (64, 96, 16)
+    assert [f.name for f in cloud.fields] == ["x", "y", "z", "rgb"]
+    # Threshold 1: every pixel is below it, so every output is invalid; confidence is not masked.
+    assert np.isnan(np.frombuffer(cloud.data.tobytes(), np.float32).reshape(-1, 4)[:, :3]).all()
+    disparity = bag["/stereo/disparity"][0][1]
+    assert (np.frombuffer(disparity.image.data.tobytes(), np.float32) == disparity.min_disparity - 1).all()
+    confidence = np.frombuffer(bag["/stereo/confidence"][0][1].data.tobytes(), np.float32)
+    assert (confidence > 0).all()
+
+
 def test_an_independent_mcap_reader_decodes_our_output(tmp_path, pairs, weights):
     """The mcap package (not rosbags) reads the finished file and decodes its messages with the
     schemas stored in it: the values are those rosbags reads."""

@@ -133,6 +133,42 @@ def test_outputs_carry_every_field(rig_factory):
     assert rig.node.status()["frames"] == 1
 
 
+def test_point_cloud_and_confidence_masking(rig_factory):
+    """points2: organised, x/y/z/rgb float32 in the left optical frame with the left stamp, Z equal
+    to the depth image. confidence_threshold, changed at run time, invalidates disparity, depth
+    and cloud together and leaves the confidence image alone."""
+    rig = rig_factory(publish_points=True)
+    stamp = 70_000_000_000
+    rig.send(stamp)
+    assert rig.out.wait_for(1, "points2") and rig.out.wait_for(1, "depth/image") and rig.out.wait_for(1, "confidence")
+    cloud = rig.out.messages["points2"][0]
+    assert stamp_ns(cloud) == stamp and cloud.header.frame_id == "left_optical"
+    assert (cloud.height, cloud.width, cloud.point_step, cloud.row_step, cloud.is_dense) == (64, 96, 16, 96 * 16,
+                                                                                              False)
+    assert [(f.name, f.offset, f.datatype, f.count) for f in cloud.fields] == [
+        ("x", 0, 7, 1), ("y", 4, 7, 1), ("z", 8, 7, 1), ("rgb", 12, 7, 1)]
+    points = np.frombuffer(cloud.data, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4")])
+    points = points.reshape(64, 96)
+    depth = np.frombuffer(rig.out.messages["depth/image"][0].data, dtype=np.float32).reshape(64, 96)
+    np.testing.assert_allclose(points["z"], depth, rtol=1e-6)
+    assert points["x"][10, 90] == pytest.approx((90 - CX_LEFT) * depth[10, 90] / FX, rel=1e-5)
+    grey = np.frombuffer(make_image(stamp, seed=1).data, np.uint8).reshape(64, 96).astype(np.uint32)
+    np.testing.assert_array_equal(points["rgb"], (grey << 16) | (grey << 8) | grey)
+
+    confidence = np.frombuffer(rig.out.messages["confidence"][0].data, dtype=np.float32)
+    threshold = min(float(confidence.max()) * 2, 1.0)  # above every pixel's confidence
+    assert rig.node.set_parameters([Parameter("confidence_threshold", value=threshold)])[0].successful
+    rig.send(stamp + 100_000_000)
+    assert rig.out.wait_for(2, "points2") and rig.out.wait_for(2, "depth/image") and rig.out.wait_for(2, "disparity")
+    masked = rig.out.messages["disparity"][1]
+    assert (np.frombuffer(masked.image.data, np.float32) == masked.min_disparity - 1).all()
+    assert np.isnan(np.frombuffer(rig.out.messages["depth/image"][1].data, np.float32)).all()
+    masked_points = np.frombuffer(rig.out.messages["points2"][1].data, np.float32).reshape(-1, 4)
+    assert np.isnan(masked_points[:, :3]).all()
+    assert rig.out.wait_for(2, "confidence")
+    np.testing.assert_array_equal(np.frombuffer(rig.out.messages["confidence"][1].data, np.float32), confidence)
+
+
 def test_exact_sync_pairs_only_equal_stamps(rig_factory):
     rig = rig_factory()
     rig.send(10_000_000_000, right_stamp=10_005_000_000)  # 5 ms apart: no pair when exact

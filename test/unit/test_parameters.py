@@ -46,3 +46,21 @@ def test_invalid_values_name_the_problem(tmp_path, body, message):
 def test_unreadable_file(tmp_path):
     with pytest.raises(ValueError, match="cannot read parameter file"):
         load_params_file(tmp_path / "absent.yaml")
+
+
+def test_readme_parameter_table_matches_the_definitions():
+    """Every parameter has one row in the README's table with its real default and whether it
+    changes at run time, and the table lists nothing else: the two cannot drift apart."""
+    text = (REPO / "README.md").read_text()
+    table = text[text.index("| parameter | default | at run time | meaning |"):]
+    rows = {}
+    for line in table.splitlines()[2:]:
+        if not line.startswith("| `"):
+            break
+        name, default, runtime = (cell.strip().strip("`") for cell in line.split("|")[1:4])
+        rows[name] = (default, runtime)
+
+    def shown(value):
+        return ("true" if value else "false") if isinstance(value, bool) else ('""' if value == "" else str(value))
+    assert rows == {spec.name: (shown(spec.default), "yes" if spec.runtime_changeable else "restart")
+                    for spec in PARAMETERS}
