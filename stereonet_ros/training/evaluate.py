@@ -93,6 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--baseline", action="append", choices=tuple(BASELINES) + ("none",), default=[],
                         help="a classical matcher to run beside the network (repeat for several)")
     parser.add_argument("--no-levels", action="store_true", help="skip the per-level figures (one forward pass less)")
+    parser.add_argument("--confidence-thresholds", default="", metavar="T,T,...",
+                        help="also the network's figures over the pixels whose confidence is at least T, with the "
+                             "fraction of ground-truth pixels kept (what the node's confidence_threshold buys)")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--precision", default="fp32", choices=("auto", "fp32", "fp16", "bf16"))
     parser.add_argument("--reference", action="store_true", help="the reference implementation (no fast path)")
@@ -127,8 +130,10 @@ def level_disparities(predictor: StereoPredictor, left: np.ndarray, right: np.nd
 class Evaluation:
     """Accumulates per scene and overall metrics for the network, its levels and the baselines."""
 
-    def __init__(self, predictor: StereoPredictor, baselines: list[str], *, levels: bool) -> None:
+    def __init__(self, predictor: StereoPredictor, baselines: list[str], *, levels: bool,
+                 thresholds: tuple[float, ...] = ()) -> None:
         self.predictor, self.levels = predictor, levels
+        self.kept = {threshold: Accumulator() for threshold in thresholds}
         self.methods = {"stereonet": None, **{name: BASELINES[name]() for name in baselines}}
         self.totals = {name: Accumulator() for name in self.methods}
         self.valid_only = {name: Accumulator() for name in baselines}
@@ -144,7 +149,11 @@ class Evaluation:
         for name, method in self.methods.items():
             start = time.perf_counter()
             if method is None:
-                prediction, valid = self.predictor.predict(sample.left, sample.right).disparity, None
+                output = self.predictor.predict(sample.left, sample.right)
+                prediction, valid = output.disparity, None
+                for threshold, kept in self.kept.items():
+                    kept.add(np.where(output.confidence >= threshold, prediction, np.nan), sample.disparity,
+                             max_disparity=bound)
             else:
                 prediction, valid = method(sample.left, sample.right, search)
             self.times[name].append(time.perf_counter() - start)
@@ -182,6 +191,11 @@ class Evaluation:
                                  epe_valid_only=self.valid_only[name].metrics()["epe"])
         if self.level_totals:
             overall["levels"] = [total.metrics() for total in self.level_totals]
+        if self.kept:
+            everything = self.totals["stereonet"].pixels
+            overall["confidence_thresholds"] = [{"threshold": threshold, **kept.metrics(),
+                                                 "kept_fraction": kept.pixels / everything if everything else 0.0}
+                                                for threshold, kept in self.kept.items()]
         return overall
 
 
@@ -190,13 +204,17 @@ def evaluate(args) -> dict:
     Raises EvaluationError, CheckpointError or ValueError for data or weights that cannot be used."""
     predictor = load_predictor(args)
     baselines = [name for name in dict.fromkeys(args.baseline) if name != "none"]
-    evaluation = Evaluation(predictor, baselines, levels=not args.no_levels)
+    thresholds = tuple(float(v) for v in args.confidence_thresholds.split(",") if v)
+    evaluation = Evaluation(predictor, baselines, levels=not args.no_levels, thresholds=thresholds)
     for sample in _samples(args):
         _print_row(evaluation.add(sample), evaluation.methods)
     if not evaluation.scenes:
         raise EvaluationError("no scenes found")
     overall = evaluation.overall()
     _print_row({"scene": "OVERALL (pixel-weighted)", **overall}, evaluation.methods)
+    for row in overall.get("confidence_thresholds", []):
+        print(f"confidence >= {row['threshold']:.2f}: keeps {row['kept_fraction'] * 100:5.1f}% of the ground-truth "
+              f"pixels; over them EPE {row['epe']:.2f} bad-2 {row['bad2']:.1f}% bad-1 {row['bad1']:.1f}%")
     print(f"weights: {predictor.metadata.get('path')} ({predictor.config.variant_name}, "
           f"{predictor.metadata.get('iterations', '?')} iterations); {predictor.describe()}; model time per frame "
           f"median {overall['stereonet']['ms_median']:.0f} ms")

@@ -54,14 +54,17 @@ def test_cli_on_synthetic_split_with_sgbm_and_json(tmp_path, capsys):
     out = tmp_path / "r.json"
     assert evaluate.main(["--weights", str(weights), "--data", "synthetic", "--count", "2", "--synthetic-size",
                           "64x128", "--synthetic-max-disparity", "30", "--baseline", "sgbm",
-                          "--baseline", "stereo_image_proc",
+                          "--baseline", "stereo_image_proc", "--confidence-thresholds", "0.01,0.99",
                           "--device", "cpu",
                           "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "OVERALL (pixel-weighted)" in printed and "sgbm" in printed and "density" in printed
     result = json.loads(out.read_text())
     assert len(result["scenes"]) == 2 and result["variant"] == "k3_multi"
-    assert set(result["overall"]) == {"stereonet", "sgbm", "stereo_image_proc", "levels"}
+    assert set(result["overall"]) == {"stereonet", "sgbm", "stereo_image_proc", "levels", "confidence_thresholds"}
+    low, high = result["overall"]["confidence_thresholds"]  # the constant network is equally sure everywhere
+    assert low["kept_fraction"] == 1.0 and low["epe"] == pytest.approx(result["overall"]["stereonet"]["epe"])
+    assert high["kept_fraction"] == 0.0 and "confidence >= 0.99: keeps   0.0%" in printed
     # The constant network passes the mean candidate through every level unchanged.
     assert len(result["overall"]["levels"]) == 4
     for level in result["overall"]["levels"]:
