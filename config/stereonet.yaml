@@ -23,3 +23,4 @@
     status_period: 5.0      # seconds between status summaries (log and '~/status')
     publish_points: false   # 'points2' (PointCloud2, organised x, y, z, rgb; NaN invalid) (run time)
     confidence_threshold: 0.0  # confidence below this = invalid in disparity/depth/points; 0 = off (run time)
+    image_transport: raw    # raw (Image on left|right/image_rect) | compressed (CompressedImage on .../compressed)

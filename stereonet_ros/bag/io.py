@@ -7,9 +7,7 @@ import contextlib
 import dataclasses
 import pathlib
 from collections.abc import Iterator
-from typing import Any
 
-import cv2
 import numpy as np
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
@@ -19,10 +17,8 @@ from stereonet_ros.pipeline.messages import (
     POINT_FIELDS,
     POINTFIELD_FLOAT32,
     DisparityFields,
-    ImageConversionError,
     ImageFields,
     PointCloudFields,
-    image_to_numpy,
     rectified_camera_info_fields,
 )
 
@@ -135,32 +131,6 @@ def _listing(topics: dict[str, str]) -> str:
         lines.append(f"try: --left-image {left} --right-image {right} --left-info {left_info} "
                      f"--right-info {right_info}")
     return "\n".join(lines)
-
-
-def decode_image(msg: Any) -> tuple[np.ndarray, str]:
-    """sensor_msgs/Image (any supported encoding) or CompressedImage (jpeg/png) -> (array, order).
-
-    Not rosbags-image (compared, version 0.10.4): its raw path ignores ``step`` row padding, and
-    its compressed path decodes with IMREAD_ANYCOLOR, which turns a 16-bit PNG into 8 bits, and
-    reports a corrupt payload by a bare ``assert`` (nothing at all under ``python -O``). Here a
-    raw image goes through the node's own checks (image_to_numpy) and a compressed one keeps its
-    depth and fails with an ImageConversionError that says what was wrong.
-    """
-    if not hasattr(msg, "format"):
-        return image_to_numpy(msg)
-    form = str(msg.format).lower()
-    if "compresseddepth" in form:
-        raise ImageConversionError(f"compressedDepth images are not stereo inputs (format '{msg.format}')")
-    if "jpeg" not in form and "jpg" not in form and "png" not in form and form.strip():
-        raise ImageConversionError(f"unsupported CompressedImage format '{msg.format}' (jpeg or png expected)")
-    image = cv2.imdecode(np.frombuffer(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise ImageConversionError(f"CompressedImage data could not be decoded (format '{msg.format}', "
-                                   f"{len(msg.data)} bytes)")
-    if image.ndim == 3 and image.shape[2] == 4:
-        image = image[..., :3]
-    # OpenCV decodes colour as BGR; the format string's "rgb8" describes the source, not the decode.
-    return image, "bgr"
 
 
 class MessageFactory:

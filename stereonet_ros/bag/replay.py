@@ -41,7 +41,6 @@ from stereonet_ros.bag.io import (
     StereoTopics,
     bag_reader,
     bag_writer,
-    decode_image,
     resolve_topics,
 )
 from stereonet_ros.core.checkpoint import CheckpointError
@@ -260,7 +259,7 @@ class _Replayer:
             return
         self.summary.pairs_found += 1
         try:
-            prepared = self.pipeline.prepare(frame, decode=decode_image)
+            prepared = self.pipeline.prepare(frame)
         except FrameSkipped as skipped:
             self.summary.note(self.summary.skipped, skipped.kind, str(skipped))
             return

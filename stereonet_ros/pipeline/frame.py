@@ -18,8 +18,8 @@ from stereonet_ros.pipeline.messages import (
     DisparityFields,
     ImageConversionError,
     PointCloudFields,
+    decode_image,
     disparity_fields,
-    image_to_numpy,
     point_cloud_fields,
     stereo_geometry,
 )
@@ -72,19 +72,17 @@ class StereoPipeline:
         measured = metrics.get("subpixel_precision_px") if isinstance(metrics, dict) else None
         self.delta_d = float(measured) if measured else DEFAULT_DELTA_D
 
-    def prepare(self, frame: StereoFrame, *, decode=None) -> PreparedFrame:
-        """Decode and check one frame; raises FrameSkipped naming the problem and the stamp.
-
-        decode: optional image decoder (msg -> (array, colour order)) for message kinds other
-        than sensor_msgs/Image, e.g. the replay's CompressedImage support.
-        """
-        decode = decode or image_to_numpy
+    def prepare(self, frame: StereoFrame) -> PreparedFrame:
+        """Decode (sensor_msgs/Image or CompressedImage, see decode_image) and check one frame;
+        raises FrameSkipped naming the problem, the side and the stamp."""
         stamp = frame.stamp_ns
-        try:
-            left, order = decode(frame.left_image)
-            right, right_order = decode(frame.right_image)
-        except ImageConversionError as error:
-            raise FrameSkipped("bad_image", f"frame at stamp {stamp} ns skipped: {error}") from error
+        decoded = []
+        for side, msg in (("left", frame.left_image), ("right", frame.right_image)):
+            try:
+                decoded.append(decode_image(msg))
+            except ImageConversionError as error:
+                raise FrameSkipped("bad_image", f"frame at stamp {stamp} ns skipped: {side} image: {error}") from error
+        (left, order), (right, right_order) = decoded
         if left.shape[:2] != right.shape[:2]:
             raise FrameSkipped("size_mismatch", f"frame at stamp {stamp} ns skipped: left is "
                                f"{left.shape[1]}x{left.shape[0]} but right is {right.shape[1]}x{right.shape[0]}")

@@ -11,6 +11,7 @@ import dataclasses
 import sys
 from typing import Any
 
+import cv2
 import numpy as np
 
 from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
@@ -86,6 +87,32 @@ def image_to_numpy(msg: Any) -> tuple[np.ndarray, str]:
     if channels == 4:
         image = image[..., :3]
     return image, order or "rgb"
+
+
+def decode_image(msg: Any) -> tuple[np.ndarray, str]:
+    """sensor_msgs/Image (any supported encoding) or CompressedImage (jpeg/png) -> (array, order).
+
+    Not rosbags-image (compared, version 0.10.4): its raw path ignores ``step`` row padding, and
+    its compressed path decodes with IMREAD_ANYCOLOR, which turns a 16-bit PNG into 8 bits, and
+    reports a corrupt payload by a bare ``assert`` (nothing at all under ``python -O``). Here a
+    raw image goes through the node's own checks (image_to_numpy) and a compressed one keeps its
+    depth and fails with an ImageConversionError that says what was wrong.
+    """
+    if not hasattr(msg, "format"):
+        return image_to_numpy(msg)
+    form = str(msg.format).lower()
+    if "compresseddepth" in form:
+        raise ImageConversionError(f"compressedDepth images are not stereo inputs (format '{msg.format}')")
+    if "jpeg" not in form and "jpg" not in form and "png" not in form and form.strip():
+        raise ImageConversionError(f"unsupported CompressedImage format '{msg.format}' (jpeg or png expected)")
+    image = cv2.imdecode(np.frombuffer(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise ImageConversionError(f"CompressedImage data could not be decoded (format '{msg.format}', "
+                                   f"{len(msg.data)} bytes)")
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = image[..., :3]
+    # OpenCV decodes colour as BGR; the format string's "rgb8" describes the source, not the decode.
+    return image, "bgr"
 
 
 def float_image_fields(array: np.ndarray) -> ImageFields:

@@ -74,6 +74,9 @@ PARAMETERS = (
     ParameterSpec("queue_size", 5, "unpaired images kept per side", integer_range=(1, 100)),
     ParameterSpec("qos_reliability", "best_effort", "input QoS reliability (sensor data default: best_effort)",
                   choices=("best_effort", "reliable")),
+    ParameterSpec("image_transport", "raw", "input transport, as image_transport names it: raw (sensor_msgs/Image "
+                  "on left/image_rect, right/image_rect) or compressed (CompressedImage, jpeg or png, on "
+                  "left/image_rect/compressed, right/image_rect/compressed)", choices=("raw", "compressed")),
     ParameterSpec("qos_depth", 5, "input and output QoS history depth", integer_range=(1, 100)),
     ParameterSpec("publish_disparity", True, "publish stereo_msgs/DisparityImage on 'disparity'",
                   runtime_changeable=True),

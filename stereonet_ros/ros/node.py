@@ -27,7 +27,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField, RegionOfInterest
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField, RegionOfInterest
 from std_msgs.msg import String
 from stereo_msgs.msg import DisparityImage
 
@@ -122,8 +122,9 @@ class StereoNetNode(Node):
         self.create_timer(self.params["status_period"], self._report_status)
         # A pair waiting for its own CameraInfo gets at most ~INFO_WAIT_S before the latched one is used.
         self.create_timer(INFO_WAIT_S, self._flush_waiting_pair)
-        self.get_logger().info(f"ready: waiting for {self.resolve_topic_name('left/image_rect')} and "
-                               f"{self.resolve_topic_name('right/image_rect')}")
+        suffix = "/compressed" if self.params["image_transport"] == "compressed" else ""
+        self.get_logger().info(f"ready: waiting for {self.resolve_topic_name('left/image_rect' + suffix)} and "
+                               f"{self.resolve_topic_name('right/image_rect' + suffix)}")
 
     # ---- set-up -------------------------------------------------------------------------------
     def _declare_parameters(self) -> dict[str, Any]:
@@ -154,8 +155,12 @@ class StereoNetNode(Node):
         reliability = (ReliabilityPolicy.RELIABLE if self.params["qos_reliability"] == "reliable"
                        else ReliabilityPolicy.BEST_EFFORT)
         qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.params["qos_depth"], reliability=reliability)
+        compressed = self.params["image_transport"] == "compressed"
         for side in ("left", "right"):
-            self.create_subscription(Image, f"{side}/image_rect", self._image_callback(side), qos_in)
+            # image_transport's naming: the compressed stream of image_rect is image_rect/compressed.
+            self.create_subscription(CompressedImage if compressed else Image,
+                                     f"{side}/image_rect" + ("/compressed" if compressed else ""),
+                                     self._image_callback(side), qos_in)
             self.create_subscription(CameraInfo, f"{side}/camera_info", self._info_callback(side), qos_in)
         # Outputs are reliable: a reliable publisher serves reliable and best-effort subscribers.
         qos_out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.params["qos_depth"],

@@ -21,8 +21,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image
 
-from stereonet_ros.bag.io import IMAGE_TYPES, INFO_TYPE, BagError, bag_reader, decode_image
-from stereonet_ros.pipeline.messages import ImageConversionError
+from stereonet_ros.bag.io import IMAGE_TYPES, INFO_TYPE, BagError, bag_reader
+from stereonet_ros.pipeline.messages import ImageConversionError, decode_image
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import array
 import os
 import pathlib
 import queue
@@ -10,9 +11,11 @@ import sys
 import threading
 import time
 
+import cv2
 import numpy as np
 import pytest
 import rclpy
+import torch
 from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -32,8 +35,11 @@ from ros_helpers import (
     wait_until,
     write_constant_checkpoint,
 )
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
+from stereonet_ros.core.checkpoint import save_checkpoint
+from stereonet_ros.core.model import build_stereonet
+from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.ros.node import StereoNetNode
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -62,9 +68,11 @@ class Rig:
                                   parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
         self.peer = Node("test_peer", context=context)
         qos = RELIABLE
-        self.pubs = {name: self.peer.create_publisher(kind, name, qos) for name, kind in
-                     (("left/image_rect", Image), ("right/image_rect", Image),
-                      ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
+        compressed = overrides.get("image_transport") == "compressed"
+        image = (CompressedImage, "/compressed") if compressed else (Image, "")
+        self.pubs = {name: self.peer.create_publisher(kind, name + suffix, qos) for name, kind, suffix in
+                     (("left/image_rect", *image), ("right/image_rect", *image),
+                      ("left/camera_info", CameraInfo, ""), ("right/camera_info", CameraInfo, ""))}
         self.out = Collector(self.peer)
         self.spinner = Spinner(self.node, self.peer, context=context)
         assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in self.pubs.values())
@@ -167,6 +175,58 @@ def test_point_cloud_and_confidence_masking(rig_factory):
     assert np.isnan(masked_points[:, :3]).all()
     assert rig.out.wait_for(2, "confidence")
     np.testing.assert_array_equal(np.frombuffer(rig.out.messages["confidence"][1].data, np.float32), confidence)
+
+
+@pytest.fixture(scope="module")
+def random_checkpoint(tmp_path_factory):
+    """Untrained but input-dependent weights: a different image gives a different disparity."""
+    torch.manual_seed(3)
+    model = build_stereonet(k=3, refinement_levels=1, max_disparity=CONSTANT_D, channels=8)
+    return save_checkpoint(tmp_path_factory.mktemp("random") / "random.pt", model.eval())
+
+
+def _compressed(stamp, image: np.ndarray, fmt: str, *, data: bytes | None = None) -> CompressedImage:
+    msg = CompressedImage(format=f"mono8; {fmt} compressed mono8")
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+    msg.header.frame_id = "left_optical"
+    if data is None:
+        ok, encoded = cv2.imencode(".png" if fmt == "png" else ".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])
+        assert ok
+        data = encoded.tobytes()
+    msg.data = array.array("B", data)
+    return msg
+
+
+def test_compressed_input_matches_raw_within_the_codec_and_survives_a_corrupt_payload(rig_factory,
+                                                                                      random_checkpoint):
+    """image_transport compressed: png gives the raw pair's disparity, jpeg the disparity of what
+    the jpeg decodes to (close to raw); a truncated payload skips its pair with an error naming
+    the side, and the next good pair is answered."""
+    rig = rig_factory(image_transport="compressed", weights=str(random_checkpoint), precision="fp32")
+    rng = np.random.default_rng(5)
+    left = cv2.GaussianBlur(rng.integers(0, 256, (64, 96), dtype=np.uint8), (0, 0), 1.5)
+    right = np.roll(left, -6, axis=1)
+    predictor = StereoPredictor.from_checkpoint(random_checkpoint, device="cpu", max_disparity=CONSTANT_D)
+    raw = predictor.predict(left, right).disparity - (CX_LEFT - CX_RIGHT)
+    decoded = [cv2.imdecode(np.frombuffer(cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, 95])[1], np.uint8),
+                            cv2.IMREAD_UNCHANGED) for image in (left, right)]
+    jpeg = predictor.predict(*decoded).disparity - (CX_LEFT - CX_RIGHT)
+    for index, (fmt, expected) in enumerate((("png", raw), ("jpeg", jpeg))):
+        stamp = 80_000_000_000 + index * 100_000_000
+        rig.send(stamp, left=_compressed(stamp, left, fmt), right=_compressed(stamp, right, fmt))
+        assert rig.out.wait_for(index + 1, "disparity"), fmt
+        got = np.frombuffer(rig.out.messages["disparity"][index].image.data, np.float32).reshape(64, 96)
+        np.testing.assert_allclose(got, expected, atol=1e-3, err_msg=fmt)
+    assert np.median(np.abs(jpeg - raw)) < 0.5  # the codec's loss, as the network sees it
+    stamp = 81_000_000_000
+    good = _compressed(stamp, left, "png")
+    rig.send(stamp, left=_compressed(stamp, left, "png", data=bytes(good.data)[:40]),
+             right=_compressed(stamp, right, "png"))
+    assert wait_until(lambda: rig.node.status()["errors"].get("bad_image", 0) == 1)
+    rig.send(stamp + 100_000_000, left=_compressed(stamp + 100_000_000, left, "png"),
+             right=_compressed(stamp + 100_000_000, right, "png"))
+    assert rig.out.wait_for(3, "disparity")
+    assert stamp_ns(rig.out.messages["disparity"][2]) == stamp + 100_000_000
 
 
 def test_exact_sync_pairs_only_equal_stamps(rig_factory):
