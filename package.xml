@@ -14,11 +14,13 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>stereo_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
   <!-- rosbags (offline replay) has no rosdep key: pip install rosbags -->
 
   <test_depend>python3-pytest</test_depend>

@@ -65,7 +65,7 @@ setup(
     install_requires=["numpy", "torch>=2.2", "opencv-python-headless", "pyyaml", "rosbags", "tqdm"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-sensor-msgs", "ros-jazzy-stereo-msgs",
-                "ros-jazzy-std-msgs", "ros-jazzy-ament-index-python"],
+                "ros-jazzy-std-msgs", "ros-jazzy-diagnostic-msgs", "ros-jazzy-ament-index-python"],
         "train": ["scikit-image"],  # natural-image textures for the synthetic generator (bundled images)
         "export": ["onnx", "onnxruntime"],
         "test": ["pytest", "hypothesis", "ruff"],

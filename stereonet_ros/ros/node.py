@@ -21,6 +21,7 @@ from collections import deque
 from typing import Any
 
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -33,12 +34,14 @@ from stereo_msgs.msg import DisparityImage
 
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
+from stereonet_ros.pipeline.health import HealthMonitor
 from stereonet_ros.pipeline.messages import POINT_FIELDS, POINTFIELD_FLOAT32, float_image_fields, stamp_to_ns
 from stereonet_ros.pipeline.parameters import PARAMETERS, check_consistency, predictor_from_params
 from stereonet_ros.pipeline.sync import StereoSynchronizer
 
 ERROR_THROTTLE_S = 2.0
 INFO_WAIT_S = 0.1
+DIAGNOSTICS_PERIOD_S = 1.0  # diagnostic_updater's default rate
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -115,11 +118,13 @@ class StereoNetNode(Node):
         self._last_error: dict[str, float] = {}
         self._pair_waited = False
         self.stats = _Stats()
+        self.health = HealthMonitor(window_s=self.params["status_period"])
         self._create_interfaces()
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._worker = threading.Thread(target=self._work, name="stereonet_inference", daemon=True)
         self._worker.start()
         self.create_timer(self.params["status_period"], self._report_status)
+        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         # A pair waiting for its own CameraInfo gets at most ~INFO_WAIT_S before the latched one is used.
         self.create_timer(INFO_WAIT_S, self._flush_waiting_pair)
         suffix = "/compressed" if self.params["image_transport"] == "compressed" else ""
@@ -171,6 +176,8 @@ class StereoNetNode(Node):
         self.pub_confidence = self.create_publisher(Image, "confidence", qos_out)
         self.pub_points = self.create_publisher(PointCloud2, "points2", qos_out)
         self.pub_status = self.create_publisher(String, "~/status", 10)
+        # Absolute, as diagnostic_updater publishes: aggregators and rqt_robot_monitor listen there.
+        self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _on_set_parameters(self, parameters):
         specs = {spec.name: spec for spec in PARAMETERS}
@@ -219,8 +226,10 @@ class StereoNetNode(Node):
                             + "; waiting (depth needs the calibration)")
             return
         with self._mailbox_lock:
+            self.health.record("pair")
             if self._mailbox is not None:
                 self.stats.dropped_stale += 1  # the model is slower than the camera: keep the newest
+                self.health.record("dropped")
             self._mailbox = (frame, time.monotonic())
             self._mailbox_lock.notify()
 
@@ -237,29 +246,32 @@ class StereoNetNode(Node):
             try:
                 self._process(frame, queued_at)
             except Exception as error:  # never let one frame kill the worker
-                self._error(f"unexpected:{type(error).__name__}", f"frame {frame.stamp_ns} failed: {error!r}")
+                self._error(f"unexpected:{type(error).__name__}", f"frame {frame.stamp_ns} failed: {error!r}",
+                            frame_failed=True)
 
     def _process(self, frame, queued_at: float) -> None:
         started = time.perf_counter()
         try:
             prepared = self.pipeline.prepare(frame)
         except FrameSkipped as skipped:
-            self._error(skipped.kind, str(skipped))
+            self._error(skipped.kind, str(skipped), frame_failed=True)
             return
         if prepared.calibration_error:
             self._error("camera_info", prepared.calibration_error)
         wanted = self._wanted_outputs(prepared)
         if not any(wanted.values()):
             self.stats.skipped_no_subscriber += 1
+            self.health.record("unwatched")
             return
         decode_s = time.perf_counter() - started
         try:
             (prediction,), inference_s = self.pipeline.infer([prepared])
         except ValueError as error:
-            self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}")
+            self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}", frame_failed=True)
             return
         except RuntimeError as error:  # CUDA out of memory and friends: skip this frame, keep going
-            self._error("inference", f"frame at stamp {frame.stamp_ns} ns skipped, inference failed: {error}")
+            self._error("inference", f"frame at stamp {frame.stamp_ns} ns skipped, inference failed: {error}",
+                        frame_failed=True)
             _release_cuda_memory()
             return
         outputs = self.pipeline.outputs(prepared, prediction, depth=wanted["depth"], points=wanted["points"],
@@ -267,6 +279,7 @@ class StereoNetNode(Node):
                                         confidence_threshold=self.params["confidence_threshold"])
         header = frame.left_image.header
         self._publish(header, frame, outputs, wanted)
+        self.health.published(_stamp_age_s(self, header.stamp))
         self.stats.record(decode_s=decode_s, inference_s=inference_s, frame_s=time.perf_counter() - started,
                           pipeline_s=time.monotonic() - queued_at, latency_s=_stamp_age_s(self, header.stamp))
 
@@ -297,9 +310,12 @@ class StereoNetNode(Node):
             self.pub_points.publish(_points_msg(header, outputs.points))
 
     # ---- reporting ----------------------------------------------------------------------------
-    def _error(self, kind: str, message: str) -> None:
-        """Count every error; log each kind at most once per ERROR_THROTTLE_S."""
+    def _error(self, kind: str, message: str, *, frame_failed: bool = False) -> None:
+        """Count every error; log each kind at most once per ERROR_THROTTLE_S. frame_failed: the
+        error cost its pair (the diagnostics count it)."""
         self.stats.errors[kind] = self.stats.errors.get(kind, 0) + 1
+        if frame_failed:
+            self.health.failed(kind, message)
         now = time.monotonic()
         if now - self._last_error.get(kind, -1e9) >= ERROR_THROTTLE_S:
             self._last_error[kind] = now
@@ -309,6 +325,19 @@ class StereoNetNode(Node):
         return {**self.stats.summary(), "unmatched_images": self.sync.unmatched_images,
                 "variant": self.predictor.config.variant_name, "device": str(self.predictor.device),
                 "precision": self.predictor.precision}
+
+    def _publish_diagnostics(self) -> None:
+        report = self.health.report({"variant": self.predictor.config.variant_name,
+                                     "device": str(self.predictor.device), "precision": self.predictor.precision,
+                                     "frames published": str(self.stats.frames),
+                                     "unmatched images": str(self.sync.unmatched_images)})
+        status = DiagnosticStatus(level=bytes([report.level]), message=report.message,
+                                  name=f"stereonet_node: {self.get_fully_qualified_name()}",
+                                  hardware_id=str(self.predictor.device),
+                                  values=[KeyValue(key=key, value=value) for key, value in report.values.items()])
+        array_msg = DiagnosticArray(status=[status])
+        array_msg.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diagnostics.publish(array_msg)
 
     def _report_status(self) -> None:
         status = self.status()

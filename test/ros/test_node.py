@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import rclpy
 import torch
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -227,6 +228,61 @@ def test_compressed_input_matches_raw_within_the_codec_and_survives_a_corrupt_pa
              right=_compressed(stamp + 100_000_000, right, "png"))
     assert rig.out.wait_for(3, "disparity")
     assert stamp_ns(rig.out.messages["disparity"][2]) == stamp + 100_000_000
+
+
+class Diagnostics:
+    """What arrives on /diagnostics from the node under test."""
+
+    def __init__(self, node):
+        self.lock, self.statuses = threading.Lock(), []
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._store, RELIABLE)
+
+    def _store(self, msg):
+        with self.lock:
+            self.statuses.extend(s for s in msg.status if s.name.startswith("stereonet_node"))
+
+    def latest(self, level, text):
+        with self.lock:
+            return next((s for s in reversed(self.statuses) if s.level == bytes([level]) and text in s.message), None)
+
+    def send_until(self, level, text, send, *, timeout=30.0):
+        """Keep sending (a pair every 0.2 s) until a status of ``level`` arrives; returns it. The
+        judgement is over a sliding window, so older events must age out first."""
+        deadline, stamp = time.monotonic() + timeout, 0
+        while time.monotonic() < deadline:
+            if (status := self.latest(level, text)) is not None:
+                return status
+            send(stamp)
+            stamp += 1
+            wait_until(lambda: self.latest(level, text) is not None, timeout=0.2)
+        with self.lock:
+            raise AssertionError(f"no level {level}; last: {[(s.level, s.message) for s in self.statuses[-3:]]}")
+
+
+def test_diagnostics_report_ok_warn_and_error_with_an_actionable_message(rig_factory):
+    """OK while pairs are answered; ERROR when every recent pair fails; WARN when pairs arrive and
+    nothing is published (the model held on purpose). About once a second, on /diagnostics."""
+    rig = rig_factory(status_period=1.0)
+    diagnostics = Diagnostics(rig.peer)
+    base = 90_000_000_000
+    ok = diagnostics.send_until(0, "frames/s published", lambda i: rig.send(base + i * 10_000_000))
+    values = {kv.key: kv.value for kv in ok.values}
+    assert values["variant"] == "k3_single" and values["device"] == "cpu"
+    assert {"input pairs/s", "published/s", "latency median ms", "latency max ms", "precision"} <= set(values)
+
+    def bad(i):
+        stamp = base + 10_000_000_000 + i * 10_000_000
+        rig.send(stamp, right=make_image(stamp, width=80, seed=2))  # left 96 wide, right 80: the pair fails
+    error = diagnostics.send_until(2, "every input pair", bad)
+    assert "size_mismatch" in error.message
+
+    release = threading.Event()
+    infer = rig.node.pipeline.infer
+    rig.node.pipeline.infer = lambda prepared: (release.wait(timeout=60), infer(prepared))[1]
+    try:
+        diagnostics.send_until(1, "nothing was published", lambda i: rig.send(base + 20_000_000_000 + i * 10_000_000))
+    finally:
+        release.set()
 
 
 def test_exact_sync_pairs_only_equal_stamps(rig_factory):
