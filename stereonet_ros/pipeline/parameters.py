@@ -9,6 +9,7 @@ from typing import Any
 
 import yaml
 
+from stereonet_ros.core.checkpoint import load_checkpoint, resolve_weights
 from stereonet_ros.core.predictor import StereoPredictor
 
 
@@ -58,16 +59,19 @@ def _is_device(value: str) -> bool:
 
 
 PARAMETERS = (
-    ParameterSpec("k", 3, "downsampling convolutions K: cost volume at 1/2^K", integer_range=(3, 4)),
+    ParameterSpec("k", 3, "downsampling convolutions K: cost volume at 1/2^K", integer_range=(3, 4),
+                  runtime_changeable=True),
     ParameterSpec("refinement_levels", 3, "refinement networks, 0..k (k = the paper's multi, 1 = single)",
-                  integer_range=(0, 4)),
-    ParameterSpec("max_disparity", 192, "search range D in pixels", integer_range=(15, 1024)),
-    ParameterSpec("weights", "", "checkpoint path; empty = the shipped checkpoint for (k, refinement_levels)"),
+                  integer_range=(0, 4), runtime_changeable=True),
+    ParameterSpec("max_disparity", 192, "search range D in pixels", integer_range=(15, 1024), runtime_changeable=True),
+    ParameterSpec("weights", "", "checkpoint path; empty = the shipped checkpoint for (k, refinement_levels)",
+                  runtime_changeable=True),
     ParameterSpec("device", "auto", "inference device: auto, cpu, cuda or cuda:N"),
     ParameterSpec("precision", "auto", "inference precision: auto = bf16 on CPUs with native bf16 (AVX512-BF16/AMX), "
-                  "fp16 on CUDA, else fp32", choices=("auto", "fp32", "fp16", "bf16")),
+                  "fp16 on CUDA, else fp32", choices=("auto", "fp32", "fp16", "bf16"), runtime_changeable=True),
     ParameterSpec("compile", True, "torch.compile the network for the camera's image size (the first frame "
-                  "waits for the compilation, ~10-40 s on a CPU; falls back to eager if it fails)"),
+                  "waits for the compilation, ~10-40 s on a CPU; falls back to eager if it fails)",
+                  runtime_changeable=True),
     ParameterSpec("sync", "exact", "stereo pairing: exact stamps or approximate within slop",
                   choices=("exact", "approximate")),
     ParameterSpec("slop", 0.01, "approximate sync: largest left/right stamp gap in seconds", float_range=(0.0, 1.0)),
@@ -96,6 +100,8 @@ PARAMETERS = (
                   float_range=(0.1, 3600.0)),
 )
 SPECS = {spec.name: spec for spec in PARAMETERS}
+# Changing one of these at run time builds a new predictor (off the callback) and swaps it in.
+MODEL_PARAMETERS = ("k", "refinement_levels", "max_disparity", "weights", "precision", "compile")
 
 
 def check_consistency(values: dict[str, Any]) -> None:
@@ -139,6 +145,17 @@ def read_params_file(path: str | os.PathLike, *, node_name: str = "stereonet_nod
             except ValueError as error:
                 raise ValueError(f"{path}: {error}") from error
     return values
+
+
+def check_model_parameters(values: dict[str, Any]) -> None:
+    """The cheap checks of a model change, before anything is built: the variant is consistent
+    and the checkpoint exists and holds that variant (its header is read, no network is built).
+    Raises ValueError or CheckpointError with the reason."""
+    check_consistency(values)
+    if values["precision"] == "fp16" and not str(values["device"]).startswith("cuda"):
+        raise ValueError("precision 'fp16' needs a CUDA device")
+    path = resolve_weights(values["weights"], k=values["k"], refinement_levels=values["refinement_levels"])
+    load_checkpoint(path, expected={"k": values["k"], "refinement_levels": values["refinement_levels"]})
 
 
 def predictor_from_params(params: dict[str, Any]) -> StereoPredictor:

@@ -20,12 +20,14 @@ import time
 from collections import deque
 from typing import Any
 
+import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField, RegionOfInterest
@@ -36,7 +38,14 @@ from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.health import HealthMonitor
 from stereonet_ros.pipeline.messages import POINT_FIELDS, POINTFIELD_FLOAT32, float_image_fields, stamp_to_ns
-from stereonet_ros.pipeline.parameters import PARAMETERS, check_consistency, predictor_from_params
+from stereonet_ros.pipeline.parameters import (
+    MODEL_PARAMETERS,
+    PARAMETERS,
+    SPECS,
+    check_consistency,
+    check_model_parameters,
+    predictor_from_params,
+)
 from stereonet_ros.pipeline.sync import StereoSynchronizer
 
 ERROR_THROTTLE_S = 2.0
@@ -107,6 +116,8 @@ class StereoNetNode(Node):
             raise StartupError(str(error)) from error
         self.predictor = self._load_predictor()
         self.pipeline = StereoPipeline(self.predictor)
+        self._switching, self._reverting = threading.Lock(), False
+        self._last_input = None  # (shape, dtype, colour order) of the last frame: a new model compiles for it
         self.get_logger().info(self.predictor.describe())
 
         slop_ns = int(self.params["slop"] * 1e9) if self.params["sync"] == "approximate" else 0
@@ -180,21 +191,66 @@ class StereoNetNode(Node):
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _on_set_parameters(self, parameters):
-        specs = {spec.name: spec for spec in PARAMETERS}
+        """Checks synchronously what is cheap to check and refuses with the reason; a model change
+        that passes is built off the callback while the old model keeps serving (_switch_model)."""
+        if self._reverting:  # putting back the values of a model switch that failed
+            return SetParametersResult(successful=True)
+        changed = {}
         for parameter in parameters:
-            spec = specs.get(parameter.name)
+            spec = SPECS.get(parameter.name)
             if spec is None:
                 continue
             if not spec.runtime_changeable:
-                # Model, device and sync settings are fixed for the node's life: a reload mid-stream
-                # would stall the pipeline and could fail half-way. Restart the node to change them.
+                # Device, sync, QoS and transport are fixed for the node's life (they shape its topics
+                # and threads): restart the node to change them.
                 return SetParametersResult(successful=False, reason=(
                     f"'{parameter.name}' cannot be changed at run time; restart the node with the new value "
                     f"(runtime-changeable: {', '.join(s.name for s in PARAMETERS if s.runtime_changeable)})"))
-        for parameter in parameters:
-            if parameter.name in self.params:
-                self.params[parameter.name] = parameter.value
+            try:
+                changed[parameter.name] = spec.validate(parameter.value)
+            except ValueError as error:
+                return SetParametersResult(successful=False, reason=str(error))
+        candidate = {**self.params, **changed}
+        model_change = any(candidate[name] != self.params[name] for name in MODEL_PARAMETERS if name in changed)
+        try:
+            check_consistency(candidate)
+            if model_change:
+                if self._switching.locked():
+                    raise ValueError("a model switch is still in progress; set the parameters again when it is done")
+                check_model_parameters(candidate)
+        except (ValueError, CheckpointError) as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        previous = {name: self.params[name] for name in changed}
+        self.params.update(changed)
+        if model_change:
+            self._switching.acquire()
+            threading.Thread(target=self._switch_model, args=(previous, dict(candidate)), daemon=True,
+                             name="stereonet_model_switch").start()
         return SetParametersResult(successful=True)
+
+    def _switch_model(self, previous: dict[str, Any], candidate: dict[str, Any]) -> None:
+        """Build the new predictor (and compile it for the camera's last size) while the old one
+        serves; swap it in between two frames. If building fails, the old model stays and the
+        parameters go back to their old values."""
+        try:
+            predictor = predictor_from_params(candidate)
+            if self._last_input is not None:
+                shape, dtype, order = self._last_input
+                predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
+            self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
+            self.get_logger().info(f"switched model: {predictor.describe()}")
+        except Exception as error:  # anything that stops the build leaves the old model in place
+            self._error("model_switch", f"model switch to k={candidate['k']}, refinement_levels="
+                        f"{candidate['refinement_levels']}, weights={candidate['weights']!r} failed, keeping "
+                        f"{self.predictor.config.variant_name}: {type(error).__name__}: {error}")
+            self._reverting = True
+            try:
+                self.params.update(previous)
+                self.set_parameters([Parameter(name, value=value) for name, value in previous.items()])
+            finally:
+                self._reverting = False
+        finally:
+            self._switching.release()
 
     # ---- executor thread: pairing only ---------------------------------------------------------
     def _image_callback(self, side: str):
@@ -251,8 +307,9 @@ class StereoNetNode(Node):
 
     def _process(self, frame, queued_at: float) -> None:
         started = time.perf_counter()
+        pipeline = self.pipeline  # one model for the whole frame, even if a switch lands meanwhile
         try:
-            prepared = self.pipeline.prepare(frame)
+            prepared = pipeline.prepare(frame)
         except FrameSkipped as skipped:
             self._error(skipped.kind, str(skipped), frame_failed=True)
             return
@@ -265,7 +322,7 @@ class StereoNetNode(Node):
             return
         decode_s = time.perf_counter() - started
         try:
-            (prediction,), inference_s = self.pipeline.infer([prepared])
+            (prediction,), inference_s = pipeline.infer([prepared])
         except ValueError as error:
             self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}", frame_failed=True)
             return
@@ -274,14 +331,15 @@ class StereoNetNode(Node):
                         frame_failed=True)
             _release_cuda_memory()
             return
-        outputs = self.pipeline.outputs(prepared, prediction, depth=wanted["depth"], points=wanted["points"],
+        self._last_input = (prepared.left.shape, prepared.left.dtype, prepared.color_order)
+        outputs = pipeline.outputs(prepared, prediction, depth=wanted["depth"], points=wanted["points"],
                                         min_depth=self.params["min_depth"], max_depth=self.params["max_depth"],
                                         confidence_threshold=self.params["confidence_threshold"])
         header = frame.left_image.header
         self._publish(header, frame, outputs, wanted)
         self.health.published(_stamp_age_s(self, header.stamp))
-        self.stats.record(decode_s=decode_s, inference_s=inference_s, frame_s=time.perf_counter() - started,
-                          pipeline_s=time.monotonic() - queued_at, latency_s=_stamp_age_s(self, header.stamp))
+        self.stats.record(decode=decode_s, inference=inference_s, frame=time.perf_counter() - started,
+                          pipeline=time.monotonic() - queued_at, latency=_stamp_age_s(self, header.stamp))
 
     def _wanted_outputs(self, prepared) -> dict[str, bool]:
         """Which outputs to compute: switched on, and somebody subscribes (depth and points also

@@ -139,7 +139,9 @@ def test_outputs_carry_every_field(rig_factory):
     confidence_msg = rig.out.messages["confidence"][0]
     confidence = np.frombuffer(confidence_msg.data, dtype=np.float32)
     assert stamp_ns(confidence_msg) == stamp and confidence.min() >= 0 and confidence.max() <= 1
-    assert rig.node.status()["frames"] == 1
+    status = rig.node.status()
+    assert status["frames"] == 1 and not status["errors"], status
+    assert all(status[f"{name}_ms_median"] > 0 for name in ("decode", "inference", "frame", "pipeline")), status
 
 
 def test_point_cloud_and_confidence_masking(rig_factory):
@@ -340,10 +342,63 @@ def test_waits_for_missing_camera_info_then_processes(rig_factory):
     assert rig.out.wait_for(2)
 
 
+def test_model_switch_at_run_time(rig_factory, tmp_path):
+    """k, refinement_levels and weights change together at run time: the next DisparityImage comes
+    from the new model (K = 4's constant network answers 24 px where K = 3's answers 28). A switch
+    to a checkpoint that does not exist is refused at once and the old model keeps answering."""
+    rig = rig_factory()
+    rig.send(95_000_000_000)
+    assert rig.out.wait_for(1)
+    k4 = write_constant_checkpoint(tmp_path / "constant_k4_single.pt", k=4, levels=1)
+    # Together (as `ros2 param load` or the set_parameters_atomically service does): each alone
+    # would pair a checkpoint with the wrong variant and is refused.
+    result = rig.node.set_parameters_atomically([Parameter("k", value=4), Parameter("refinement_levels", value=1),
+                                                 Parameter("weights", value=str(k4))])
+    assert result.successful, result.reason
+    assert wait_until(lambda: rig.node.predictor.config.k == 4, timeout=30)
+    rig.send(95_100_000_000)
+    assert rig.out.wait_for(2)
+    values = np.frombuffer(rig.out.messages["disparity"][1].image.data, np.float32)
+    np.testing.assert_allclose(values, 24.0 - (CX_LEFT - CX_RIGHT), atol=1e-3)
+
+    missing = rig.node.set_parameters([Parameter("weights", value=str(tmp_path / "missing.pt"))])[0]
+    assert not missing.successful and "not found" in missing.reason
+    assert rig.node.get_parameter("weights").value == str(k4)
+    rig.send(95_200_000_000)
+    assert rig.out.wait_for(3)
+    np.testing.assert_allclose(np.frombuffer(rig.out.messages["disparity"][2].image.data, np.float32),
+                               24.0 - (CX_LEFT - CX_RIGHT), atol=1e-3)
+
+
+def test_a_model_switch_that_fails_to_build_keeps_the_old_model(rig_factory, tmp_path, monkeypatch):
+    """The checkpoint passes the quick checks but building fails (here: made to fail): the old model
+    stays, the parameters go back, and the failure is counted."""
+    rig = rig_factory()
+    import stereonet_ros.ros.node as node_module
+
+    def broken(params):
+        raise RuntimeError("out of memory while building")
+    monkeypatch.setattr(node_module, "predictor_from_params", broken)
+    k4 = write_constant_checkpoint(tmp_path / "constant_k4_single.pt", k=4, levels=1)
+    result = rig.node.set_parameters_atomically([Parameter("k", value=4), Parameter("weights", value=str(k4))])
+    assert result.successful, result.reason
+    assert wait_until(lambda: rig.node.status()["errors"].get("model_switch", 0) == 1, timeout=30)
+    assert wait_until(lambda: rig.node.get_parameter("k").value == 3)
+    assert rig.node.params["k"] == 3 and rig.node.predictor.config.k == 3
+    rig.send(96_000_000_000)
+    assert rig.out.wait_for(1)
+    np.testing.assert_allclose(np.frombuffer(rig.out.messages["disparity"][0].image.data, np.float32),
+                               CONSTANT_DISPARITY - (CX_LEFT - CX_RIGHT), atol=1e-3)
+
+
 def test_runtime_parameter_policy(rig_factory):
     rig = rig_factory()
-    refused = rig.node.set_parameters([Parameter("k", value=4)])[0]
+    refused = rig.node.set_parameters([Parameter("device", value="cuda")])[0]
     assert not refused.successful and "restart the node" in refused.reason
+    # k alone would pair the k=3 checkpoint with k=4: refused at once, naming both.
+    refused = rig.node.set_parameters([Parameter("k", value=4)])[0]
+    assert not refused.successful and "k=3 but k=4 was requested" in refused.reason
+    assert rig.node.params["k"] == 3 and rig.node.get_parameter("k").value == 3
     accepted = rig.node.set_parameters([Parameter("max_depth", value=3.0)])[0]
     assert accepted.successful and rig.node.params["max_depth"] == 3.0
     rig.send(50_000_000_000)
