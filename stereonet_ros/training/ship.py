@@ -5,7 +5,9 @@ It evaluates the run's checkpoint (fp32 reference) on the development scenes (``
 default ../shared/data/stereo) beside SGBM and stereo_image_proc's block matcher, and on the
 generator's fixed test split; writes ``stereonet_ros/weights/stereonet_<variant>.pt`` atomically
 with those metrics, the training history (earlier stages kept, this run appended with its
-command, data, steps and hardware) and a status line; and copies the run's log.csv beside it.
+command, data, steps and hardware) and a status line; copies the run's log.csv beside it; and
+appends a row to the learning curve beside it (``<file>_curve.csv``: steps, CPU hours of the run,
+development EPE, bad-2, D1 and each level's EPE). ``--json`` keeps the evaluations scene by scene.
 
     stereonet_ship_weights --run runs/k3_multi --stage "real + synthetic mix" --hardware "2-core EPYC, fp32"
 """
@@ -13,6 +15,8 @@ command, data, steps and hardware) and a status line; and copies the run's log.c
 from __future__ import annotations
 
 import argparse
+import csv
+import json
 import pathlib
 import platform
 import shutil
@@ -32,19 +36,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--data-root", type=pathlib.Path, help="development scenes (default: ../shared/data/stereo)")
     parser.add_argument("--synthetic-count", type=int, default=20, help="synthetic test scenes")
     parser.add_argument("--output", type=pathlib.Path, help="default: the shipped file of the run's variant")
+    parser.add_argument("--json", type=pathlib.Path, help="also write both evaluations, scene by scene, here")
     return parser
 
 
-def measure(model_path: pathlib.Path, args) -> dict:
+def measure(model_path: pathlib.Path, args) -> tuple[dict, dict]:
     """The metrics a shipped file carries: development set (network, its levels, both baselines)
-    and the synthetic test split; pixels and percent."""
+    and the synthetic test split; pixels and percent. Also returns both evaluations whole."""
     common = ["--weights", str(model_path), "--device", "cpu", "--precision", "fp32", "--reference"]
-    shared = evaluate.evaluate(evaluate.build_parser().parse_args(
-        [*common, "--data", "shared", "--baseline", "sgbm", "--baseline", "stereo_image_proc",
-         *(["--data-root", str(args.data_root)] if args.data_root else [])]))["overall"]
-    synthetic = evaluate.evaluate(evaluate.build_parser().parse_args(
-        [*common, "--data", "synthetic", "--count", str(args.synthetic_count), "--baseline", "sgbm", "--no-levels"]
-    ))["overall"]
+    evaluations = {
+        "shared": evaluate.evaluate(evaluate.build_parser().parse_args(
+            [*common, "--data", "shared", "--baseline", "sgbm", "--baseline", "stereo_image_proc",
+             *(["--data-root", str(args.data_root)] if args.data_root else [])])),
+        "synthetic": evaluate.evaluate(evaluate.build_parser().parse_args(
+            [*common, "--data", "synthetic", "--count", str(args.synthetic_count), "--baseline", "sgbm",
+             "--no-levels"]))}
+    shared, synthetic = evaluations["shared"]["overall"], evaluations["synthetic"]["overall"]
     metrics = {"synthetic_test_epe_px": synthetic["stereonet"]["epe"],
                "synthetic_test_bad2_pct": synthetic["stereonet"]["bad2"],
                "sgbm_synthetic_test_epe_px": synthetic["sgbm"]["epe"],
@@ -55,7 +62,31 @@ def measure(model_path: pathlib.Path, args) -> dict:
         figures = shared[method]
         metrics.update({f"{prefix}shared_real_epe_px": figures["epe"], f"{prefix}shared_real_bad2_pct": figures["bad2"],
                         f"{prefix}shared_real_d1_pct": figures["d1"]})
-    return metrics
+    return metrics, evaluations
+
+
+def run_wall_hours(log_path: pathlib.Path) -> float:
+    """Wall-clock hours of training in a run's log.csv (on a machine shared with other work): its
+    ``minutes`` column restarts at each resume, so the last value of each stretch is added up."""
+    total, last = 0.0, 0.0
+    with open(log_path, newline="") as handle:
+        for row in csv.DictReader(handle):
+            minutes = float(row["minutes"])
+            if minutes < last:
+                total += last
+            last = minutes
+    return (total + last) / 60.0
+
+
+def append_curve(curve: pathlib.Path, steps: int, hours: float, metrics: dict) -> None:
+    new = not curve.is_file()
+    with open(curve, "a", newline="") as handle:
+        writer = csv.writer(handle)
+        if new:
+            writer.writerow(["steps", "run_wall_hours", "epe_px", "bad2_pct", "d1_pct", "level_epe_px"])
+        writer.writerow([steps, f"{hours:.2f}", f"{metrics['shared_real_epe_px']:.3f}",
+                         f"{metrics['shared_real_bad2_pct']:.2f}", f"{metrics['shared_real_d1_pct']:.2f}",
+                         "/".join(f"{e:.3f}" for e in metrics["shared_real_level_epe_px"])])
 
 
 def ship(args) -> pathlib.Path:
@@ -66,7 +97,9 @@ def ship(args) -> pathlib.Path:
     history = []
     if target.is_file():
         history = list(load_checkpoint(target).metadata.get("training_history") or [])
-    metrics = measure(run_model, args)
+    metrics, evaluations = measure(run_model, args)
+    if args.json:
+        args.json.write_text(json.dumps(evaluations, indent=2))
     stage = {"stage": len(history) + 1, "name": args.stage, "variant": config.variant_name,
              "steps": checkpoint.metadata.get("iterations"), "command": checkpoint.metadata.get("training_command"),
              "data": checkpoint.metadata.get("data"), "hardware": args.hardware}
@@ -80,6 +113,8 @@ def ship(args) -> pathlib.Path:
     save_checkpoint(target, model, metadata=metadata)
     if (args.run / "log.csv").is_file():
         shutil.copyfile(args.run / "log.csv", target.with_name(target.stem + "_log.csv"))
+        append_curve(target.with_name(target.stem + "_curve.csv"), stage["steps"], run_wall_hours(args.run / "log.csv"),
+                     metrics)
     return target
 
 
