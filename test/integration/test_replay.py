@@ -244,6 +244,26 @@ def test_one_damaged_message_costs_only_its_pair(tmp_path, pairs, weights, capsy
     assert stamps == [START_NS + i * 100_000_000 for i in (0, 1, 3, 4)]
 
 
+def test_full_disk_stops_with_the_cause_and_leaves_nothing(tmp_path, pairs, weights):
+    """The output folder on a 256 KiB tmpfs (its own mount namespace, so nothing outside sees it):
+    the replay stops with exit 1 and a message naming the cause; no output that looks complete,
+    no staging folder, the input untouched."""
+    if subprocess.run(["unshare", "-m", "true"], capture_output=True).returncode != 0:
+        pytest.skip("no mount namespaces here (unshare -m not allowed)")
+    source = make_bag(tmp_path / "in", pairs, frames=20)
+    before = sorted((p.name, p.read_bytes()) for p in source.iterdir())
+    small = tmp_path / "small"
+    small.mkdir()
+    script = (f"mount -t tmpfs -o size=256k tmpfs {small} && {sys.executable} -m stereonet_ros.bag.replay {source} "
+              f"{small}/out --weights {weights} --no-progress --no-compile; code=$?; ls -A {small}; exit $code")
+    result = subprocess.run(["unshare", "-m", "sh", "-c", script], cwd=REPO, capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert "No space left on device" in result.stderr and "no output written" in result.stderr, result.stderr
+    assert result.stdout.strip() == "", f"left on the full disk: {result.stdout}"
+    assert sorted((p.name, p.read_bytes()) for p in source.iterdir()) == before
+
+
 def test_wrong_weights_and_bad_params(tmp_path, pairs, weights, capsys):
     source = make_bag(tmp_path / "in", pairs, frames=1)
     assert run_replay(source, tmp_path / "out", "--weights", tmp_path / "none.pt") == 2
