@@ -264,6 +264,35 @@ def test_full_disk_stops_with_the_cause_and_leaves_nothing(tmp_path, pairs, weig
     assert sorted((p.name, p.read_bytes()) for p in source.iterdir()) == before
 
 
+PEAK_MEMORY = """
+import resource, sys
+from stereonet_ros.bag import replay
+code = replay.main(sys.argv[1:])
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)  # KiB on Linux
+sys.exit(code)
+"""
+
+
+def test_memory_stays_flat_on_long_bags(tmp_path, weights):
+    """The replay streams: the peak memory of a 1,500-frame bag is that of a 100-frame one."""
+    folder = tmp_path / "pairs"
+    folder.mkdir()
+    image = np.random.default_rng(3).integers(0, 256, (32, 48), dtype=np.uint8)
+    cv2.imwrite(str(folder / "a_left.png"), image)
+    cv2.imwrite(str(folder / "a_right.png"), np.roll(image, -3, axis=1))
+    peaks = {}
+    for frames in (100, 1500):
+        source = tmp_path / f"in{frames}"
+        write_bag(source, [("a", folder / "a_left.png", folder / "a_right.png")], CALIBRATION, frames=frames)
+        result = subprocess.run([sys.executable, "-c", PEAK_MEMORY, str(source), str(tmp_path / f"out{frames}"),
+                                 "--weights", str(weights), "--device", "cpu", "--no-progress", "--no-compile"],
+                                cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stderr
+        assert f"processed: {frames}" in result.stdout
+        peaks[frames] = int(result.stdout.strip().splitlines()[-1]) / 1024
+    assert peaks[1500] - peaks[100] < 25, f"peak memory grows with the bag: {peaks} MiB"
+
+
 def test_wrong_weights_and_bad_params(tmp_path, pairs, weights, capsys):
     source = make_bag(tmp_path / "in", pairs, frames=1)
     assert run_replay(source, tmp_path / "out", "--weights", tmp_path / "none.pt") == 2
