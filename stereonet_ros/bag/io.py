@@ -7,6 +7,7 @@ import contextlib
 import dataclasses
 import pathlib
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 from rosbags.highlevel import AnyReader
@@ -20,6 +21,7 @@ from stereonet_ros.pipeline.messages import (
     ImageFields,
     PointCloudFields,
     rectified_camera_info_fields,
+    stamp_to_ns,
 )
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -35,6 +37,20 @@ POINTS_TOPIC = ("points2", "sensor_msgs/msg/PointCloud2")  # written only when p
 
 class BagError(RuntimeError):
     """A bag that cannot be used: missing, corrupt, truncated, or without the topics asked for."""
+
+
+class MessageDecodeError(BagError):
+    """One message whose payload cannot be deserialised (damaged, truncated, another type)."""
+
+
+def decode_message(reader, raw: bytes, msgtype: str) -> tuple[Any, int]:
+    """(message, header stamp in ns) of one stored payload, or MessageDecodeError: rosbags raises
+    several kinds for damaged CDR, so they become one that the caller can count and skip."""
+    try:
+        msg = reader.deserialize(raw, msgtype)
+        return msg, stamp_to_ns(msg.header.stamp)
+    except Exception as error:
+        raise MessageDecodeError(f"{type(error).__name__}: {error}") from error
 
 
 def jazzy_typestore():

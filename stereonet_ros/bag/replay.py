@@ -37,16 +37,18 @@ from stereonet_ros.bag.io import (
     POINTS_TOPIC,
     STORAGES,
     BagError,
+    MessageDecodeError,
     MessageFactory,
     StereoTopics,
     bag_reader,
     bag_writer,
+    decode_message,
     resolve_topics,
 )
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.frame import FrameSkipped, PreparedFrame, StereoPipeline, batchable
-from stereonet_ros.pipeline.messages import float_image_fields, stamp_to_ns
+from stereonet_ros.pipeline.messages import float_image_fields
 from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file, predictor_from_params
 from stereonet_ros.pipeline.sync import StereoSynchronizer
 
@@ -320,12 +322,11 @@ def _replay(reader, writer, stereo: StereoTopics, predictor, params, args, summa
                 if connection.id in copies:
                     writer.write(copies[connection.id], timestamp, raw)
                 try:
-                    msg = reader.deserialize(raw, connection.msgtype)
-                    stamp = stamp_to_ns(msg.header.stamp)
-                except Exception as error:  # rosbags raises several kinds for a damaged payload
+                    msg, stamp = decode_message(reader, raw, connection.msgtype)
+                except MessageDecodeError as error:
                     # One damaged message costs its pair, not the recording: the pairs around it go on.
                     summary.note(summary.skipped, "undecodable_message", f"{connection.topic} at bag time "
-                                 f"{timestamp} ns: {type(error).__name__}: {error}")
+                                 f"{timestamp} ns: {error}")
                     continue
                 kind, side = roles[connection.topic]
                 sync = replayer.sync

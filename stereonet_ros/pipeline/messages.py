@@ -105,7 +105,14 @@ def decode_image(msg: Any) -> tuple[np.ndarray, str]:
         raise ImageConversionError(f"compressedDepth images are not stereo inputs (format '{msg.format}')")
     if "jpeg" not in form and "jpg" not in form and "png" not in form and form.strip():
         raise ImageConversionError(f"unsupported CompressedImage format '{msg.format}' (jpeg or png expected)")
-    image = cv2.imdecode(np.frombuffer(msg.data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+    payload = np.frombuffer(msg.data, dtype=np.uint8)
+    if payload.size == 0:
+        raise ImageConversionError(f"CompressedImage has no data (format '{msg.format}')")
+    try:
+        image = cv2.imdecode(payload, cv2.IMREAD_UNCHANGED)
+    except cv2.error as error:  # OpenCV raises for some malformed headers instead of returning None
+        raise ImageConversionError(f"CompressedImage data could not be decoded (format '{msg.format}', "
+                                   f"{payload.size} bytes): {str(error).strip().splitlines()[-1]}") from error
     if image is None:
         raise ImageConversionError(f"CompressedImage data could not be decoded (format '{msg.format}', "
                                    f"{len(msg.data)} bytes)")
@@ -224,7 +231,10 @@ def disparity_fields(disparity: np.ndarray, *, geometry: StereoGeometry | None, 
 
 
 def _matrix(values: Any, rows: int, cols: int, name: str) -> np.ndarray:
-    array = np.asarray(values, dtype=np.float64).reshape(-1)
+    try:
+        array = np.asarray(values, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as error:
+        raise CameraInfoError(f"CameraInfo.{name} is not a list of numbers: {error}") from error
     if array.size != rows * cols:
         raise CameraInfoError(f"CameraInfo.{name} has {array.size} values, expected {rows * cols}")
     return array.reshape(rows, cols)
@@ -245,8 +255,13 @@ def stereo_geometry(left_info: Any, right_info: Any, *, image_size: tuple[int, i
         if (int(info.height), int(info.width)) not in ((height, width), (0, 0)):
             raise CameraInfoError(f"{side} CameraInfo is {info.width}x{info.height} but the image is {width}x{height}")
         p = _matrix(info.p, 3, 4, "p")
+        if not np.isfinite(p).all():
+            raise CameraInfoError(f"{side} CameraInfo P holds NaN or infinity: {p.reshape(-1).tolist()}")
         if p[0, 0] == 0:
             raise CameraInfoError(f"{side} CameraInfo has an empty projection matrix P (uncalibrated camera?)")
+        if not (0 <= p[0, 2] <= width and 0 <= p[1, 2] <= height):
+            raise CameraInfoError(f"{side} CameraInfo P puts the principal point at ({p[0, 2]:g}, {p[1, 2]:g}), "
+                                  f"outside the {width}x{height} image: P does not belong to these images")
         distortion = np.asarray(info.d, dtype=np.float64)
         k = _matrix(info.k, 3, 3, "k")
         r = _matrix(info.r, 3, 3, "r")

@@ -13,11 +13,14 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from ros_helpers import BASELINE, CONSTANT_D, CONSTANT_DISPARITY, write_constant_checkpoint
 
 from stereonet_ros.bag import replay
-from stereonet_ros.bag.io import BagError, bag_reader, bag_writer, resolve_topics
+from stereonet_ros.bag.io import BagError, MessageDecodeError, bag_reader, bag_writer, decode_message, resolve_topics
 from stereonet_ros.bag.sample_bag import START_NS, write_bag
+from stereonet_ros.pipeline.messages import ImageConversionError, decode_image
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 FX, CX0, CX1, CY = 80.0, 48.0, 45.0, 32.0
@@ -291,6 +294,39 @@ def test_memory_stays_flat_on_long_bags(tmp_path, weights):
         assert f"processed: {frames}" in result.stdout
         peaks[frames] = int(result.stdout.strip().splitlines()[-1]) / 1024
     assert peaks[1500] - peaks[100] < 25, f"peak memory grows with the bag: {peaks} MiB"
+
+
+@pytest.fixture(scope="module")
+def sample_reader(tmp_path_factory, pairs):
+    path = make_bag(tmp_path_factory.mktemp("fuzz") / "bag", pairs, frames=1)
+    with bag_reader(path) as reader:
+        yield reader
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(payload=st.one_of(st.binary(max_size=300), st.builds(lambda cut, junk: (cut, junk), st.integers(0, 400),
+                                                              st.binary(max_size=16))),
+       msgtype=st.sampled_from(["sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage",
+                                "sensor_msgs/msg/CameraInfo"]))
+def test_per_message_path_raises_only_typed_errors(sample_reader, weights, payload, msgtype):
+    """A stored payload the replay meets, damaged at random (random bytes, or a real message cut
+    short or with junk appended): it decodes to a message, or raises MessageDecodeError; a decoded
+    image then converts or raises ImageConversionError. Nothing else escapes."""
+    if isinstance(payload, tuple):
+        cut, junk = payload
+        connection = next(c for c in sample_reader.connections if c.msgtype == msgtype or msgtype.endswith("Image")
+                          and c.msgtype == "sensor_msgs/msg/Image")
+        _, _, raw = next(sample_reader.messages(connections=[connection]))
+        payload, msgtype = bytes(raw)[:cut] + junk, connection.msgtype
+    try:
+        msg, _ = decode_message(sample_reader, payload, msgtype)
+    except MessageDecodeError:
+        return
+    if msgtype != "sensor_msgs/msg/CameraInfo":
+        try:
+            decode_image(msg)
+        except ImageConversionError:
+            pass
 
 
 def test_wrong_weights_and_bad_params(tmp_path, pairs, weights, capsys):

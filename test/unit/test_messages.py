@@ -1,7 +1,9 @@
-"""Image conversion over encodings, sizes, step padding and endianness (property-based)."""
+"""Image and CameraInfo conversion: encodings, sizes, step padding, endianness, and what hostile
+input may hold (property-based)."""
 
 from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -11,11 +13,15 @@ from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
 from stereonet_ros.pipeline.messages import (
     INPUT_ENCODINGS,
     ImageConversionError,
+    decode_image,
     disparity_fields,
     float_image_fields,
     image_to_numpy,
     stereo_geometry,
 )
+
+PNG_HEAD = cv2.imencode(".png", np.zeros((4, 4), np.uint8))[1].tobytes()[:40]  # a valid start, cut short
+JPEG_HEAD = cv2.imencode(".jpg", np.zeros((8, 8), np.uint8))[1].tobytes()[:60]
 
 
 def encode(pixels, encoding, *, padding=0, bigendian=False):
@@ -104,6 +110,10 @@ def test_geometry_from_camera_info():
     (info("left"), info("right", cy=250.0), "rows are not aligned"),
     (info("left", d=(0.1, 0, 0, 0, 0), rectified=False), info("right"), "looks unrectified"),
     (info("right"), info("left"), "left .* swapped"),
+    (SimpleNamespace(**{**vars(info("left")), "p": [float("nan")] * 12}), info("right"), "NaN or infinity"),
+    (info("left", cx=float("inf")), info("right"), "NaN or infinity"),
+    (SimpleNamespace(**{**vars(info("left")), "p": [0.0] * 12}), info("right"), "empty projection"),
+    (info("left", cx=1500.0), info("right", cx=1500.0), "outside the 640x480 image"),
 ])
 def test_inconsistent_camera_info_is_rejected(left, right, message):
     with pytest.raises(CameraInfoError, match=message):
@@ -118,3 +128,43 @@ def test_disparity_fields_correct_for_principal_point_offset():
     assert fields.valid_window == (0, 0, 3, 2)
     unknown = disparity_fields(np.ones((2, 2), np.float32), geometry=None, max_search=192, delta_d=0.1)
     assert unknown.f == 0.0 and unknown.t == 0.0
+
+
+# What a camera driver, a network or a damaged bag can hand the decoders: random field values and
+# payloads. Only our typed errors may come out, and nothing is allocated from a declared size
+# before the data is checked against it (absurd sizes with a few bytes of data must fail at once).
+@settings(max_examples=300, deadline=None)
+@given(encoding=st.one_of(st.sampled_from(sorted(INPUT_ENCODINGS)), st.text(max_size=8)),
+       height=st.integers(-5, 2 ** 31), width=st.integers(-5, 2 ** 31), step=st.integers(-5, 2 ** 33),
+       bigendian=st.integers(0, 1), data=st.binary(max_size=256))
+def test_image_decoder_raises_only_typed_errors(encoding, height, width, step, bigendian, data):
+    msg = SimpleNamespace(encoding=encoding, height=height, width=width, step=step, is_bigendian=bigendian, data=data)
+    try:
+        image, _ = image_to_numpy(msg)
+    except ImageConversionError:
+        return
+    assert image.nbytes <= len(data) * 4  # (at most a widening to the host's byte order)
+
+
+@settings(max_examples=150, deadline=None)
+@given(form=st.sampled_from(["jpeg", "png", "rgb8; jpeg compressed bgr8", "", "tiff", "compressedDepth png"]),
+       data=st.one_of(st.binary(max_size=512), st.sampled_from([PNG_HEAD, JPEG_HEAD])))
+def test_compressed_decoder_raises_only_typed_errors(form, data):
+    try:
+        decode_image(SimpleNamespace(format=form, data=data))
+    except ImageConversionError:
+        pass
+
+
+@settings(max_examples=200, deadline=None)
+@given(values=st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10, 10)),
+                       min_size=0, max_size=14),
+       width=st.integers(-2, 5000), height=st.integers(-2, 5000))
+def test_camera_info_checks_raise_only_typed_errors(values, width, height):
+    left = SimpleNamespace(width=width, height=height, d=[], k=values[:9], r=values[:9], p=values)
+    right = SimpleNamespace(width=width, height=height, d=[], k=values[:9], r=values[:9], p=values[::-1])
+    try:
+        geometry = stereo_geometry(left, right, image_size=(480, 640))
+    except CameraInfoError:
+        return
+    assert np.isfinite([geometry.fx, geometry.baseline, geometry.cx_offset]).all()
