@@ -321,6 +321,7 @@ class StereoNetNode(Node):
             self.health.record("unwatched")
             return
         decode_s = time.perf_counter() - started
+        self._note_input(prepared)
         try:
             (prediction,), inference_s = pipeline.infer([prepared])
         except ValueError as error:
@@ -331,7 +332,6 @@ class StereoNetNode(Node):
                         frame_failed=True)
             _release_cuda_memory()
             return
-        self._last_input = (prepared.left.shape, prepared.left.dtype, prepared.color_order)
         outputs = pipeline.outputs(prepared, prediction, depth=wanted["depth"], points=wanted["points"],
                                         min_depth=self.params["min_depth"], max_depth=self.params["max_depth"],
                                         confidence_threshold=self.params["confidence_threshold"])
@@ -340,6 +340,18 @@ class StereoNetNode(Node):
         self.health.published(_stamp_age_s(self, header.stamp))
         self.stats.record(decode=decode_s, inference=inference_s, frame=time.perf_counter() - started,
                           pipeline=time.monotonic() - queued_at, latency=_stamp_age_s(self, header.stamp))
+
+    def _note_input(self, prepared) -> None:
+        """Remember the input's size (a new model compiles for it) and say when it changes: the
+        network is served at the new size (compiled anew where compiled), without a restart."""
+        current = (prepared.left.shape, prepared.left.dtype, prepared.color_order)
+        if self._last_input is not None and current[0][:2] != self._last_input[0][:2]:
+            (old_h, old_w), (new_h, new_w) = self._last_input[0][:2], current[0][:2]
+            self.stats.size_changes += 1
+            self.get_logger().info(f"input size changed from {old_w}x{old_h} to {new_w}x{new_h}"
+                                   + (" (compiling for it; this frame waits)" if self.params["compile"] else ""))
+        self.stats.input_size = f"{current[0][1]}x{current[0][0]}"
+        self._last_input = current
 
     def _wanted_outputs(self, prepared) -> dict[str, bool]:
         """Which outputs to compute: switched on, and somebody subscribes (depth and points also
@@ -434,6 +446,8 @@ class _Stats:
         self.frames = 0
         self.dropped_stale = 0
         self.skipped_no_subscriber = 0
+        self.size_changes = 0
+        self.input_size = ""
         self.errors: dict[str, int] = {}
         self.received = {"left": 0, "right": 0}
         self.timings = {name: deque(maxlen=window) for name in TIMINGS}
@@ -456,6 +470,8 @@ class _Stats:
                 **{f"{name}_ms_median": statistics.median(values) * 1e3 if values else 0.0
                    for name, values in self.timings.items()},
                 "dropped_stale": self.dropped_stale,
+                "input_size": self.input_size,
+                "size_changes": self.size_changes,
                 "skipped_no_subscriber": self.skipped_no_subscriber,
                 "received": dict(self.received),
                 "errors": dict(self.errors),

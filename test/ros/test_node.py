@@ -287,6 +287,44 @@ def test_diagnostics_report_ok_warn_and_error_with_an_actionable_message(rig_fac
         release.set()
 
 
+def test_a_new_image_size_mid_stream_is_served_without_a_restart(rig_factory):
+    rig = rig_factory()
+    rig.send(97_000_000_000)
+    assert rig.out.wait_for(1)
+    rig.send(97_100_000_000, width=80, height=48, infos=(make_info(97_100_000_000, side="left", width=80, height=48),
+                                                         make_info(97_100_000_000, side="right", width=80,
+                                                                   height=48)))
+    assert rig.out.wait_for(2)
+    second = rig.out.messages["disparity"][1].image
+    assert (second.width, second.height) == (80, 48)
+    status = rig.node.status()
+    assert status["size_changes"] == 1 and status["input_size"] == "80x48" and not status["errors"], status
+
+
+def test_a_publisher_that_comes_back_and_a_subscriber_that_leaves(rig_factory):
+    """The camera driver restarts (its publishers go and come back): pairs are picked up again. A
+    subscriber that leaves mid-stream costs nothing: with nobody listening, nothing is computed."""
+    rig = rig_factory()
+    rig.send(98_000_000_000)
+    assert rig.out.wait_for(1)
+    for name in list(rig.pubs):
+        rig.peer.destroy_publisher(rig.pubs[name])
+    assert wait_until(lambda: rig.node.count_publishers("left/image_rect") == 0)
+    kinds = {"left/image_rect": Image, "right/image_rect": Image, "left/camera_info": CameraInfo,
+             "right/camera_info": CameraInfo}
+    rig.pubs = {name: rig.peer.create_publisher(kind, name, RELIABLE) for name, kind in kinds.items()}
+    assert wait_until(lambda: all(p.get_subscription_count() for p in rig.pubs.values()))
+    rig.send(98_100_000_000)
+    assert rig.out.wait_for(2)
+    for subscription in rig.out.subscriptions:
+        rig.peer.destroy_subscription(subscription)
+    assert wait_until(lambda: rig.node.pub_disparity.get_subscription_count() == 0)
+    frames = rig.node.status()["frames"]
+    rig.send(98_200_000_000)
+    assert wait_until(lambda: rig.node.status()["skipped_no_subscriber"] >= 1)
+    assert rig.node.status()["frames"] == frames
+
+
 def test_exact_sync_pairs_only_equal_stamps(rig_factory):
     rig = rig_factory()
     rig.send(10_000_000_000, right_stamp=10_005_000_000)  # 5 ms apart: no pair when exact
