@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import argparse
 import array
+import contextlib
 import json
+import os
 import statistics
 import sys
 import threading
@@ -26,6 +28,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -46,6 +49,7 @@ from stereonet_ros.pipeline.parameters import (
     check_model_parameters,
     predictor_from_params,
 )
+from stereonet_ros.pipeline.resources import fastdds_profile
 from stereonet_ros.pipeline.sync import StereoSynchronizer
 
 ERROR_THROTTLE_S = 2.0
@@ -76,8 +80,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stereonet_node: invalid ROS arguments: {error}", file=sys.stderr)
         return 2
     build_parser().parse_args(own_args)
+    profile = _use_large_shm_profile()
 
     rclpy.init(args=["stereonet_node", *argv])
+    if profile:
+        get_logger("stereonet_node").info(f"Fast DDS profile: {profile}")
     node = None
     try:
         executor = SingleThreadedExecutor()  # first: it is what turns SIGINT/SIGTERM into a shutdown
@@ -99,6 +106,19 @@ def main(argv: list[str] | None = None) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _use_large_shm_profile() -> str:
+    """Use the shipped Fast DDS profile (16 MiB shared-memory segment) unless one is set already.
+    It is the publisher's segment that decides whether large best-effort samples arrive: measured
+    with 3.7 MB (1280x720 32FC1) images at 5 Hz, 15 of 30 reached a default subscriber from a
+    default publisher and 30 of 30 from a publisher with this profile. Returns the file in use."""
+    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return ""
+    if "FASTRTPS_DEFAULT_PROFILES_FILE" not in os.environ:
+        with contextlib.suppress(FileNotFoundError):  # not installed beside us: Fast DDS's defaults
+            os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(fastdds_profile())
+    return os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE", "")
 
 
 class StartupError(RuntimeError):

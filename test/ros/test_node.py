@@ -566,3 +566,5 @@ def test_sigterm_shuts_down_cleanly(tmp_path, checkpoint, when):
     output = "".join(seen) + "".join(lines.queue)
     assert process.returncode == 0, output
     assert "Traceback" not in output, output
+    # Unless the environment names one, the node uses the shipped large shared-memory profile.
+    assert "Fast DDS profile: " in output and "fastdds_large_shm.xml" in output, output
