@@ -103,7 +103,8 @@ def ship(args) -> pathlib.Path:
     stage = {"stage": len(history) + 1, "name": args.stage, "variant": config.variant_name,
              "steps": checkpoint.metadata.get("iterations"), "command": checkpoint.metadata.get("training_command"),
              "data": checkpoint.metadata.get("data"), "hardware": args.hardware}
-    if history and history[-1].get("command") == stage["command"]:
+    if history and (history[-1].get("name") == stage["name"]
+                    or _without_resume(history[-1].get("command")) == _without_resume(stage["command"])):
         history[-1] = {**stage, "stage": history[-1]["stage"]}  # the same run, shipped again further on
     else:
         history.append(stage)
@@ -116,6 +117,12 @@ def ship(args) -> pathlib.Path:
         append_curve(target.with_name(target.stem + "_curve.csv"), stage["steps"], run_wall_hours(args.run / "log.csv"),
                      metrics)
     return target
+
+
+def _without_resume(command: str | None) -> str:
+    """A training command without its --resume argument: a resumed run is the same run."""
+    words = (command or "").split()
+    return " ".join(w for i, w in enumerate(words) if w != "--resume" and (i == 0 or words[i - 1] != "--resume"))
 
 
 def _status(metrics: dict) -> str:
