@@ -62,7 +62,7 @@ setup(
     python_requires=">=3.10",
     # Unpinned on purpose: requirements.txt pins the versions we test; a ROS user's apt-installed
     # rclpy and messages satisfy the "ros" extra's role without pip.
-    install_requires=["numpy", "torch>=2.2", "opencv-python-headless", "pyyaml", "rosbags", "tqdm"],
+    install_requires=["numpy", "torch>=2.2", "opencv-python-headless", "pyyaml", "rosbags", "tqdm", "mcap"],
     extras_require={
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-sensor-msgs", "ros-jazzy-stereo-msgs",
                 "ros-jazzy-std-msgs", "ros-jazzy-diagnostic-msgs", "ros-jazzy-ament-index-python"],

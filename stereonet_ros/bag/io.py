@@ -3,9 +3,11 @@ sample-bag writer: opening with clear errors, finding the stereo topics, buildin
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import pathlib
+import types
 from collections.abc import Iterator
 from typing import Any
 
@@ -69,8 +71,80 @@ def bag_reader(path: str | pathlib.Path) -> Iterator[AnyReader]:
         try:
             reader = stack.enter_context(AnyReader([path], default_typestore=jazzy_typestore()))
         except Exception as error:  # rosbags raises several kinds for corrupt metadata or storage
-            raise BagError(f"cannot open bag {path}: {type(error).__name__}: {error}") from error
+            problem = f"cannot open bag {path}: {type(error).__name__}: {error}"
+            reader = SalvagedMcap.open(path, problem)  # a recording cut short: keep what precedes the damage
         yield reader
+
+
+@dataclasses.dataclass(frozen=True)
+class SalvagedConnection:
+    id: int
+    topic: str
+    msgtype: str
+    msgcount: int
+    msgdef: Any
+    digest: str = ""
+
+
+class SalvagedMcap:
+    """The readable part of an mcap recording whose end is missing or damaged (a recorder killed,
+    a disk that filled up): rosbags needs the summary at the file's end and reads nothing, so the
+    records are streamed from the start up to the damage with the ``mcap`` package. Offers what
+    the replay uses of AnyReader (connections, messages, deserialize); ``damage`` says where and
+    why reading stopped."""
+
+    def __init__(self, file: pathlib.Path, connections: list[SalvagedConnection], damage: str) -> None:
+        self.file, self.connections, self.damage = file, connections, damage
+        self.typestore = jazzy_typestore()
+
+    @classmethod
+    def open(cls, path: pathlib.Path, problem: str) -> SalvagedMcap:
+        """Salvage ``path`` (a bag folder or an .mcap file), or raise BagError(problem) when it
+        is not an mcap recording or nothing at all can be read."""
+        files = [path] if path.suffix == ".mcap" else sorted(path.glob("*.mcap"))
+        if len(files) != 1:
+            raise BagError(problem)
+        try:
+            from mcap.records import Channel, Message, Schema
+        except ImportError as error:
+            raise BagError(problem + " (install the mcap package to salvage a damaged recording)") from error
+        schemas, channels, counts = {}, {}, collections.Counter()
+        damage = ""
+        try:
+            for record in _mcap_records(files[0]):
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    counts[record.channel_id] += 1
+        except Exception as error:  # the damage: a record cut short, a bad length, a bad chunk
+            damage = f"{type(error).__name__}: {error}".rstrip(": ")
+        if not counts:
+            raise BagError(problem + "; no message could be salvaged from its start")
+        connections = [SalvagedConnection(id=channel.id, topic=channel.topic, msgtype=schemas[channel.schema_id].name,
+                                          msgcount=counts[channel.id],
+                                          msgdef=types.SimpleNamespace(data=schemas[channel.schema_id].data.decode()))
+                       for channel in channels.values() if channel.schema_id in schemas]
+        return cls(files[0], connections, damage or "the file ends before its summary")
+
+    def messages(self, connections=None):
+        """(connection, log time ns, CDR bytes) in file order, up to the damage."""
+        from mcap.records import Message
+        by_id = {c.id: c for c in (connections or self.connections)}
+        with contextlib.suppress(Exception):  # the damage ends the stream; open() already said where
+            for record in _mcap_records(self.file):
+                if isinstance(record, Message) and record.channel_id in by_id:
+                    yield by_id[record.channel_id], record.log_time, record.data
+
+    def deserialize(self, raw: bytes, msgtype: str):
+        return self.typestore.deserialize_cdr(raw, msgtype)
+
+
+def _mcap_records(file: pathlib.Path):
+    from mcap.stream_reader import StreamReader
+    with open(file, "rb") as handle:
+        yield from StreamReader(handle).records
 
 
 @dataclasses.dataclass(frozen=True)

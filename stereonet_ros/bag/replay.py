@@ -10,8 +10,12 @@ closed properly and kept as OUTPUT_BAG.interrupted (a valid, readable bag whose 
 partial); on any other error the temporary bag is deleted and nothing is left. The input bag is
 only read.
 
+A damaged input loses as little as it can: a message that cannot be deserialised costs its
+pair, and an mcap recording whose end is missing or damaged (a recorder killed, a full disk) is
+read from its start up to the damage.
+
 Exit codes: 0 done, 1 input bag unreadable or a fatal error, 2 bad arguments/parameters/weights,
-130 interrupted.
+3 done with a damaged input (the output holds what preceded the damage), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -141,10 +145,15 @@ def replay(args: argparse.Namespace) -> int:
                         target.final = output.with_name(output.name + ".interrupted")
             except (BagError, OSError, RuntimeError, ValueError) as error:
                 raise ReplayError(1, f"{error} (no output written)") from error
+            damage = getattr(reader, "damage", None)  # a salvaged recording: the part before the damage
     except BagError as error:
         raise ReplayError(1, str(error)) from error
     interrupted = target.final != output
     _print_summary(summary, stereo, target.final, time.perf_counter() - started, interrupted=interrupted)
+    if damage and not interrupted:
+        print(f"WARNING: the input bag is damaged and was read up to the damage ({damage}); the output holds "
+              f"the {summary.processed} pairs before it")
+        return 3
     return 130 if interrupted else 0
 
 

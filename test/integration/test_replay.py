@@ -214,7 +214,7 @@ def test_missing_topics_are_listed_with_a_suggestion(tmp_path, pairs, weights, c
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
-def test_truncated_bag_fails_clearly_and_writes_nothing(tmp_path, pairs, weights, storage, capsys):
+def test_a_bag_with_nothing_readable_fails_clearly_and_writes_nothing(tmp_path, pairs, weights, storage, capsys):
     source = make_bag(tmp_path / "in", pairs, frames=5, storage=storage)
     data = next(p for p in source.iterdir() if p.suffix in (".mcap", ".db3"))
     data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
@@ -225,6 +225,22 @@ def test_truncated_bag_fails_clearly_and_writes_nothing(tmp_path, pairs, weights
     assert "error:" in err and ("corrupt" in err or "cannot open bag" in err), err
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
     assert data.read_bytes() == before
+
+
+def test_a_recording_cut_short_keeps_everything_before_the_damage(tmp_path, pairs, weights, capsys):
+    """An mcap recording whose last 40 % is missing (a recorder killed mid-write): rosbags cannot
+    open it, the replay streams it from the start, processes every pair before the damage, says
+    so and exits 3; the output is a complete bag of those pairs."""
+    source = make_bag(tmp_path / "in", pairs, frames=300)
+    data = next(source.glob("*.mcap"))
+    data.write_bytes(data.read_bytes()[: int(data.stat().st_size * 0.6)])
+    output = tmp_path / "out"
+    assert run_replay(source, output, "--weights", weights) == 3
+    out = capsys.readouterr().out
+    assert "WARNING: the input bag is damaged" in out
+    stamps = [t for t, _, _ in read_bag(output)["/stereo/disparity"]]
+    assert 50 < len(stamps) < 300
+    assert stamps == [START_NS + i * 100_000_000 for i in range(len(stamps))]  # from the start, none missing
 
 
 def test_one_damaged_message_costs_only_its_pair(tmp_path, pairs, weights, capsys):
