@@ -29,11 +29,12 @@ DEFAULT_DELTA_D = 0.25  # px: the classical subpixel figure; used when a checkpo
 
 
 class FrameSkipped(Exception):
-    """A frame that cannot be processed. kind: short counter name; str(): the full reason."""
+    """A frame that cannot be processed. kind: short counter name; side: "left" or "right" when
+    one image is at fault (an adapter names its topic), else None; str(): the full reason."""
 
-    def __init__(self, kind: str, message: str) -> None:
+    def __init__(self, kind: str, message: str, *, side: str | None = None) -> None:
         super().__init__(message)
-        self.kind = kind
+        self.kind, self.side = kind, side
 
 
 @dataclasses.dataclass
@@ -81,7 +82,8 @@ class StereoPipeline:
             try:
                 decoded.append(decode_image(msg))
             except ImageConversionError as error:
-                raise FrameSkipped("bad_image", f"frame at stamp {stamp} ns skipped: {side} image: {error}") from error
+                raise FrameSkipped("bad_image", f"frame at stamp {stamp} ns skipped: {side} image: {error}",
+                                   side=side) from error
         (left, order), (right, right_order) = decoded
         if left.shape[:2] != right.shape[:2]:
             raise FrameSkipped("size_mismatch", f"frame at stamp {stamp} ns skipped: left is "

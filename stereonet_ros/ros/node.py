@@ -158,9 +158,7 @@ class StereoNetNode(Node):
         self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         # A pair waiting for its own CameraInfo gets at most ~INFO_WAIT_S before the latched one is used.
         self.create_timer(INFO_WAIT_S, self._flush_waiting_pair)
-        suffix = "/compressed" if self.params["image_transport"] == "compressed" else ""
-        self.get_logger().info(f"ready: waiting for {self.resolve_topic_name('left/image_rect' + suffix)} and "
-                               f"{self.resolve_topic_name('right/image_rect' + suffix)}")
+        self.get_logger().info(f"ready: waiting for {self._image_topics['left']} and {self._image_topics['right']}")
 
     # ---- set-up -------------------------------------------------------------------------------
     def _declare_parameters(self) -> dict[str, Any]:
@@ -192,6 +190,9 @@ class StereoNetNode(Node):
                        else ReliabilityPolicy.BEST_EFFORT)
         qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.params["qos_depth"], reliability=reliability)
         compressed = self.params["image_transport"] == "compressed"
+        suffix = "/compressed" if compressed else ""
+        self._image_topics = {side: self.resolve_topic_name(f"{side}/image_rect{suffix}") for side in ("left", "right")}
+        self._info_topics = ", ".join(self.resolve_topic_name(f"{side}/camera_info") for side in ("left", "right"))
         for side in ("left", "right"):
             # image_transport's naming: the compressed stream of image_rect is image_rect/compressed.
             self.create_subscription(CompressedImage if compressed else Image,
@@ -331,10 +332,13 @@ class StereoNetNode(Node):
         try:
             prepared = pipeline.prepare(frame)
         except FrameSkipped as skipped:
-            self._error(skipped.kind, str(skipped), frame_failed=True)
+            topics = [self._image_topics[skipped.side]] if skipped.side else list(self._image_topics.values())
+            self._error(skipped.kind, f"{', '.join(topics)}: {skipped}", frame_failed=True)
             return
+        # Disparity is still published without usable calibration; the status says why depth is not.
+        self.stats.depth_missing = prepared.calibration_error or ""
         if prepared.calibration_error:
-            self._error("camera_info", prepared.calibration_error)
+            self._error("camera_info", f"{self._info_topics}: {prepared.calibration_error}")
         wanted = self._wanted_outputs(prepared)
         if not any(wanted.values()):
             self.stats.skipped_no_subscriber += 1
@@ -404,6 +408,7 @@ class StereoNetNode(Node):
         """Count every error; log each kind at most once per ERROR_THROTTLE_S. frame_failed: the
         error cost its pair (the diagnostics count it)."""
         self.stats.errors[kind] = self.stats.errors.get(kind, 0) + 1
+        self.stats.last_errors[kind] = message
         if frame_failed:
             self.health.failed(kind, message)
         now = time.monotonic()
@@ -468,7 +473,9 @@ class _Stats:
         self.skipped_no_subscriber = 0
         self.size_changes = 0
         self.input_size = ""
+        self.depth_missing = ""  # why the last frame had no depth (unusable CameraInfo), or empty
         self.errors: dict[str, int] = {}
+        self.last_errors: dict[str, str] = {}  # kind -> the latest message, for the status
         self.received = {"left": 0, "right": 0}
         self.timings = {name: deque(maxlen=window) for name in TIMINGS}
         self.done_at: deque = deque(maxlen=window)
@@ -492,9 +499,11 @@ class _Stats:
                 "dropped_stale": self.dropped_stale,
                 "input_size": self.input_size,
                 "size_changes": self.size_changes,
+                "depth_missing": self.depth_missing,
                 "skipped_no_subscriber": self.skipped_no_subscriber,
                 "received": dict(self.received),
                 "errors": dict(self.errors),
+                "last_errors": dict(self.last_errors),
             }
 
 

@@ -345,26 +345,81 @@ def test_approximate_sync_pairs_within_slop(rig_factory):
     assert [stamp_ns(m) for m in rig.out.messages["disparity"]] == [20_000_000_000, 22_000_000_000]
 
 
+def _info_with_p(stamp, side, p):
+    info = make_info(stamp, side=side)
+    info.p = [float(v) for v in p]
+    return info
+
+
 def test_bad_inputs_are_reported_and_the_next_good_pair_processed(rig_factory):
+    """Each malformed input is refused with an error naming the topic and the problem, and the
+    next good pair is answered; with unusable calibration the disparity is still published (in
+    pixels, f = t = 0) and the status says why depth is missing."""
     rig = rig_factory()
+    good_p = list(make_info(0, side="left").p)
+    nan_p = [float("nan")] + good_p[1:]
+    outside_p = good_p[:2] + [5000.0] + good_p[3:]
     cases = [
-        ("bad_image", lambda s: dict(left=make_image(s, encoding="yuv422"), right=make_image(s, encoding="yuv422"))),
-        ("size_mismatch", lambda s: dict(right=make_image(s, width=80))),
-        ("camera_info", lambda s: dict(infos=(make_info(s, side="left"), make_info(s, side="right", baseline=0.0)))),
-        ("camera_info", lambda s: dict(infos=(make_info(s, side="left", width=640),
-                                              make_info(s, side="right", width=640)))),
+        ("bad_image", "/left/image_rect", lambda s: {"left": make_image(s, encoding="yuv422"),
+                                                    "right": make_image(s, encoding="yuv422")}),
+        ("bad_image", "/right/image_rect", lambda s: {"right": _with(make_image(s, seed=2), step=50)}),
+        ("bad_image", "/left/image_rect", lambda s: {"left": _with(make_image(s, seed=1),
+                                                                   data=array.array("B", bytes(100)))}),
+        ("bad_image", "/left/image_rect", lambda s: {"left": _with(make_image(s, seed=1), height=10 ** 9,
+                                                                   width=10 ** 9, step=10 ** 9)}),
+        ("bad_image", "/right/image_rect", lambda s: {"right": _with(make_image(s, seed=2), height=0)}),
+        ("size_mismatch", "/left/image_rect, /right/image_rect", lambda s: {"right": make_image(s, width=80)}),
+        ("camera_info", "/left/camera_info", lambda s: {"infos": (make_info(s, side="left"),
+                                                                 make_info(s, side="right", baseline=0.0))}),
+        ("camera_info", "/left/camera_info", lambda s: {"infos": (make_info(s, side="left", width=640),
+                                                                 make_info(s, side="right", width=640))}),
+        ("camera_info", "NaN or infinity", lambda s: {"infos": (_info_with_p(s, "left", nan_p),
+                                                               make_info(s, side="right"))}),
+        ("camera_info", "outside the 96x64 image", lambda s: {"infos": (_info_with_p(s, "left", outside_p),
+                                                                       make_info(s, side="right"))}),
+        ("camera_info", "empty projection", lambda s: {"infos": (_info_with_p(s, "left", [0.0] * 12),
+                                                                make_info(s, side="right"))}),
     ]
-    for index, (kind, make_case) in enumerate(cases):
+    for index, (kind, named, make_case) in enumerate(cases):
         stamp = (30 + index) * 1_000_000_000
         before = rig.node.status()["errors"].get(kind, 0)
         rig.send(stamp, **make_case(stamp))
-        assert wait_until(lambda: rig.node.status()["errors"].get(kind, 0) > before), kind
+        assert wait_until(lambda: rig.node.status()["errors"].get(kind, 0) > before), (index, kind)
+        assert named in rig.node.status()["last_errors"][kind], (index, rig.node.status()["last_errors"][kind])
+        if kind == "camera_info":
+            assert rig.node.status()["depth_missing"], index
         rig.send(stamp + 500_000_000)  # then a good pair
-        assert wait_until(lambda: rig.out.count("depth/image") >= index + 1), f"no depth after {kind}"
+        assert wait_until(lambda: rig.out.count("depth/image") >= index + 1), f"no depth after case {index}"
+    assert rig.node.status()["depth_missing"] == ""  # the good pair had depth again
     # Bad calibration: disparity still published in pixels, marked f = t = 0, never a depth.
     unknown_scale = [m for m in rig.out.messages["disparity"] if m.f == 0.0 and m.t == 0.0]
-    assert len(unknown_scale) == 2
+    assert len(unknown_scale) == 5
     assert len(rig.out.messages["depth/image"]) == len(cases)
+
+
+def test_big_endian_input_gives_the_same_disparity(rig_factory, random_checkpoint):
+    rig = rig_factory(weights=str(random_checkpoint), precision="fp32")
+    rng = np.random.default_rng(8)
+    left = rng.integers(0, 65535, (64, 96), dtype=np.uint16)
+    right = np.roll(left, -4, axis=1)
+    for index, order in enumerate(("<", ">")):
+        stamp = 99_000_000_000 + index * 100_000_000
+        images = []
+        for seed, pixels in ((1, left), (2, right)):
+            msg = make_image(stamp, seed=seed)
+            msg.encoding, msg.step, msg.is_bigendian = "mono16", 96 * 2, int(order == ">")
+            msg.data = array.array("B", pixels.astype(order + "u2").tobytes())
+            images.append(msg)
+        rig.send(stamp, left=images[0], right=images[1])
+        assert rig.out.wait_for(index + 1)
+    little, big = (np.frombuffer(m.image.data, np.float32) for m in rig.out.messages["disparity"])
+    np.testing.assert_array_equal(little, big)
+
+
+def _with(msg, **fields):
+    for name, value in fields.items():
+        setattr(msg, name, value)
+    return msg
 
 
 def test_waits_for_missing_camera_info_then_processes(rig_factory):
