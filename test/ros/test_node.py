@@ -140,7 +140,9 @@ def test_outputs_carry_every_field(rig_factory):
     confidence = np.frombuffer(confidence_msg.data, dtype=np.float32)
     assert stamp_ns(confidence_msg) == stamp and confidence.min() >= 0 and confidence.max() <= 1
     status = rig.node.status()
-    assert status["frames"] == 1 and not status["errors"], status
+    # missing_camera_info may be counted: topics are not ordered against each other, so a pair can
+    # arrive before its CameraInfo and wait for it (by design); nothing else may go wrong.
+    assert status["frames"] == 1 and set(status["errors"]) <= {"missing_camera_info"}, status
     assert all(status[f"{name}_ms_median"] > 0 for name in ("decode", "inference", "frame", "pipeline")), status
 
 
@@ -298,7 +300,8 @@ def test_a_new_image_size_mid_stream_is_served_without_a_restart(rig_factory):
     second = rig.out.messages["disparity"][1].image
     assert (second.width, second.height) == (80, 48)
     status = rig.node.status()
-    assert status["size_changes"] == 1 and status["input_size"] == "80x48" and not status["errors"], status
+    assert status["size_changes"] == 1 and status["input_size"] == "80x48", status
+    assert set(status["errors"]) <= {"missing_camera_info"}, status  # see test_outputs_carry_every_field
 
 
 def test_a_publisher_that_comes_back_and_a_subscriber_that_leaves(rig_factory):
