@@ -26,6 +26,9 @@ from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save
 from stereonet_ros.training import evaluate
 
 
+CONFIDENCE_THRESHOLDS = (0.2, 0.4, 0.6, 0.8)  # what the node's confidence_threshold buys, measured per file
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_ship_weights", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -47,6 +50,7 @@ def measure(model_path: pathlib.Path, args) -> tuple[dict, dict]:
     evaluations = {
         "shared": evaluate.evaluate(evaluate.build_parser().parse_args(
             [*common, "--data", "shared", "--baseline", "sgbm", "--baseline", "stereo_image_proc",
+             "--confidence-thresholds", ",".join(map(str, CONFIDENCE_THRESHOLDS)),
              *(["--data-root", str(args.data_root)] if args.data_root else [])])),
         "synthetic": evaluate.evaluate(evaluate.build_parser().parse_args(
             [*common, "--data", "synthetic", "--count", str(args.synthetic_count), "--baseline", "sgbm",
@@ -57,7 +61,9 @@ def measure(model_path: pathlib.Path, args) -> tuple[dict, dict]:
                "sgbm_synthetic_test_epe_px": synthetic["sgbm"]["epe"],
                "subpixel_precision_px": shared["stereonet"]["subpixel"],
                "shared_real_level_epe_px": [level["epe"] for level in shared["levels"]],
-               "shared_real_level_bad1_pct": [level["bad1"] for level in shared["levels"]]}
+               "shared_real_level_bad1_pct": [level["bad1"] for level in shared["levels"]],
+               "confidence_thresholds": [{key: row[key] for key in ("threshold", "kept_fraction", "epe", "bad2")}
+                                         for row in shared["confidence_thresholds"]]}
     for method, prefix in (("stereonet", ""), ("sgbm", "sgbm_"), ("stereo_image_proc", "stereo_image_proc_")):
         figures = shared[method]
         metrics.update({f"{prefix}shared_real_epe_px": figures["epe"], f"{prefix}shared_real_bad2_pct": figures["bad2"],
