@@ -25,7 +25,6 @@ import sys
 from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, shipped_weights_path
 from stereonet_ros.training import evaluate
 
-
 CONFIDENCE_THRESHOLDS = (0.2, 0.4, 0.6, 0.8)  # what the node's confidence_threshold buys, measured per file
 
 
