@@ -87,7 +87,8 @@ def image_to_tensor(image: np.ndarray, *, color_order: str = "rgb") -> torch.Ten
     """One image as a (3, H, W) float32 tensor normalised to [-1, 1] (section 3.4 of the paper).
 
     image: (H, W) grey or (H, W, 3) colour; uint8 (0..255), uint16 (0..65535) or float in 0..1.
-    Grey is replicated to three channels; BGR is reordered to RGB so the network sees one order.
+    Grey is replicated to three channels (as a view: ``.contiguous()`` before writing into it);
+    BGR is reordered to RGB so the network sees one order.
     """
     if not isinstance(image, np.ndarray):
         raise ValueError(f"expected a numpy array, got {type(image).__name__}")
@@ -97,24 +98,25 @@ def image_to_tensor(image: np.ndarray, *, color_order: str = "rgb") -> torch.Ten
         raise ValueError(f"expected an HxW or HxWx3 image, got shape {image.shape}")
     if image.size == 0:
         raise ValueError(f"image is empty (shape {image.shape})")
-    if image.dtype == np.uint8:
-        scaled = image.astype(np.float32) * (1.0 / 255.0)
-    elif image.dtype == np.uint16:
-        scaled = image.astype(np.float32) * (1.0 / 65535.0)
+    # One pass per channel on the input's own channels (a grey image is replicated only at the
+    # end), in torch: this runs for every frame and was the largest cost outside the network.
+    if image.dtype == np.uint8 or image.dtype == np.uint16:
+        full_scale = 255.0 if image.dtype == np.uint8 else 65535.0
+        source = image if image.dtype == np.uint8 else image.astype(np.int32)  # torch has no uint16 maths
+        tensor = torch.from_numpy(np.ascontiguousarray(source)).to(torch.float32)
+        tensor.mul_(2.0 / full_scale).sub_(1.0)
     elif np.issubdtype(image.dtype, np.floating):
         scaled = image.astype(np.float32, copy=False)
         if not np.isfinite(scaled).all():
             raise ValueError("image contains non-finite values (NaN or inf)")
+        tensor = torch.from_numpy(np.ascontiguousarray(scaled)) * 2.0 - 1.0
     else:
         raise ValueError(f"unsupported image dtype {image.dtype}: expected uint8, uint16 or float")
-    tensor = torch.from_numpy(np.ascontiguousarray(scaled))
     if tensor.dim() == 2:
-        tensor = tensor.unsqueeze(0).expand(3, -1, -1)
-    else:
-        if color_order == "bgr":
-            tensor = tensor.flip(-1)
-        tensor = tensor.permute(2, 0, 1)
-    return tensor * 2.0 - 1.0
+        return tensor.unsqueeze(0).expand(3, -1, -1)  # a view: stacking into a batch copies it once
+    if color_order == "bgr":
+        tensor = tensor.flip(-1)
+    return tensor.permute(2, 0, 1)
 
 
 class StereoPredictor:

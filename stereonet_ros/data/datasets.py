@@ -66,7 +66,7 @@ def rescale_sample(sample: dict, factor: float) -> dict:
     interpolation = cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR
     out = dict(sample)
     for key in ("left", "right"):
-        image = sample[key].permute(1, 2, 0).numpy()
+        image = sample[key].permute(1, 2, 0).contiguous().numpy()
         out[key] = torch.from_numpy(cv2.resize(image, size, interpolation=interpolation)).permute(2, 0, 1).contiguous()
     for key in ("disparity", "disparity_right"):
         if key in sample:
@@ -109,6 +109,6 @@ class MixedStereo(Dataset):
         if abs(factor - 1.0) > 1e-3:
             sample = rescale_sample(sample, factor)
         for key in ("left", "right"):
-            as_uint8 = ((sample[key].permute(1, 2, 0).numpy() + 1.0) * 127.5).clip(0, 255).astype(np.uint8)
+            as_uint8 = ((sample[key].permute(1, 2, 0).contiguous().numpy() + 1.0) * 127.5).clip(0, 255).astype(np.uint8)
             sample[key] = image_to_tensor(photometric_augment(as_uint8, rng))
         return sample
