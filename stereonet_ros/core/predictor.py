@@ -102,8 +102,10 @@ def image_to_tensor(image: np.ndarray, *, color_order: str = "rgb") -> torch.Ten
     # end), in torch: this runs for every frame and was the largest cost outside the network.
     if image.dtype == np.uint8 or image.dtype == np.uint16:
         full_scale = 255.0 if image.dtype == np.uint8 else 65535.0
-        source = image if image.dtype == np.uint8 else image.astype(np.int32)  # torch has no uint16 maths
-        tensor = torch.from_numpy(np.ascontiguousarray(source)).to(torch.float32)
+        source = np.ascontiguousarray(image if image.dtype == np.uint8 else image.astype(np.int32))
+        if not source.flags.writeable:  # a message's buffer: torch wants memory it may own
+            source = source.copy()
+        tensor = torch.from_numpy(source).to(torch.float32)
         tensor.mul_(2.0 / full_scale).sub_(1.0)
     elif np.issubdtype(image.dtype, np.floating):
         scaled = image.astype(np.float32, copy=False)

@@ -3,7 +3,13 @@
 For each size, writes a temporary bag of the bundled pair resized (raw mono8, mcap), replays it
 with the given variant and reports the replay's frames/s and ms per frame next to the model-only
 median measured in this process on the same frame: the gap is the bag I/O, decoding and
-message building overhead.
+message building overhead. --breakdown times each stage of one frame's work outside the
+network (the same functions the node and the replay call), as ms and as % of the network's own
+time (predict: normalisation, padding, forward pass and copy back):
+
+    decode (bag message -> numpy), checks (sizes, encodings, CameraInfo -> geometry),
+    normalisation (to the network's tensor), depth, disparity fields, confidence fields,
+    cloud (points2, when asked), serialisation (the CDR of each output message).
 """
 
 from __future__ import annotations
@@ -12,16 +18,29 @@ import argparse
 import contextlib
 import io
 import pathlib
+import statistics
 import sys
 import tempfile
 import time
 
 import cv2
+import torch
 
 from stereonet_ros.bag import replay
+from stereonet_ros.bag.io import MessageFactory, bag_reader
 from stereonet_ros.bag.sample_bag import write_bag
 from stereonet_ros.core.checkpoint import shipped_or_random_weights
-from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.core.model import pad_to_multiple
+from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
+from stereonet_ros.pipeline.frame import StereoPipeline
+from stereonet_ros.pipeline.messages import (
+    decode_image,
+    disparity_fields,
+    float_image_fields,
+    point_cloud_fields,
+    stereo_geometry,
+)
+from stereonet_ros.pipeline.sync import StereoFrame
 from stereonet_ros.tools.common import model_only_ms, scaled_sample
 
 
@@ -33,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--refinement-levels", type=int, default=3)
     parser.add_argument("--precision", default="auto")
     parser.add_argument("--no-compile", action="store_true")
+    parser.add_argument("--breakdown", action="store_true", help="also time each stage outside the network")
     args = parser.parse_args(argv)
     workdir = pathlib.Path(tempfile.mkdtemp(prefix="stereonet_replay_bench_"))
     weights, trained = shipped_or_random_weights(k=args.k, refinement_levels=args.refinement_levels, folder=workdir)
@@ -63,6 +83,8 @@ def _bench_size(args, weights, folder: pathlib.Path, width: int, height: int) ->
     predictor = StereoPredictor.from_checkpoint(weights, device="cpu", precision=args.precision,
                                                 compile_model=not args.no_compile)
     model_ms = model_only_ms(predictor, left, right)
+    if args.breakdown:
+        _print_breakdown(folder / "in", predictor, model_ms)
     start = time.perf_counter()
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         code = replay.main([str(folder / "in"), str(folder / "out"), "--weights", str(weights), "--device", "cpu",
@@ -70,6 +92,53 @@ def _bench_size(args, weights, folder: pathlib.Path, width: int, height: int) ->
                             *(["--no-compile"] if args.no_compile else [])])
     wall = time.perf_counter() - start
     return None if code != 0 else (model_ms, args.frames / wall, wall / args.frames * 1e3)
+
+
+def _print_breakdown(bag: pathlib.Path, predictor: StereoPredictor, model_ms: float, repeats: int = 5) -> None:
+    with bag_reader(bag) as reader:
+        roles = {"/stereo/left/image_rect": "left_image", "/stereo/right/image_rect": "right_image",
+                 "/stereo/left/camera_info": "left_info", "/stereo/right/camera_info": "right_info"}
+        first = {}
+        for connection, _, raw in reader.messages():
+            role = roles.get(connection.topic)
+            if role and role not in first:
+                first[role] = reader.deserialize(raw, connection.msgtype)
+    frame = StereoFrame(stamp_ns=0, **first)
+    pipeline, factory = StereoPipeline(predictor), MessageFactory()
+    prepared = pipeline.prepare(frame)
+    prediction = predictor.predict(prepared.left, prepared.right)
+    outputs = pipeline.outputs(prepared, prediction, points=True)
+    header = frame.left_image.header
+    stages = {
+        "decode": lambda: (decode_image(frame.left_image), decode_image(frame.right_image)),
+        "checks": lambda: stereo_geometry(frame.left_info, frame.right_info, image_size=prepared.size),
+        "normalisation": lambda: pad_to_multiple(torch.stack([image_to_tensor(prepared.left),
+                                                              image_to_tensor(prepared.right)]),
+                                                 predictor.config.downsample_factor),
+        "depth": lambda: prepared.geometry.disparity_to_depth(prediction.disparity),
+        "disparity fields": lambda: disparity_fields(prediction.disparity, geometry=prepared.geometry,
+                                                     max_search=192.0, delta_d=0.25),
+        "confidence fields": lambda: float_image_fields(prediction.confidence),
+        "cloud": lambda: point_cloud_fields(prepared.geometry.points(outputs.depth), prepared.left, "rgb"),
+        "serialisation": lambda: [factory.serialize(msg) for msg in (
+            factory.disparity(header, outputs.disparity), factory.image(header, float_image_fields(outputs.depth)),
+            factory.image(header, float_image_fields(outputs.confidence)),
+            factory.point_cloud(header, outputs.points))],
+    }
+    height, width = prepared.size
+    print(f"  {width}x{height} outside the network (network, predict(): {model_ms:.0f} ms):")
+    total = 0.0
+    for name, stage in stages.items():
+        stage()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            stage()
+            times.append(time.perf_counter() - start)
+        ms = statistics.median(times) * 1e3
+        total += ms if name != "normalisation" else 0.0  # normalisation is inside predict()
+        print(f"    {name:18} {ms:7.2f} ms  {100 * ms / model_ms:5.1f} %")
+    print(f"    {'all but normalisation':18} {total:7.2f} ms  {100 * total / model_ms:5.1f} %")
 
 
 if __name__ == "__main__":
