@@ -14,6 +14,7 @@ FASTRTPS_DEFAULT_PROFILES_FILE is already set.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pathlib
 import statistics
@@ -70,10 +71,11 @@ def main(argv: list[str] | None = None) -> int:
     weights, weights_note = _weights(args, pathlib.Path(tempfile.mkdtemp(prefix="stereonet_bench_")))
     node = start_node(["-p", f"k:={args.k}", "-p", f"refinement_levels:={args.refinement_levels}",
                        "-p", f"weights:={weights}", "-p", f"precision:={args.precision}", "-p", "device:=cpu",
-                       "-p", "status_period:=60.0", "-p", f"compile:={'false' if args.no_compile else 'true'}"],
+                       "-p", "status_period:=2.0", "-p", f"compile:={'false' if args.no_compile else 'true'}"],
                       stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     try:
-        with NodeClient("stereonet_bench_peer", outputs=("disparity",), publish_inputs=True) as client:
+        with NodeClient("stereonet_bench_peer", outputs=("disparity",), publish_inputs=True,
+                        status_topic="stereonet_node/status") as client:
             client.recording.set()
             if not client.wait_until(client.inputs_matched, timeout=60, alive=lambda: node.poll() is None):
                 raise RuntimeError("the node did not come up (run stereonet_node by hand to see why)")
@@ -116,7 +118,21 @@ def _measure(client, node, args, weights: str, width: int, height: int) -> dict:
     arrivals = client.arrivals()
     first = arrivals[0][1] if arrivals else 0.0
     steady = [(stamp, at) for stamp, at in arrivals if at >= first + 3_000_000_000]
+    _print_node_timers(client)
     return _row(width, height, steady, model_ms, len(sent))
+
+
+def _print_node_timers(client) -> None:
+    """The node's own timers (its ~/status): how much of a frame is outside the network."""
+    with client.lock:
+        status = json.loads(client.statuses[-1]) if client.statuses else None
+    if not status or not status.get("inference_ms_median"):
+        print("  (no node status received)")
+        return
+    inference, frame = status["inference_ms_median"], status["frame_ms_median"]
+    print(f"  node timers (median): decode {status['decode_ms_median']:.1f} ms, inference {inference:.0f} ms, "
+          f"whole frame {frame:.0f} ms: outside the network {frame - inference:.1f} ms "
+          f"({100 * (frame - inference) / inference:.1f} % of it)", flush=True)
 
 
 def _publish(client, left, right, calibration: dict, rate: float, seconds: float, *,
