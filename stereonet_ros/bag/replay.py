@@ -1,7 +1,7 @@
 """`stereonet_replay`: a recorded rosbag2 in, a bag with disparity, depth and confidence out.
 
-Needs only `rosbags` and this package (no ROS). Shares pairing (sync.py), decoding and checks
-(pipeline.py, messages.py) and the model (predictor.py) with the live node.
+Needs only `rosbags` and this package (no ROS). Shares pairing (pipeline/sync.py), decoding and
+checks (pipeline/frame.py, pipeline/messages.py) and the model (core/predictor.py) with the node.
 
 Nothing half-written: the output is written in a hidden staging folder beside OUTPUT_BAG and
 renamed at the end; the finished folder holds OUTPUT_BAG_0.mcap (or .db3) and metadata.yaml,

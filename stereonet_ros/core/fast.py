@@ -6,7 +6,7 @@ Steps, each measured by `stereonet_bench` (README, "Speed"):
 * cast the weights to the inference dtype (bf16 on CPU, fp16 on CUDA) instead of autocasting each
   call: on this CPU a native-bf16 channels-last convolution runs ~4x faster than an autocast one,
   which re-casts weights and activations every call. Soft argmin and the disparity itself stay
-  fp32 (model.py keeps the disparity path in its own dtype);
+  fp32 (core/model.py keeps the disparity path in its own dtype);
 * channels_last (NHWC / NDHWC) memory format, which oneDNN and cuDNN prefer;
 * optionally torch.compile (inductor) for kernel fusion, and cudnn.benchmark on CUDA.
 """

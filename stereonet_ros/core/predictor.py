@@ -129,7 +129,7 @@ class StereoPredictor:
     Inputs of any size at least 2^K in each dimension are padded (edge-replicated, at the right and
     bottom, so no pixel moves and disparities are unchanged) to a multiple of 2^K and cropped back.
 
-    optimize (default): the fast path of fast.py (batch norm folded, weights in the inference
+    optimize (default): the fast path of core/fast.py (batch norm folded, weights in the inference
     dtype, channels-last; disparity kept fp32). optimize=False is the reference implementation:
     the network as trained, with autocast for bf16/fp16. compile: torch.compile on top.
     """

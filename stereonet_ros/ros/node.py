@@ -1,7 +1,8 @@
 """`stereonet_node`: rectified stereo pair + CameraInfo in; disparity, depth and confidence out.
 
-Thin rclpy wiring over the shared core: messages.py (conversions), sync.py (pairing),
-messages.stereo_geometry / camera.py (calibration, depth) and predictor.py (the network).
+Thin rclpy wiring over the ROS-free pipeline: pipeline/messages.py (conversions), pipeline/sync.py
+(pairing), pipeline/frame.py (one frame's work), pipeline/health.py (diagnostics), core/geometry.py
+(calibration, depth, points) and core/predictor.py (the network).
 
 Threads: the executor thread only pairs stamps (cheap, no conversion); a worker thread
 takes the newest complete frame from a one-slot mailbox and runs the model, so a camera faster
