@@ -17,12 +17,15 @@ import sys
 import time
 
 import rclpy
+from rclpy.duration import Duration
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import Image
 
 from stereonet_ros.bag.io import IMAGE_TYPES, INFO_TYPE, BagError, bag_reader
 from stereonet_ros.pipeline.messages import ImageConversionError, decode_image
+
+LINGER_S = 0.5  # after the last best-effort sample, before the publishers go
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,6 +94,7 @@ def _play(args, reader, remaps: dict[str, str]) -> int:
                     break
         except KeyboardInterrupt:
             pass
+        _let_the_last_samples_go(publishers.values(), reliable=args.reliable)
         print(f"stereonet_play: published {played} messages", file=sys.stderr)
     finally:
         node.destroy_node()
@@ -113,6 +117,17 @@ def _publishers(node, args, connections, decompress: dict, remaps: dict[str, str
         publishers[connection.id] = node.create_publisher(kind, topic, qos)
         print(f"stereonet_play: {connection.topic} -> {topic} ({kind.__name__})", file=sys.stderr)
     return publishers, classes
+
+
+def _let_the_last_samples_go(publishers, *, reliable: bool) -> None:
+    """Destroying a publisher drops what its transport has not handed over yet: reliable
+    publishers wait until every subscriber has acknowledged; best effort has nothing to wait for,
+    so the transport gets a moment (the last pair of a bag would otherwise be lost now and then)."""
+    if reliable:
+        for publisher in publishers:
+            publisher.wait_for_all_acked(Duration(seconds=10))
+    else:
+        time.sleep(LINGER_S)
 
 
 def _message_class(msgtype: str):

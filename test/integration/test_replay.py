@@ -426,19 +426,20 @@ def test_play_into_running_node_gives_one_disparity_per_pair(tmp_path, pairs, we
     node = StereoNetNode(context=context, parameter_overrides=[
         Parameter("k", value=3), Parameter("refinement_levels", value=3), Parameter("weights", value=str(weights)),
         Parameter("device", value="cpu"), Parameter("max_disparity", value=CONSTANT_D),
-        Parameter("compile", value=False)], namespace="/play")
+        Parameter("compile", value=False), Parameter("qos_reliability", value="reliable")], namespace="/play")
     peer = Node("play_peer", context=context)
     out = Collector(peer, prefix="/play/")
     spinner = Spinner(node, peer, context=context)
     try:
         assert wait_until(lambda: all(s.get_publisher_count() for s in out.subscriptions))
         # 1 s between pairs: the node must see every pair even on a loaded machine (a pair arriving
-        # while the model is busy replaces the waiting one, by design).
-        played = subprocess.run([sys.executable, "-m", "stereonet_ros.ros.play", str(source), "--rate", "0.1"],
-                                cwd=REPO, capture_output=True, text=True, timeout=120)
+        # while the model is busy replaces the waiting one, by design). Reliable both ways, and the
+        # player waits for every acknowledgement before it goes: no pair can be lost in transit.
+        played = subprocess.run([sys.executable, "-m", "stereonet_ros.ros.play", str(source), "--rate", "0.1",
+                                 "--reliable"], cwd=REPO, capture_output=True, text=True, timeout=120)
         assert played.returncode == 0, played.stderr
         assert "published 24 messages" in played.stderr
-        assert out.wait_for(6, timeout=30)
+        assert out.wait_for(6, timeout=30), (node.status(), [stamp_ns(m) for m in out.messages["disparity"]])
         time.sleep(0.5)
         stamps = [stamp_ns(m) for m in out.messages["disparity"]]
         assert stamps == [START_NS + int(i * 1e8) for i in range(6)]
