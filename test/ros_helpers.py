@@ -14,7 +14,7 @@ from sensor_msgs.msg import CameraInfo, Image
 
 from stereonet_ros.core.checkpoint import save_checkpoint
 from stereonet_ros.core.model import build_stereonet
-from stereonet_ros.pipeline.messages import rectified_camera_info_fields
+from stereonet_ros.ros.client import camera_info_message
 
 FX, BASELINE, CX_LEFT, CX_RIGHT, CY = 400.0, 0.12, 50.0, 46.0, 30.0
 CONSTANT_K, CONSTANT_LEVELS, CONSTANT_D, CONSTANT_CHANNELS = 3, 1, 63, 8
@@ -53,13 +53,9 @@ def make_image(stamp_ns, *, width=96, height=64, encoding="mono8", frame_id="lef
 
 
 def make_info(stamp_ns, *, side, width=96, height=64, baseline=BASELINE, frame_id="left_optical"):
-    fields = rectified_camera_info_fields(width=width, height=height, fx=FX, cx=CX_LEFT if side == "left" else CX_RIGHT,
-                                          cy=CY, tx=0.0 if side == "left" else -FX * baseline)
-    msg = CameraInfo(**{key: value.tolist() if isinstance(value, np.ndarray) else value
-                        for key, value in fields.items()})
-    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    msg.header.frame_id = frame_id
-    return msg
+    return camera_info_message(stamp_ns, frame_id, width=width, height=height, fx=FX,
+                               cx=CX_LEFT if side == "left" else CX_RIGHT, cy=CY,
+                               tx=0.0 if side == "left" else -FX * baseline)
 
 
 class Spinner:

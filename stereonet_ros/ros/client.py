@@ -124,20 +124,19 @@ class NodeClient:
         return all(publisher.get_subscription_count() for publisher in self.publishers.values())
 
     def publish_pair(self, left: np.ndarray, right: np.ndarray, *, stamp_ns: int, fx: float, cx_left: float,
-                     cx_right: float, cy: float, baseline: float, frame_id: str = "left_optical") -> None:
+                     cx_right: float, cy: float, baseline: float, fy: float | None = None,
+                     frame_id: str = "left_optical") -> None:
         """One rectified grey pair (H, W) uint8 with its CameraInfos, all stamped ``stamp_ns``;
-        baseline in metres, the rest in pixels."""
+        baseline in metres, the rest in pixels (fy defaults to fx)."""
         height, width = left.shape
         for side, image, cx in (("left", left, cx_left), ("right", right, cx_right)):
             tx = 0.0 if side == "left" else -fx * baseline
-            info = CameraInfo(**_assignable(rectified_camera_info_fields(width=width, height=height, fx=fx, cx=cx,
-                                                                         cy=cy, tx=tx)))
+            info = camera_info_message(stamp_ns, frame_id, width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy,
+                                       tx=tx)
             fields = mono8_image_fields(image)
             msg = Image(height=fields.height, width=fields.width, encoding=fields.encoding, step=fields.step,
                         is_bigendian=fields.is_bigendian, data=array.array("B", fields.data))
-            for message in (info, msg):
-                message.header.frame_id = frame_id
-                message.header.stamp.sec, message.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+            msg.header = info.header
             self.publishers[f"{side}/camera_info"].publish(info)
             self.publishers[f"{side}/image_rect"].publish(msg)
 
@@ -156,7 +155,12 @@ class NodeClient:
         self.close()
 
 
-def _assignable(fields: dict) -> dict:
-    """Make field values assignable: rclpy's CameraInfo takes its matrices as sequences of
-    float, so numpy arrays become lists."""
-    return {key: value.tolist() if isinstance(value, np.ndarray) else value for key, value in fields.items()}
+def camera_info_message(stamp_ns: int, frame_id: str, **geometry) -> CameraInfo:
+    """An rclpy rectified CameraInfo; ``geometry`` as for rectified_camera_info_fields (its numpy
+    matrices become the lists of float that rclpy's class takes)."""
+    fields = rectified_camera_info_fields(**geometry)
+    info = CameraInfo(**{key: value.tolist() if isinstance(value, np.ndarray) else value
+                         for key, value in fields.items()})
+    info.header.frame_id = frame_id
+    info.header.stamp.sec, info.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return info

@@ -97,7 +97,6 @@ def main(argv: list[str] | None = None) -> int:
 def _measure(client, node, args, weights: str, width: int, height: int) -> dict:
     """One size: the model alone in this process, then the node over DDS at the publish rate."""
     left, right, calibration = scaled_sample(width, height)
-    del calibration["fy"]  # square pixels: publish_pair takes fx alone
     predictor = StereoPredictor.from_checkpoint(weights, device="cpu", precision=args.precision,
                                                 compile_model=not args.no_compile)
     model_ms = model_only_ms(predictor, left, right)
