@@ -28,6 +28,7 @@ import csv
 import dataclasses
 import os
 import pathlib
+import pickle
 import sys
 import time
 
@@ -127,7 +128,9 @@ def _run_arguments(parser) -> None:
     parser.add_argument("--validate-on", default="synthetic", metavar="synthetic|FOLDER",
                         help="validation scenes: the generator's fixed split, or a folder of benchmark scenes "
                              "laid out as ../shared/data/stereo (for choosing among runs; never trained on)")
-    parser.add_argument("--resume", type=pathlib.Path, help="train_state.pt to continue from exactly")
+    parser.add_argument("--resume", type=pathlib.Path,
+                        help="train_state.pt to continue from exactly; the run's recipe comes from the state file "
+                             "(options given again override it, e.g. --steps, --threads, --time-limit)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--report-rank-checksums", action="store_true",
                         help="at the end, write every rank's weight checksum to rank_checksums.txt (DDP check)")
@@ -362,8 +365,29 @@ def _autocast(device: torch.device, dtype):
     return torch.autocast(device_type=device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
 
 
+# These name this invocation, not the recipe.
+_NOT_RESTORED_ON_RESUME = frozenset({"out", "resume"})
+
+
+def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
+    """The command line; with --resume, the saved run's options are the defaults, so a resumed run
+    keeps its optimiser, data and schedule even when the command does not repeat them."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.resume is None:
+        return args
+    try:
+        saved = torch.load(args.resume, map_location="cpu", weights_only=True).get("args", {})
+    except (OSError, RuntimeError, pickle.UnpicklingError) as error:
+        parser.error(f"--resume {args.resume}: cannot read it ({error})")
+    known = vars(args).keys()
+    parser.set_defaults(**{key: value for key, value in saved.items()
+                           if key in known and key not in _NOT_RESTORED_ON_RESUME})
+    return parser.parse_args(argv)
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    args = parse_arguments(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     runtime = setup_runtime()
@@ -388,7 +412,8 @@ class Trainer:
                                       channels=args.channels)
         torch.manual_seed(args.seed)  # identical initial weights on every rank
         self.model = StereoNet(self.config).to(runtime.device)
-        self._initial_weights()
+        if not args.resume:  # a resumed run's weights come from its state file
+            self._initial_weights()
         if runtime.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last)
         self.optimizer, self.scheduler = make_optimizer(args, self.model)

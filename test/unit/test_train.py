@@ -52,12 +52,12 @@ def test_loss_falls_on_a_fixed_batch(tmp_path):
 
 def test_resume_reproduces_the_uninterrupted_run(tmp_path):
     common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--checkpoint-every", "6",
-              "--validate-every", "1000", "--log-every", "3", "--precision", "bf16", *TINY]
+              "--validate-every", "1000", "--log-every", "3", "--precision", "bf16", "--optimizer", "adamw", *TINY]
     straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
     assert train.main(["--out", str(straight), "--steps", "12", *common]) == 0
     assert train.main(["--out", str(interrupted), "--steps", "6", *common]) == 0
-    assert train.main(["--out", str(interrupted), "--steps", "12", "--resume", str(interrupted / "train_state.pt"),
-                       *common]) == 0
+    # The recipe comes back from the state file: the resumed command need not repeat it.
+    assert train.main(["--out", str(interrupted), "--steps", "12", "--resume", str(interrupted / "train_state.pt")]) == 0
     a = load_checkpoint(straight / "model.pt").state_dict
     b = load_checkpoint(interrupted / "model.pt").state_dict
     assert a.keys() == b.keys()
