@@ -87,6 +87,10 @@ def _model_and_schedule_arguments(parser) -> None:
                              "-1 = never). "
                              "With one scene per step the batch statistics carry scene-level facts (the mean "
                              "disparity entering refinement) that inference does not have")
+    parser.add_argument("--bn-warmup", type=int, default=0, metavar="SAMPLES",
+                        help="before the first step, recompute every batch norm's running statistics over this "
+                             "many training samples (no gradient). For --init-from across K: the new downsampling "
+                             "layer shifts the statistics of every layer after it")
     parser.add_argument("--reinit-refinement", action="store_true",
                         help="with --finetune: start the refinement networks afresh (their batch norm frozen, "
                              "i.e. a learnt affine map with no scene statistics)")
@@ -473,6 +477,8 @@ class Trainer:
             print(f"stereonet_train: {self.config.variant_name} ({sum(p.numel() for p in self.model.parameters())} "
                   f"params), {runtime.world} process(es) on {runtime.device}, autocast {self.dtype}, data {args.data}, "
                   f"start step {self.step}, target {args.steps}", flush=True)
+        if args.bn_warmup and self.step == 0:
+            self.recalibrate_batchnorm(args.bn_warmup)
         started, self.last_report, losses = time.monotonic(), 0.0, []
         batches = iter(loader)
         while self.step < args.steps:
@@ -492,18 +498,46 @@ class Trainer:
             _report_checksums(args.out, self.model, runtime)
         self.log.close()
 
-    def train_step(self, batch: dict) -> float:
-        """One optimisation step on a loader batch (both views where the source has both); returns the loss."""
+    def _network_inputs(self, batch: dict, crop_generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+        """left, right (B', 3, H, W) and target (B', 1, H, W) on the device: cropped, with the
+        swapped mirrored pair where the source has both disparities, padded to 2^K."""
         args, device = self.args, self.runtime.device
-        set_training_mode(self.model, frozen_batchnorm=batchnorm_frozen_at(args, self.step))
         if args.crop:
-            batch = random_crop(batch, args.crop, self.crop_generator)
+            batch = random_crop(batch, args.crop, crop_generator)
         parts = [batch] if args.no_both_views or "disparity_right" not in batch else [batch, swap_and_flip(batch)]
         left, right, target = (torch.cat([p[key] for p in parts]) for key in ("left", "right", "disparity"))
         left, right, target = pad_batch(left, right, target, self.config.downsample_factor)
         left, right, target = (t.to(device, non_blocking=True) for t in (left, right, target))
         if device.type == "cuda":
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
+        return left, right, target
+
+    @torch.no_grad()
+    def recalibrate_batchnorm(self, samples: int) -> None:
+        """Every batch norm's running statistics recomputed (a plain average) over ``samples``
+        training samples, weights untouched. The samples and crops come from their own generator,
+        so the run's data stream, and an exact resume, stay as without the warm-up."""
+        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+        generator = torch.Generator().manual_seed(self.args.seed * 1000 + 999 + self.runtime.rank)
+        momenta = [norm.momentum for norm in norms]
+        for norm in norms:
+            norm.reset_running_stats()
+            norm.momentum = None  # cumulative average over the warm-up, not an exponential one
+        self.model.train()
+        for _ in range(samples):
+            index = int(torch.randint(len(self.dataset), (1,), generator=generator))
+            batch = torch.utils.data.default_collate([self.dataset[index]])
+            left, right, _ = self._network_inputs(batch, generator)
+            with _autocast(self.runtime.device, self.dtype):
+                self.model(left, right)
+        for norm, momentum in zip(norms, momenta):
+            norm.momentum = momentum
+
+    def train_step(self, batch: dict) -> float:
+        """One optimisation step on a loader batch (both views where the source has both); returns the loss."""
+        args, device = self.args, self.runtime.device
+        set_training_mode(self.model, frozen_batchnorm=batchnorm_frozen_at(args, self.step))
+        left, right, target = self._network_inputs(batch, self.crop_generator)
         with _autocast(device, self.dtype):
             output = self.network(left, right)
         loss = hierarchical_loss(output["disparities"], target, max_disparity=self.config.max_disparity)
