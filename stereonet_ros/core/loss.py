@@ -57,3 +57,68 @@ def hierarchical_loss(disparities: Sequence[torch.Tensor], target: torch.Tensor,
         full = upsample_disparity(prediction.float(), tuple(target.shape[-2:]))
         total = total + (robust_loss(full - safe_target) * mask).sum() / count
     return total
+
+
+def warp_right_to_left(right: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The right view resampled at each left pixel's match (x_right = x_left - d), bilinearly.
+
+    right: (B, C, H, W); disparity: (B, 1, H, W) left disparity in pixels at the same size.
+    Returns the warped image (B, C, H, W) and where the match lies inside the right view (B, 1, H, W bool).
+    """
+    if disparity.shape[-2:] != right.shape[-2:] or disparity.shape[1] != 1:
+        raise ValueError(f"disparity {tuple(disparity.shape)} must be (B, 1, H, W) for images {tuple(right.shape)}")
+    batch, _, height, width = right.shape
+    columns = torch.arange(width, device=right.device, dtype=disparity.dtype).view(1, 1, 1, width)
+    rows = torch.arange(height, device=right.device, dtype=disparity.dtype).view(1, 1, height, 1)
+    source_x = columns - disparity
+    grid = torch.stack([2.0 * source_x / max(width - 1, 1) - 1.0,
+                        (2.0 * rows / max(height - 1, 1) - 1.0).expand_as(source_x)], dim=-1)[:, 0]
+    warped = torch.nn.functional.grid_sample(right, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    return warped, (source_x >= 0) & (source_x <= width - 1)
+
+
+def _ssim_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """(1 - SSIM) / 2 over 3x3 windows (as in Monodepth), images in [0, 1]; (B, C, H, W) -> same."""
+    pool = lambda t: torch.nn.functional.avg_pool2d(  # noqa: E731
+        torch.nn.functional.pad(t, (1, 1, 1, 1), mode="reflect"), 3, stride=1)
+    mu_x, mu_y = pool(x), pool(y)
+    sigma_x, sigma_y = pool(x * x) - mu_x ** 2, pool(y * y) - mu_y ** 2
+    sigma_xy = pool(x * y) - mu_x * mu_y
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    ssim = ((2 * mu_x * mu_y + c1) * (2 * sigma_xy + c2)) / ((mu_x ** 2 + mu_y ** 2 + c1) * (sigma_x + sigma_y + c2))
+    return ((1 - ssim) / 2).clamp(0, 1)
+
+
+def self_supervised_loss(disparities: Sequence[torch.Tensor], left: torch.Tensor, right: torch.Tensor, *,
+                         samples: torch.Tensor | None = None, ssim_weight: float = 0.85,
+                         smoothness_weight: float = 0.1) -> torch.Tensor:
+    """Photometric reconstruction of the left view from the right, for pairs without ground truth.
+
+    Not in the paper (StereoNet is supervised): an optional term for the unlabelled real pairs.
+    Per level (each prediction upsampled to full size like the supervised loss): the SSIM + L1
+    distance between the left image and the right image warped by the disparity, over pixels
+    whose match lies inside the right view, plus an edge-aware smoothness of the mean-normalised
+    disparity (weaker where the left image has edges). Summed over levels.
+
+    disparities: per-level (B, 1, h_l, w_l) in pixels of their own resolution; left, right:
+    (B, 3, H, W) network inputs in [-1, 1]; samples: (B,) bool, which samples the term applies to
+    (default all). Returns a scalar; zero (with a gradient) when no sample is selected.
+    """
+    left01, right01 = (left + 1) / 2, (right + 1) / 2
+    selected = torch.ones(left.shape[0], dtype=torch.bool, device=left.device) if samples is None else samples
+    weight = selected.to(left.dtype).view(-1, 1, 1, 1)
+    total = left.new_zeros(())
+    for prediction in disparities:
+        full = upsample_disparity(prediction.float(), tuple(left.shape[-2:]))
+        warped, inside = warp_right_to_left(right01, full)
+        distance = ssim_weight * _ssim_distance(left01, warped) + (1 - ssim_weight) * (left01 - warped).abs()
+        mask = inside * weight
+        photometric = (distance.mean(1, keepdim=True) * mask).sum() / mask.sum().clamp(min=1)
+        normalised = full / full.mean(dim=(2, 3), keepdim=True).clamp(min=1e-3)
+        image_dx = (left01[..., 1:] - left01[..., :-1]).abs().mean(1, keepdim=True)
+        image_dy = (left01[..., 1:, :] - left01[..., :-1, :]).abs().mean(1, keepdim=True)
+        smooth_x = ((normalised[..., 1:] - normalised[..., :-1]).abs() * torch.exp(-image_dx)).mean(dim=(1, 2, 3))
+        smooth_y = ((normalised[..., 1:, :] - normalised[..., :-1, :]).abs() * torch.exp(-image_dy)).mean(dim=(1, 2, 3))
+        smoothness = ((smooth_x + smooth_y) * weight.flatten()).sum() / weight.sum().clamp(min=1)
+        total = total + photometric + smoothness_weight * smoothness
+    return total

@@ -5,6 +5,7 @@ Every sample is a dict of tensors:
   disparity: (1, H, W) float32 pixels of the left view, NaN where there is no ground truth;
   disparity_right: (1, H, W) the right view's, when the source has it (else absent);
   valid_noc: (1, H, W) bool, non-occluded pixels with ground truth, when known;
+  labelled: () bool, from MixedStereo only: False for an unlabelled pair (self-supervised term);
   name: str.
 """
 
@@ -54,7 +55,10 @@ def swap_and_flip(batch: dict) -> dict:
     """The same scene seen from the right camera, mirrored: left' = flip(right), right' = flip(left),
     disparity' = flip(right disparity). Lets one pair train with both disparity maps (paper 3.4)."""
     flip = lambda t: torch.flip(t, dims=[-1])  # noqa: E731
-    return {"left": flip(batch["right"]), "right": flip(batch["left"]), "disparity": flip(batch["disparity_right"])}
+    swapped = {"left": flip(batch["right"]), "right": flip(batch["left"]), "disparity": flip(batch["disparity_right"])}
+    if "labelled" in batch:
+        swapped["labelled"] = batch["labelled"]
+    return swapped
 
 
 def rescale_sample(sample: dict, factor: float) -> dict:
@@ -84,14 +88,22 @@ class MixedStereo(Dataset):
     independent photometric changes per view), else generated scene ``seed + i``. Indices are
     virtual (0 .. length-1), so a resumed run sees exactly what it would have seen. Every sample
     is at least ``min_size`` (H, W): a real pair scaled below it is scaled up to it.
+    With ``unlabelled`` pairs, a share ``unlabelled_fraction`` of all samples is drawn from them
+    first (scaled and changed like the real ones, ``labelled`` False, disparity all NaN); the
+    rest is mixed as above, exactly as without them.
     """
 
     def __init__(self, *, real: Dataset, synthetic: Dataset | None, real_fraction: float, seed: int = 0,
                  length: int = 10_000_000, scale_range: tuple[float, float] = (1.0, 1.0),
-                 min_size: tuple[int, int] = (0, 0)) -> None:
+                 min_size: tuple[int, int] = (0, 0), unlabelled: Dataset | None = None,
+                 unlabelled_fraction: float = 0.0) -> None:
         if not 0.0 < real_fraction <= 1.0 or (synthetic is None and real_fraction < 1.0):
             raise ValueError(f"real_fraction {real_fraction} must be in (0, 1], and 1 without synthetic data")
+        if not 0.0 <= unlabelled_fraction < 1.0 or (unlabelled is None and unlabelled_fraction > 0.0):
+            raise ValueError(f"unlabelled_fraction {unlabelled_fraction} must be in [0, 1), and 0 without "
+                             "unlabelled pairs")
         self.real, self.synthetic, self.real_fraction = real, synthetic, real_fraction
+        self.unlabelled, self.unlabelled_fraction = unlabelled, unlabelled_fraction
         self.seed, self.length, self.scale_range, self.min_size = seed, length, scale_range, min_size
         self.config = getattr(synthetic, "config", None)
 
@@ -100,15 +112,26 @@ class MixedStereo(Dataset):
 
     def __getitem__(self, index: int) -> dict:
         rng = np.random.default_rng([self.seed, int(index), 77])
+        if self.unlabelled_fraction and rng.random() < self.unlabelled_fraction:
+            sample = self.unlabelled[int(rng.integers(len(self.unlabelled)))]
+            # The same photometric change in both views: the self-supervised loss compares them.
+            return {**self._rescaled_and_changed(sample, rng, same_change=True), "labelled": torch.tensor(False)}
         if rng.random() >= self.real_fraction:
-            return self.synthetic[int(index)]
+            return {**self.synthetic[int(index)], "labelled": torch.tensor(True)}
         sample = self.real[int(rng.integers(len(self.real)))]
+        return {**self._rescaled_and_changed(sample, rng), "labelled": torch.tensor(True)}
+
+    def _rescaled_and_changed(self, sample: dict, rng: np.random.Generator, *, same_change: bool = False) -> dict:
+        """The pair scaled by a factor from ``scale_range`` (at least ``min_size``) with photometric
+        changes, independent per view or (``same_change``) one change for both."""
         height, width = sample["left"].shape[-2:]
         factor = float(np.exp(rng.uniform(*np.log(self.scale_range))))
         factor = max(factor, self.min_size[0] / height, self.min_size[1] / width)
         if abs(factor - 1.0) > 1e-3:
             sample = rescale_sample(sample, factor)
+        shared_seed = int(rng.integers(2 ** 32)) if same_change else None
         for key in ("left", "right"):
             as_uint8 = ((sample[key].permute(1, 2, 0).contiguous().numpy() + 1.0) * 127.5).clip(0, 255).astype(np.uint8)
-            sample[key] = image_to_tensor(photometric_augment(as_uint8, rng))
+            view_rng = rng if shared_seed is None else np.random.default_rng(shared_seed)
+            sample[key] = image_to_tensor(photometric_augment(as_uint8, view_rng))
         return sample

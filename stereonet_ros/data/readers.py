@@ -15,6 +15,8 @@ and evaluator, so Scene Flow's 35,000 pairs cost a file list, not 100 GB of memo
   d = value / scale with scale from info.txt, 0 = unknown; nonocc.png mask when present).
 * A plain folder: left/, right/, disparity/ with matching names (PNG/PFM/NPY disparity; PNG uint16
   is read as value / 256 like KITTI, 8-bit PNG as value).
+* Unlabelled pairs (the self-supervised term): every folder below the root holding im0.png and
+  im1.png (the Middlebury 2014 and ETH3D two-view layout); their disparity is all NaN.
 """
 
 from __future__ import annotations
@@ -264,6 +266,24 @@ def _load_pairs_csv_row(name: str, root: pathlib.Path, row: dict) -> StereoSampl
                                          if right_path is not None and right_path.is_file() else None))
 
 
+def read_unlabelled_pairs(root: pathlib.Path):
+    """Rectified pairs without ground truth: each folder under ``root`` with im0.png (left) and
+    im1.png (right), in sorted order."""
+    for left in sorted(pathlib.Path(root).rglob("im0.png")):
+        if (left.parent / "im1.png").is_file():
+            name = f"unlabelled/{left.parent.relative_to(root).as_posix()}"
+            yield SampleFile(name, functools.partial(_load_unlabelled, name, left))
+
+
+def _load_unlabelled(name: str, left_path: pathlib.Path) -> StereoSample:
+    left, right = _rgb(left_path), _rgb(left_path.parent / "im1.png")
+    if left.shape != right.shape:
+        raise ValueError(f"{name}: views differ in size ({left.shape[1]}x{left.shape[0]} vs "
+                         f"{right.shape[1]}x{right.shape[0]})")
+    return StereoSample(name=name, left=left, right=right,
+                        disparity=np.full(left.shape[:2], np.nan, dtype=np.float32))
+
+
 READERS = {
     "pairs_csv": read_pairs_csv,
     "sceneflow": read_sceneflow,
@@ -272,6 +292,7 @@ READERS = {
     "middlebury2014": lambda root: list(read_middlebury2014(root)) or list(read_motorcycle_npz(root)),
     "middlebury2003": read_middlebury_scaled,
     "folder": read_folder,
+    "unlabelled": read_unlabelled_pairs,
 }
 
 

@@ -38,7 +38,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from stereonet_ros import __version__
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
-from stereonet_ros.core.loss import hierarchical_loss, valid_ground_truth
+from stereonet_ros.core.loss import hierarchical_loss, self_supervised_loss, valid_ground_truth
 from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple
 from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, swap_and_flip
@@ -109,6 +109,14 @@ def _data_arguments(parser) -> None:
     parser.add_argument("--synthetic-fraction", type=float, default=0.0,
                         help="with real --data: share of steps on generated scenes (at the crop size), the rest "
                              "on the real pairs, each scaled (--scale-range) and photometrically changed per view")
+    parser.add_argument("--unlabelled-root", type=pathlib.Path, default=None,
+                        help="with real --data: rectified pairs without ground truth (folders with im0.png, "
+                             "im1.png, e.g. ../shared/data/train/unlabelled) for a self-supervised term")
+    parser.add_argument("--unlabelled-fraction", type=float, default=0.0,
+                        help="share of samples drawn from --unlabelled-root (the photometric loss of "
+                             "core.loss.self_supervised_loss instead of ground truth)")
+    parser.add_argument("--self-supervised-weight", type=float, default=1.0,
+                        help="weight of the self-supervised loss against the supervised one")
     parser.add_argument("--scale-range", default="1-1", metavar="MIN-MAX",
                         help="with --synthetic-fraction: real pairs resized by a log-uniform factor in this range")
     parser.add_argument("--synthetic-size", default="160x320", metavar="HxW", help="generated image size")
@@ -210,7 +218,10 @@ def make_dataset(args, config: StereoNetConfig) -> Dataset:
     if args.data_root is None:
         raise TrainingError(f"--data {args.data} needs --data-root")
     real = open_dataset(args.data, args.data_root, cache=True)
-    if not args.synthetic_fraction and args.scale_range == "1-1":
+    if bool(args.unlabelled_fraction) != bool(args.unlabelled_root):
+        raise TrainingError("--unlabelled-fraction and --unlabelled-root go together")
+    unlabelled = open_dataset("unlabelled", args.unlabelled_root, cache=True) if args.unlabelled_root else None
+    if not args.synthetic_fraction and args.scale_range == "1-1" and unlabelled is None:
         return real
     crop = tuple(int(v) for v in args.crop.split("x")) if args.crop else (0, 0)
     synthetic = None
@@ -220,7 +231,8 @@ def make_dataset(args, config: StereoNetConfig) -> Dataset:
                                                        "synthetic_size": f"{height}x{width}"}), config)
     low, high = (float(v) for v in args.scale_range.split("-"))
     return MixedStereo(real=real, synthetic=synthetic, real_fraction=1.0 - args.synthetic_fraction, seed=args.seed,
-                       scale_range=(low, high), min_size=crop)
+                       scale_range=(low, high), min_size=crop, unlabelled=unlabelled,
+                       unlabelled_fraction=args.unlabelled_fraction)
 
 
 def make_optimizer(args, model: torch.nn.Module):
@@ -499,18 +511,21 @@ class Trainer:
         self.log.close()
 
     def _network_inputs(self, batch: dict, crop_generator: torch.Generator) -> tuple[torch.Tensor, ...]:
-        """left, right (B', 3, H, W) and target (B', 1, H, W) on the device: cropped, with the
-        swapped mirrored pair where the source has both disparities, padded to 2^K."""
+        """left, right (B', 3, H, W), target (B', 1, H, W) and labelled (B',) bool on the device:
+        cropped, with the swapped mirrored pair where the source has both disparities, padded to 2^K."""
         args, device = self.args, self.runtime.device
         if args.crop:
             batch = random_crop(batch, args.crop, crop_generator)
+        if "labelled" not in batch:
+            batch = {**batch, "labelled": torch.ones(batch["left"].shape[0], dtype=torch.bool)}
         parts = [batch] if args.no_both_views or "disparity_right" not in batch else [batch, swap_and_flip(batch)]
-        left, right, target = (torch.cat([p[key] for p in parts]) for key in ("left", "right", "disparity"))
+        left, right, target, labelled = (torch.cat([p[key] for p in parts])
+                                         for key in ("left", "right", "disparity", "labelled"))
         left, right, target = pad_batch(left, right, target, self.config.downsample_factor)
-        left, right, target = (t.to(device, non_blocking=True) for t in (left, right, target))
+        left, right, target, labelled = (t.to(device, non_blocking=True) for t in (left, right, target, labelled))
         if device.type == "cuda":
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
-        return left, right, target
+        return left, right, target, labelled
 
     @torch.no_grad()
     def recalibrate_batchnorm(self, samples: int) -> None:
@@ -527,7 +542,7 @@ class Trainer:
         for _ in range(samples):
             index = int(torch.randint(len(self.dataset), (1,), generator=generator))
             batch = torch.utils.data.default_collate([self.dataset[index]])
-            left, right, _ = self._network_inputs(batch, generator)
+            left, right, _, _ = self._network_inputs(batch, generator)
             with _autocast(self.runtime.device, self.dtype):
                 self.model(left, right)
         for norm, momentum in zip(norms, momenta):
@@ -537,10 +552,13 @@ class Trainer:
         """One optimisation step on a loader batch (both views where the source has both); returns the loss."""
         args, device = self.args, self.runtime.device
         set_training_mode(self.model, frozen_batchnorm=batchnorm_frozen_at(args, self.step))
-        left, right, target = self._network_inputs(batch, self.crop_generator)
+        left, right, target, labelled = self._network_inputs(batch, self.crop_generator)
         with _autocast(device, self.dtype):
             output = self.network(left, right)
         loss = hierarchical_loss(output["disparities"], target, max_disparity=self.config.max_disparity)
+        if not bool(labelled.all()):  # unlabelled pairs have no ground truth: photometric reconstruction
+            loss = loss + args.self_supervised_weight * self_supervised_loss(
+                output["disparities"], left.float(), right.float(), samples=~labelled)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.step(self.optimizer)

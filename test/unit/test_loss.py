@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from stereonet_ros.core.loss import hierarchical_loss, robust_loss
+from stereonet_ros.core.loss import hierarchical_loss, robust_loss, self_supervised_loss, warp_right_to_left
 
 
 def test_robust_loss_is_barron_alpha1_c2():
@@ -38,3 +38,42 @@ def test_hierarchical_loss_with_nothing_valid_is_zero():
     loss = hierarchical_loss([prediction], target, max_disparity=192)
     assert loss.item() == 0.0
     loss.backward()
+
+
+def _textured_pair(shift: int, *, height: int = 24, width: int = 64):
+    """A random texture and the same texture seen with disparity ``shift`` (x_right = x_left - d)."""
+    torch.manual_seed(0)
+    wide = torch.nn.functional.avg_pool2d(torch.rand(1, 3, height, width + shift), 3, stride=1, padding=1) * 2 - 1
+    return wide[..., :width], wide[..., shift:]
+
+
+def test_warp_right_to_left_recovers_the_left_view():
+    left, right = _textured_pair(3)
+    warped, inside = warp_right_to_left(right, torch.full((1, 1, 24, 64), 3.0))
+    assert torch.allclose(warped[..., 3:], left[..., 3:], atol=1e-5)
+    assert not inside[..., :3].any() and inside[..., 3:].all()
+
+
+def test_self_supervised_loss_is_lowest_at_the_true_disparity_and_its_gradient_finds_it():
+    left, right = _textured_pair(4)
+    losses = {d: float(self_supervised_loss([torch.full((1, 1, 24, 64), float(d))], left, right)) for d in (0, 2, 4, 6)}
+    assert min(losses, key=losses.get) == 4, losses
+    # A 1x1 coarse level: the loss upsamples it to 64 columns, scaling it by 64 (3 px to start).
+    disparity = torch.full((1, 1, 1, 1), 3.0 / 64, requires_grad=True)
+    optimiser = torch.optim.Adam([disparity], lr=0.1 / 64)
+    for _ in range(80):
+        optimiser.zero_grad()
+        self_supervised_loss([disparity], left, right, smoothness_weight=0.0).backward()
+        optimiser.step()
+    assert abs(64 * disparity.item() - 4.0) < 0.2
+
+
+def test_self_supervised_loss_only_counts_selected_samples():
+    left, right = _textured_pair(4)
+    both_left, both_right = torch.cat([left, left]), torch.cat([right, right])
+    wrong = torch.cat([torch.full((1, 1, 24, 64), 4.0), torch.full((1, 1, 24, 64), 0.0)])
+    selected = self_supervised_loss([wrong], both_left, both_right, samples=torch.tensor([True, False]))
+    alone = self_supervised_loss([wrong[:1]], left, right)
+    assert torch.allclose(selected, alone)
+    nothing = self_supervised_loss([wrong], both_left, both_right, samples=torch.tensor([False, False]))
+    assert float(nothing) == 0.0

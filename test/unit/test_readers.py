@@ -123,3 +123,30 @@ def test_training_pairs_csv_reader(shared_train):
     assert 10 < np.nanmax(middlebury.disparity) <= 255 / 3
     kitti = next(f for f in files if "kitti2015" in f.name).load()
     assert 0.05 < np.isfinite(kitti.disparity).mean() < 0.5 and np.nanmax(kitti.disparity) < 256
+
+
+def test_unlabelled_pairs_written_here(tmp_path):
+    image = np.random.default_rng(0).integers(0, 255, (20, 30, 3), dtype=np.uint8)
+    for scene in ("b/scene", "a"):
+        (tmp_path / scene).mkdir(parents=True)
+        cv2.imwrite(str(tmp_path / scene / "im0.png"), image)
+        cv2.imwrite(str(tmp_path / scene / "im1.png"), image[:, ::-1])
+    (tmp_path / "lonely").mkdir()
+    cv2.imwrite(str(tmp_path / "lonely" / "im0.png"), image)  # no right view: not a pair
+    (tmp_path / "mismatched").mkdir()
+    cv2.imwrite(str(tmp_path / "mismatched" / "im0.png"), image)
+    cv2.imwrite(str(tmp_path / "mismatched" / "im1.png"), image[:10])
+    files = list(readers.read_unlabelled_pairs(tmp_path))
+    assert [f.name for f in files] == ["unlabelled/a", "unlabelled/b/scene", "unlabelled/mismatched"]
+    sample = files[0].load()
+    assert sample.left.shape == (20, 30, 3) and np.isnan(sample.disparity).all()
+    assert np.array_equal(sample.left, image[..., ::-1])
+    with pytest.raises(ValueError, match="views differ in size"):
+        files[2].load()
+
+
+def test_shared_unlabelled_pairs(shared_train):
+    files = list(readers.read_unlabelled_pairs(shared_train / "unlabelled"))
+    assert len(files) == 52  # SOURCES.md: 52 pairs
+    sample = next(f for f in files if "eth3d" in f.name).load()
+    assert sample.left.shape == sample.right.shape and np.isnan(sample.disparity).all()

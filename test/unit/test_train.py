@@ -227,3 +227,57 @@ def test_bn_warmup_recomputes_statistics_from_training_samples_only(tmp_path):
     # Every norm now holds the statistics of what reaches it through the new K = 4 layer.
     assert all(not torch.equal(before[k], after[k]) for k in before if k.endswith("running_var"))
     assert torch.equal(trainer.crop_generator.get_state(), crops), "the warm-up moved the run's crop stream"
+
+
+def _write_unlabelled(root: pathlib.Path) -> pathlib.Path:
+    pair = generate_pair(9, SceneConfig(height=48, width=96, max_disparity=20.0))
+    (root / "unlabelled" / "u0").mkdir(parents=True)
+    cv2.imwrite(str(root / "unlabelled" / "u0" / "im0.png"), pair.left[..., ::-1])
+    cv2.imwrite(str(root / "unlabelled" / "u0" / "im1.png"), pair.right[..., ::-1])
+    return root / "unlabelled"
+
+
+def test_mixed_dataset_draws_unlabelled_pairs_with_one_photometric_change(tmp_path):
+    from stereonet_ros.data.datasets import MixedStereo
+    from stereonet_ros.data.readers import open_dataset
+    _write_pairs_csv(tmp_path)
+    real = open_dataset("pairs_csv", tmp_path, cache=True)
+    unlabelled = open_dataset("unlabelled", _write_unlabelled(tmp_path))
+    plain = MixedStereo(real=real, synthetic=None, real_fraction=1.0, seed=3)
+    mixed = MixedStereo(real=real, synthetic=None, real_fraction=1.0, seed=3, unlabelled=unlabelled,
+                        unlabelled_fraction=0.4)
+    samples = [mixed[i] for i in range(100)]
+    drawn = [s for s in samples if not s["labelled"]]
+    assert 0.25 < len(drawn) / len(samples) < 0.55
+    assert all(s["name"] == "unlabelled/u0" and torch.isnan(s["disparity"]).all() for s in drawn)
+    original = unlabelled[0]
+    # One gain/gamma for both views: their brightness relation is the original one.
+    for sample in drawn[:5]:
+        ratio = [float(sample[v].mean() - original[v].mean()) for v in ("left", "right")]
+        assert abs(ratio[0] - ratio[1]) < 0.02, ratio
+    assert all(s["labelled"] for s in (plain[i] for i in range(10)))
+    with pytest.raises(ValueError, match="unlabelled_fraction"):
+        MixedStereo(real=real, synthetic=None, real_fraction=1.0, unlabelled_fraction=0.2)
+
+
+def test_self_supervised_term_trains_on_unlabelled_pairs(tmp_path):
+    from stereonet_ros.data.readers import open_dataset
+    _write_pairs_csv(tmp_path)
+    out = tmp_path / "run"
+    assert train.main(["--out", str(out), "--data", "pairs_csv", "--data-root", str(tmp_path), "--steps", "6",
+                       "--unlabelled-root", str(_write_unlabelled(tmp_path)), "--unlabelled-fraction", "0.5",
+                       "--crop", "48x96", "--log-every", "1", "--validate-every", "1000", "--precision", "fp32",
+                       *TINY]) == 0
+    losses = [float(row["loss"]) for row in log_rows(out)]
+    assert len(losses) == 6 and all(np.isfinite(losses)) and all(loss > 0 for loss in losses)
+    # A step on an unlabelled pair alone: no ground truth, so its whole loss is the photometric term.
+    unlabelled_only = torch.utils.data.default_collate([{**open_dataset("unlabelled", tmp_path / "unlabelled")[0],
+                                                        "labelled": torch.tensor(False)}])
+    for weight, positive in (("1.0", True), ("0", False)):
+        args = train.build_parser().parse_args(["--out", str(tmp_path / "step"), "--data", "pairs_csv",
+                                                "--data-root", str(tmp_path), "--crop", "48x96",
+                                                "--self-supervised-weight", weight, "--precision", "fp32", *TINY])
+        loss = train.Trainer(args, train.setup_runtime()).train_step(unlabelled_only)
+        assert (loss > 0) == positive, (weight, loss)
+    assert train.main(["--out", str(tmp_path / "bad"), "--data", "pairs_csv", "--data-root", str(tmp_path),
+                       "--unlabelled-fraction", "0.5", *TINY]) == 2
