@@ -472,11 +472,28 @@ class Trainer:
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
+        self._change_schedule(state.get("args", {}))
         self.scaler.load_state_dict(state["scaler"])
         self.step = int(state["step"])
         torch.set_rng_state(state["torch_rng"])
         crops = state["crop_rng"]
         self.crop_generator.set_state(crops[self.runtime.rank] if self.runtime.rank < len(crops) else crops[0])
+
+    def _change_schedule(self, saved: dict) -> None:
+        """A resume that gives --lr or --lr-half-life anew (a recipe trial: a lower learning rate
+        from here on) scales the learning rate it has reached and decays at the new rate."""
+        args = self.args
+        exponential = isinstance(self.scheduler, torch.optim.lr_scheduler.ExponentialLR)
+        if "lr" in saved and args.lr != saved["lr"]:
+            if not exponential:
+                raise TrainingError("--lr can change on --resume only with the exponential schedule")
+            factor = args.lr / saved["lr"]
+            for group in self.optimizer.param_groups:
+                group["lr"] *= factor
+                group["initial_lr"] *= factor
+            self.scheduler.base_lrs = [lr * factor for lr in self.scheduler.base_lrs]
+        if exponential:  # ExponentialLR is chainable: lr <- lr * gamma from wherever lr is now
+            self.scheduler.gamma = 0.5 ** (1.0 / args.lr_half_life)
 
     def run(self) -> None:
         args, runtime = self.args, self.runtime

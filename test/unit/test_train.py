@@ -281,3 +281,15 @@ def test_self_supervised_term_trains_on_unlabelled_pairs(tmp_path):
         assert (loss > 0) == positive, (weight, loss)
     assert train.main(["--out", str(tmp_path / "bad"), "--data", "pairs_csv", "--data-root", str(tmp_path),
                        "--unlabelled-fraction", "0.5", *TINY]) == 2
+
+
+def test_resume_with_a_new_learning_rate_scales_the_schedule_from_where_it_is(tmp_path):
+    out = tmp_path / "run"
+    common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--validate-every", "1000",
+              "--log-every", "1", "--precision", "fp32", "--optimizer", "adamw", "--lr-half-life", "2", *TINY]
+    assert train.main(["--out", str(out), "--steps", "2", "--lr", "1e-3", *common]) == 0
+    assert train.main(["--out", str(out), "--steps", "4", "--resume", str(out / "train_state.pt"),
+                       "--lr", "1e-4", "--lr-half-life", "1"]) == 0
+    rates = [float(row["lr"]) for row in log_rows(out)]
+    # 1e-3 halving every 2 steps, then a tenth of where it was, halving every step.
+    assert rates == pytest.approx([1e-3 * 0.5 ** 0.5, 1e-3 * 0.5, 1e-4 * 0.25, 1e-4 * 0.125], rel=1e-3)
