@@ -87,6 +87,10 @@ def _model_and_schedule_arguments(parser) -> None:
                              "-1 = never). "
                              "With one scene per step the batch statistics carry scene-level facts (the mean "
                              "disparity entering refinement) that inference does not have")
+    parser.add_argument("--ema-decay", type=float, default=0.0, metavar="DECAY",
+                        help="keep an exponential moving average of the weights (e.g. 0.999; 0 = off) and "
+                             "validate and write model.pt from it: with one scene per step the weights wander "
+                             "around a minimum that their average sits closer to")
     parser.add_argument("--bn-warmup", type=int, default=0, metavar="SAMPLES",
                         help="before the first step, recompute every batch norm's running statistics over this "
                              "many training samples (no gradient). For --init-from across K: the new downsampling "
@@ -433,12 +437,15 @@ class Trainer:
         if runtime.device.type == "cuda":
             self.model = self.model.to(memory_format=torch.channels_last)
         self.optimizer, self.scheduler = make_optimizer(args, self.model)
+        self.average = None
         self.dtype = autocast_dtype(args, runtime.device)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.dtype == torch.float16)
         self.step = 0
         self.crop_generator = torch.Generator().manual_seed(args.seed * 1000 + runtime.rank)
         if args.resume:
             self._resume(args.resume)
+        if args.ema_decay and self.average is None:  # a new run, or a resumed one that starts averaging now
+            self.average = _moving_average(self.model, args.ema_decay)
         self.network = torch.nn.parallel.DistributedDataParallel(self.model) if runtime.distributed else self.model
         self.dataset = make_dataset(args, self.config)
         self.validation = make_validation(args, self.dataset)
@@ -470,6 +477,9 @@ class Trainer:
             raise TrainingError(f"--resume state has config {state['config']}, the command asks for "
                                 f"{self.config.to_dict()}")
         self.model.load_state_dict(state["model"])
+        if self.args.ema_decay and "average" in state:
+            self.average = _moving_average(self.model, self.args.ema_decay)
+            self.average.load_state_dict(state["average"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self._change_schedule(state.get("args", {}))
@@ -478,6 +488,11 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         crops = state["crop_rng"]
         self.crop_generator.set_state(crops[self.runtime.rank] if self.runtime.rank < len(crops) else crops[0])
+
+    @property
+    def output_model(self) -> StereoNet:
+        """What validation and model.pt see: the weights' moving average when --ema-decay is on."""
+        return self.average.module if self.average is not None else self.model
 
     def _change_schedule(self, saved: dict) -> None:
         """A resume that gives --lr or --lr-half-life anew (a recipe trial: a lower learning rate
@@ -581,6 +596,8 @@ class Trainer:
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
+        if self.average is not None:
+            self.average.update_parameters(self.model)
         self.step += 1
         return loss.item()
 
@@ -591,7 +608,7 @@ class Trainer:
             return
         level_epes = None
         if step % args.validate_every == 0 or step == args.steps or out_of_time:
-            level_epes = validate(self.model, self.validation, self.runtime.device, self.dtype,
+            level_epes = validate(self.output_model, self.validation, self.runtime.device, self.dtype,
                                   self.config.max_disparity)
         lr = self.scheduler.get_last_lr()[0]
         if step % args.log_every == 0 or level_epes is not None:
@@ -621,13 +638,21 @@ class Trainer:
                  "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
                  "scaler": self.scaler.state_dict(), "step": self.step, "torch_rng": torch.get_rng_state(),
                  "crop_rng": crop_states, "args": _plain_args(args)}
+        if self.average is not None:
+            state["average"] = self.average.state_dict()
         temporary = args.out / "train_state.pt.tmp"
         torch.save(state, temporary)
         os.replace(temporary, args.out / "train_state.pt")
         data = args.data if args.data != "synthetic" else f"stereonet_ros synthetic generator {args.synthetic_size}"
-        save_checkpoint(args.out / "model.pt", self.model, metadata={
+        save_checkpoint(args.out / "model.pt", self.output_model, metadata={
             "data": data, "iterations": self.step, "training_command": "stereonet_train " + " ".join(sys.argv[1:]),
             "last_validation_epe_px": self.log.last_epe, "trainer_version": __version__})
+
+
+def _moving_average(model: StereoNet, decay: float) -> torch.optim.swa_utils.AveragedModel:
+    """torch's EMA of parameters and buffers (batch norm's running statistics follow the model's)."""
+    return torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay),
+                                               use_buffers=True)
 
 
 def _plain_args(args) -> dict:

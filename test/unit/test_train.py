@@ -50,9 +50,11 @@ def test_loss_falls_on_a_fixed_batch(tmp_path):
     assert checkpoint.metadata["iterations"] == 80 and checkpoint.metadata["data"] == "folder"
 
 
-def test_resume_reproduces_the_uninterrupted_run(tmp_path):
+@pytest.mark.parametrize("average", [[], ["--ema-decay", "0.8"]], ids=["weights", "moving-average"])
+def test_resume_reproduces_the_uninterrupted_run(tmp_path, average):
     common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--checkpoint-every", "6",
-              "--validate-every", "1000", "--log-every", "3", "--precision", "bf16", "--optimizer", "adamw", *TINY]
+              "--validate-every", "1000", "--log-every", "3", "--precision", "bf16", "--optimizer", "adamw",
+              *average, *TINY]
     straight, interrupted = tmp_path / "straight", tmp_path / "interrupted"
     assert train.main(["--out", str(straight), "--steps", "12", *common]) == 0
     assert train.main(["--out", str(interrupted), "--steps", "6", *common]) == 0
@@ -293,3 +295,15 @@ def test_resume_with_a_new_learning_rate_scales_the_schedule_from_where_it_is(tm
     rates = [float(row["lr"]) for row in log_rows(out)]
     # 1e-3 halving every 2 steps, then a tenth of where it was, halving every step.
     assert rates == pytest.approx([1e-3 * 0.5 ** 0.5, 1e-3 * 0.5, 1e-4 * 0.25, 1e-4 * 0.125], rel=1e-3)
+
+
+def test_moving_average_is_what_model_pt_holds(tmp_path):
+    out = tmp_path / "run"
+    assert train.main(["--out", str(out), "--steps", "5", "--ema-decay", "0.5", "--synthetic-size", "32x64",
+                       "--synthetic-max-disparity", "20", "--validate-every", "5", "--precision", "fp32", *TINY]) == 0
+    state = torch.load(out / "train_state.pt", weights_only=True)
+    shipped = load_checkpoint(out / "model.pt").state_dict
+    name = "features.residual.0.body.0.weight"
+    assert torch.equal(shipped[name], state["average"]["module." + name])
+    assert not torch.equal(shipped[name], state["model"][name])  # the average lags the raw weights
+    assert int(state["average"]["n_averaged"]) == 5
