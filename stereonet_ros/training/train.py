@@ -650,7 +650,7 @@ class Trainer:
 
 
 def _moving_average(model: StereoNet, decay: float) -> torch.optim.swa_utils.AveragedModel:
-    """torch's EMA of parameters and buffers (batch norm's running statistics follow the model's)."""
+    """Torch's EMA of parameters and buffers (batch norm's running statistics follow the model's)."""
     return torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay),
                                                use_buffers=True)
 
