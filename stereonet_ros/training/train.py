@@ -91,10 +91,6 @@ def _model_and_schedule_arguments(parser) -> None:
                         help="keep an exponential moving average of the weights (e.g. 0.999; 0 = off) and "
                              "validate and write model.pt from it: with one scene per step the weights wander "
                              "around a minimum that their average sits closer to")
-    parser.add_argument("--bn-warmup", type=int, default=0, metavar="SAMPLES",
-                        help="before the first step, recompute every batch norm's running statistics over this "
-                             "many training samples (no gradient). For --init-from across K: the new downsampling "
-                             "layer shifts the statistics of every layer after it")
     parser.add_argument("--reinit-refinement", action="store_true",
                         help="with --finetune: start the refinement networks afresh (their batch norm frozen, "
                              "i.e. a learnt affine map with no scene statistics)")
@@ -521,8 +517,6 @@ class Trainer:
             print(f"stereonet_train: {self.config.variant_name} ({sum(p.numel() for p in self.model.parameters())} "
                   f"params), {runtime.world} process(es) on {runtime.device}, autocast {self.dtype}, data {args.data}, "
                   f"start step {self.step}, target {args.steps}", flush=True)
-        if args.bn_warmup and self.step == 0:
-            self.recalibrate_batchnorm(args.bn_warmup)
         started, self.last_report, losses = time.monotonic(), 0.0, []
         batches = iter(loader)
         while self.step < args.steps:
@@ -558,27 +552,6 @@ class Trainer:
         if device.type == "cuda":
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
         return left, right, target, labelled
-
-    @torch.no_grad()
-    def recalibrate_batchnorm(self, samples: int) -> None:
-        """Every batch norm's running statistics recomputed (a plain average) over ``samples``
-        training samples, weights untouched. The samples and crops come from their own generator,
-        so the run's data stream, and an exact resume, stay as without the warm-up."""
-        norms = [m for m in self.model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
-        generator = torch.Generator().manual_seed(self.args.seed * 1000 + 999 + self.runtime.rank)
-        momenta = [norm.momentum for norm in norms]
-        for norm in norms:
-            norm.reset_running_stats()
-            norm.momentum = None  # cumulative average over the warm-up, not an exponential one
-        self.model.train()
-        for _ in range(samples):
-            index = int(torch.randint(len(self.dataset), (1,), generator=generator))
-            batch = torch.utils.data.default_collate([self.dataset[index]])
-            left, right, _, _ = self._network_inputs(batch, generator)
-            with _autocast(self.runtime.device, self.dtype):
-                self.model(left, right)
-        for norm, momentum in zip(norms, momenta):
-            norm.momentum = momentum
 
     def train_step(self, batch: dict) -> float:
         """One optimisation step on a loader batch (both views where the source has both); returns the loss."""

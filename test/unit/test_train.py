@@ -211,26 +211,6 @@ def test_mixed_dataset_is_deterministic_and_mixes_as_asked(tmp_path):
     assert all(mixed[i]["left"].shape[-2] >= 32 and mixed[i]["left"].shape[-1] >= 64 for i in range(20))
 
 
-def test_bn_warmup_recomputes_statistics_from_training_samples_only(tmp_path):
-    base = tmp_path / "k3"
-    common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--validate-every", "1000",
-              "--precision", "fp32", *TINY]
-    assert train.main(["--out", str(base), "--steps", "1", *common]) == 0
-    args = train.build_parser().parse_args(["--out", str(tmp_path / "k4"), "--init-from", str(base / "model.pt"),
-                                            "--bn-warmup", "3", *common, "--k", "4", "--max-disparity", "63"])
-    trainer = train.Trainer(args, train.setup_runtime())
-    before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
-    crops = trainer.crop_generator.get_state()
-    trainer.recalibrate_batchnorm(3)
-    after = trainer.model.state_dict()
-    norm = trainer.model.features.residual[0].body[1]
-    assert norm.momentum == 0.1 and int(norm.num_batches_tracked) == 3
-    assert all(torch.equal(before[k], after[k]) for k in before if "running_" not in k and "num_batches" not in k)
-    # Every norm now holds the statistics of what reaches it through the new K = 4 layer.
-    assert all(not torch.equal(before[k], after[k]) for k in before if k.endswith("running_var"))
-    assert torch.equal(trainer.crop_generator.get_state(), crops), "the warm-up moved the run's crop stream"
-
-
 def _write_unlabelled(root: pathlib.Path) -> pathlib.Path:
     pair = generate_pair(9, SceneConfig(height=48, width=96, max_disparity=20.0))
     (root / "unlabelled" / "u0").mkdir(parents=True)
