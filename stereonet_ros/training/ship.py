@@ -22,6 +22,8 @@ import platform
 import shutil
 import sys
 
+import torch
+
 from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, shipped_weights_path
 from stereonet_ros.training import evaluate
 
@@ -108,6 +110,9 @@ def ship(args) -> pathlib.Path:
     stage = {"stage": len(history) + 1, "name": args.stage, "variant": config.variant_name,
              "steps": checkpoint.metadata.get("iterations"), "command": checkpoint.metadata.get("training_command"),
              "data": checkpoint.metadata.get("data"), "hardware": args.hardware}
+    options = _run_options(args.run)
+    if options:
+        stage["options"] = options
     if history and (history[-1].get("name") == stage["name"]
                     or _without_resume(history[-1].get("command")) == _without_resume(stage["command"])):
         history[-1] = {**stage, "stage": history[-1]["stage"]}  # the same run, shipped again further on
@@ -122,6 +127,16 @@ def ship(args) -> pathlib.Path:
         append_curve(target.with_name(target.stem + "_curve.csv"), stage["steps"], run_wall_hours(args.run / "log.csv"),
                      metrics)
     return target
+
+
+def _run_options(run: pathlib.Path) -> dict | None:
+    """Every option the run trained with, from its train_state.pt (a resumed run's command names
+    only what it changed; the trainer keeps the whole recipe in the state file)."""
+    state_path = run / "train_state.pt"
+    if not state_path.is_file():
+        return None
+    saved = torch.load(state_path, map_location="cpu", weights_only=True).get("args") or {}
+    return {key: value for key, value in saved.items() if key not in ("out", "resume")}
 
 
 def _without_resume(command: str | None) -> str:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 
+import torch
 from ros_helpers import write_constant_checkpoint
 
 from stereonet_ros.core.checkpoint import load_checkpoint
@@ -17,6 +18,7 @@ def test_ship_measures_and_records(tmp_path, shared_stereo):
     write_constant_checkpoint(run / "model.pt", levels=3)
     (run / "log.csv").write_text("step,loss,lr,val_epe_px,minutes,val_level_epe_px\n10,1,1e-4,,30.0,\n"
                                  "20,1,1e-4,,6.0,\n")  # resumed once: 30 + 6 minutes
+    torch.save({"args": {"out": str(run), "resume": None, "lr": 2e-4, "crop": "128x320"}}, run / "train_state.pt")
     output = tmp_path / "weights" / "stereonet_k3_multi.pt"
     output.parent.mkdir()
     args = ["--run", str(run), "--stage", "test stage", "--hardware", "test CPU", "--output", str(output),
@@ -30,6 +32,7 @@ def test_ship_measures_and_records(tmp_path, shared_stereo):
         assert metrics[key] >= 0, key
     assert len(metrics["shared_real_level_epe_px"]) == 4
     assert [stage["name"] for stage in metadata["training_history"]] == ["test stage"]
+    assert metadata["training_history"][0]["options"] == {"lr": 2e-4, "crop": "128x320"}
     assert "not yet better than SGBM" in metadata["status"]
     assert (tmp_path / "weights" / "stereonet_k3_multi_log.csv").read_text().startswith("step,loss")
     rows = list(csv.DictReader(open(tmp_path / "weights" / "stereonet_k3_multi_curve.csv")))
