@@ -67,7 +67,7 @@ def warp_right_to_left(right: torch.Tensor, disparity: torch.Tensor) -> tuple[to
     """
     if disparity.shape[-2:] != right.shape[-2:] or disparity.shape[1] != 1:
         raise ValueError(f"disparity {tuple(disparity.shape)} must be (B, 1, H, W) for images {tuple(right.shape)}")
-    batch, _, height, width = right.shape
+    height, width = right.shape[-2:]
     columns = torch.arange(width, device=right.device, dtype=disparity.dtype).view(1, 1, 1, width)
     rows = torch.arange(height, device=right.device, dtype=disparity.dtype).view(1, 1, height, 1)
     source_x = columns - disparity

@@ -25,7 +25,7 @@ import sys
 import torch
 
 from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, shipped_weights_path
-from stereonet_ros.training import evaluate
+from stereonet_ros.training import evaluate, train
 
 CONFIDENCE_THRESHOLDS = (0.2, 0.4, 0.6, 0.8)  # what the node's confidence_threshold buys, measured per file
 
@@ -136,7 +136,7 @@ def _run_options(run: pathlib.Path) -> dict | None:
     if not state_path.is_file():
         return None
     saved = torch.load(state_path, map_location="cpu", weights_only=True).get("args") or {}
-    return {key: value for key, value in saved.items() if key not in ("out", "resume")}
+    return {key: value for key, value in saved.items() if key not in train.INVOCATION_OPTIONS}
 
 
 def _without_resume(command: str | None) -> str:

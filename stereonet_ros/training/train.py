@@ -381,8 +381,8 @@ def _autocast(device: torch.device, dtype):
     return torch.autocast(device_type=device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
 
 
-# These name this invocation, not the recipe.
-_NOT_RESTORED_ON_RESUME = frozenset({"out", "resume"})
+# Options that name one invocation, not the run's recipe (kept out of a resume and of a shipped history).
+INVOCATION_OPTIONS = frozenset({"out", "resume"})
 
 
 def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
@@ -398,7 +398,7 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
         parser.error(f"--resume {args.resume}: cannot read it ({error})")
     known = vars(args).keys()
     parser.set_defaults(**{key: value for key, value in saved.items()
-                           if key in known and key not in _NOT_RESTORED_ON_RESUME})
+                           if key in known and key not in INVOCATION_OPTIONS})
     return parser.parse_args(argv)
 
 
@@ -536,12 +536,12 @@ class Trainer:
             _report_checksums(args.out, self.model, runtime)
         self.log.close()
 
-    def _network_inputs(self, batch: dict, crop_generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+    def _network_inputs(self, batch: dict) -> tuple[torch.Tensor, ...]:
         """left, right (B', 3, H, W), target (B', 1, H, W) and labelled (B',) bool on the device:
         cropped, with the swapped mirrored pair where the source has both disparities, padded to 2^K."""
         args, device = self.args, self.runtime.device
         if args.crop:
-            batch = random_crop(batch, args.crop, crop_generator)
+            batch = random_crop(batch, args.crop, self.crop_generator)
         if "labelled" not in batch:
             batch = {**batch, "labelled": torch.ones(batch["left"].shape[0], dtype=torch.bool)}
         parts = [batch] if args.no_both_views or "disparity_right" not in batch else [batch, swap_and_flip(batch)]
@@ -557,13 +557,13 @@ class Trainer:
         """One optimisation step on a loader batch (both views where the source has both); returns the loss."""
         args, device = self.args, self.runtime.device
         set_training_mode(self.model, frozen_batchnorm=batchnorm_frozen_at(args, self.step))
-        left, right, target, labelled = self._network_inputs(batch, self.crop_generator)
+        left, right, target, labelled = self._network_inputs(batch)
         with _autocast(device, self.dtype):
             output = self.network(left, right)
         loss = hierarchical_loss(output["disparities"], target, max_disparity=self.config.max_disparity)
         if not bool(labelled.all()):  # unlabelled pairs have no ground truth: photometric reconstruction
             loss = loss + args.self_supervised_weight * self_supervised_loss(
-                output["disparities"], left.float(), right.float(), samples=~labelled)
+                output["disparities"], left, right, samples=~labelled)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.step(self.optimizer)
