@@ -36,8 +36,11 @@ def valid_ground_truth(target, max_disparity: float):
 
 
 def hierarchical_loss(disparities: Sequence[torch.Tensor], target: torch.Tensor, *, max_disparity: float,
-                      valid: torch.Tensor | None = None) -> torch.Tensor:
+                      valid: torch.Tensor | None = None, scale: float = 2.0) -> torch.Tensor:
     """Sum over levels of the mean robust loss against ground truth (paper eq. 4).
+
+    scale: the robust function's c in pixels (paper: 2). Below about c the loss is nearly quadratic,
+    so a smaller c keeps a near-constant pull on sub-c errors, the ones that decide bad-1 and bad-2.
 
     disparities: per-level predictions (B, 1, h_l, w_l), each in pixels of its own resolution.
     target: (B, 1, H, W) ground-truth disparity in pixels at full resolution; non-finite values,
@@ -55,7 +58,7 @@ def hierarchical_loss(disparities: Sequence[torch.Tensor], target: torch.Tensor,
     total = target.new_zeros(())
     for prediction in disparities:
         full = upsample_disparity(prediction.float(), tuple(target.shape[-2:]))
-        total = total + (robust_loss(full - safe_target) * mask).sum() / count
+        total = total + (robust_loss(full - safe_target, scale=scale) * mask).sum() / count
     return total
 
 

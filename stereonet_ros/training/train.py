@@ -117,6 +117,8 @@ def _data_arguments(parser) -> None:
                              "core.loss.self_supervised_loss instead of ground truth)")
     parser.add_argument("--self-supervised-weight", type=float, default=1.0,
                         help="weight of the self-supervised loss against the supervised one")
+    parser.add_argument("--loss-scale", type=float, default=2.0, metavar="PIXELS",
+                        help="the robust loss's c (paper: 2); smaller keeps more gradient on errors under c")
     parser.add_argument("--scale-range", default="1-1", metavar="MIN-MAX",
                         help="with --synthetic-fraction: real pairs resized by a log-uniform factor in this range")
     parser.add_argument("--synthetic-size", default="160x320", metavar="HxW", help="generated image size")
@@ -560,7 +562,8 @@ class Trainer:
         left, right, target, labelled = self._network_inputs(batch)
         with _autocast(device, self.dtype):
             output = self.network(left, right)
-        loss = hierarchical_loss(output["disparities"], target, max_disparity=self.config.max_disparity)
+        loss = hierarchical_loss(output["disparities"], target, max_disparity=self.config.max_disparity,
+                                 scale=args.loss_scale)
         if not bool(labelled.all()):  # unlabelled pairs have no ground truth: photometric reconstruction
             loss = loss + args.self_supervised_weight * self_supervised_loss(
                 output["disparities"], left, right, samples=~labelled)

@@ -32,6 +32,20 @@ def test_hierarchical_loss_sums_levels_and_ignores_invalid():
     assert float(off_by_two.grad[0, 0, 0, 0]) == 0.0
 
 
+def test_smaller_loss_scale_pulls_harder_on_subpixel_errors():
+    target = torch.full((1, 1, 4, 4), 4.0)
+    gradients = {}
+    for scale in (2.0, 0.5):
+        half_pixel_off = torch.full((1, 1, 4, 4), 4.5, requires_grad=True)
+        loss = hierarchical_loss([half_pixel_off], target, max_disparity=192, scale=scale)
+        assert loss.item() == pytest.approx(math.sqrt((0.5 / scale) ** 2 + 1) - 1, rel=1e-5)
+        loss.backward()
+        gradients[scale] = float(half_pixel_off.grad.sum())  # d(mean rho)/dx summed = rho'(0.5)
+    # rho'(x) = x / c^2 / sqrt((x/c)^2 + 1): 0.12 at c = 2, 1.41 at c = 0.5.
+    assert gradients[2.0] == pytest.approx(0.5 / 4 / math.sqrt(1.0625), rel=1e-4)
+    assert gradients[0.5] == pytest.approx(2 / math.sqrt(2), rel=1e-4)
+
+
 def test_hierarchical_loss_with_nothing_valid_is_zero():
     target = torch.zeros(1, 1, 4, 4)
     prediction = torch.ones(1, 1, 4, 4, requires_grad=True)
