@@ -187,7 +187,10 @@ def _play(client, bag: pathlib.Path, rate: float, frames: int, model_ms: float) 
                              "--wait-for-subscribers", "60"], capture_output=True, text=True, timeout=600)
     if played.returncode != 0:
         print(played.stderr, file=sys.stderr)
-    client.wait_until(lambda: len(client.messages()) >= frames, timeout=max(10.0, 3 * model_ms / 1000))
+    # The node publishes each frame's depth just after its disparity: wait for both, or the last
+    # depth image can still be in flight when the count is taken.
+    client.wait_until(lambda: min(len(client.messages()), len(client.messages("depth/image"))) >= frames,
+                      timeout=max(10.0, 3 * model_ms / 1000))
 
 
 def _report_live(live: list, arrivals: list, depth_count: int, statuses: list[str], frames: int,
