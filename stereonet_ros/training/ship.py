@@ -4,10 +4,11 @@ its variant, with the figures measured on the spot, so a shipped file always say
 It evaluates the run's checkpoint (fp32 reference) on the development scenes (``--data-root``,
 default ../shared/data/stereo) beside SGBM and stereo_image_proc's block matcher, and on the
 generator's fixed test split; writes ``stereonet_ros/weights/stereonet_<variant>.pt`` atomically
-with those metrics, the training history (earlier stages kept, this run appended with its
-command, data, steps and hardware) and a status line; copies the run's log.csv beside it; and
-appends a row to the learning curve beside it (``<file>_curve.csv``: steps, CPU hours of the run,
-development EPE, bad-2, D1 and each level's EPE). ``--json`` keeps the evaluations scene by scene.
+with those metrics, the training history (the stages of the checkpoint the run started from,
+else of the file it replaces, with this run appended: its command, options, data, steps and
+hardware) and a status line; copies the run's log.csv beside it; and appends a row to the
+learning curve beside it (``<file>_curve.csv``: steps, CPU hours of the run, development EPE,
+bad-2, D1 and each level's EPE). ``--json`` keeps the evaluations scene by scene.
 
     stereonet_ship_weights --run runs/k3_multi --stage "real + synthetic mix" --hardware "2-core EPYC, fp32"
 """
@@ -101,16 +102,14 @@ def ship(args) -> pathlib.Path:
     checkpoint = load_checkpoint(run_model)
     config = checkpoint.config
     target = args.output or shipped_weights_path(k=config.k, refinement_levels=config.refinement_levels)
-    history = []
-    if target.is_file():
-        history = list(load_checkpoint(target).metadata.get("training_history") or [])
+    options = _run_options(args.run)
+    history = earlier_stages(options, target)
     metrics, evaluations = measure(run_model, args)
     if args.json:
         args.json.write_text(json.dumps(evaluations, indent=2))
     stage = {"stage": len(history) + 1, "name": args.stage, "variant": config.variant_name,
              "steps": checkpoint.metadata.get("iterations"), "command": checkpoint.metadata.get("training_command"),
              "data": checkpoint.metadata.get("data"), "hardware": args.hardware}
-    options = _run_options(args.run)
     if options:
         stage["options"] = options
     if history and (history[-1].get("name") == stage["name"]
@@ -127,6 +126,18 @@ def ship(args) -> pathlib.Path:
         append_curve(target.with_name(target.stem + "_curve.csv"), stage["steps"], run_wall_hours(args.run / "log.csv"),
                      metrics)
     return target
+
+
+def earlier_stages(options: dict | None, target: pathlib.Path) -> list[dict]:
+    """The training history before this run: that of the checkpoint the run started from
+    (``--init-from`` or ``--finetune``), so a variant fine-tuned from the default inherits the
+    default's lineage rather than the older stages of the file it replaces; else (no source
+    recorded, or the source is gone) that of the file it replaces."""
+    source = next((options[key] for key in ("init_from", "finetune") if (options or {}).get(key)), None)
+    for candidate in ([pathlib.Path(source)] if source else []) + [target]:
+        if candidate.is_file():
+            return list(load_checkpoint(candidate).metadata.get("training_history") or [])
+    return []
 
 
 def _run_options(run: pathlib.Path) -> dict | None:

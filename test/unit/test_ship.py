@@ -37,3 +37,24 @@ def test_ship_measures_and_records(tmp_path, shared_stereo):
     assert (tmp_path / "weights" / "stereonet_k3_multi_log.csv").read_text().startswith("step,loss")
     rows = list(csv.DictReader(open(tmp_path / "weights" / "stereonet_k3_multi_curve.csv")))
     assert len(rows) == 2 and rows[0]["run_wall_hours"] == "0.60"
+
+
+def test_a_fine_tuned_variant_inherits_the_lineage_of_the_file_it_started_from(tmp_path):
+    from stereonet_ros.core.checkpoint import save_checkpoint
+    from stereonet_ros.core.model import build_stereonet
+
+    def write(path, stages):
+        save_checkpoint(path, build_stereonet(k=3, refinement_levels=1),
+                        metadata={"training_history": [{"stage": i + 1, "name": n} for i, n in enumerate(stages)]})
+        return path
+
+    default = write(tmp_path / "default.pt", ["synthetic", "real"])
+    replaced = write(tmp_path / "stereonet_k3_single.pt", ["round one's own k3_single"])
+    names = lambda stages: [stage["name"] for stage in stages]  # noqa: E731
+    assert names(ship.earlier_stages({"init_from": str(default)}, replaced)) == ["synthetic", "real"]
+    assert names(ship.earlier_stages({"finetune": str(replaced)}, replaced)) == ["round one's own k3_single"]
+    # No source recorded, or the source file is gone: the replaced file's history.
+    assert names(ship.earlier_stages(None, replaced)) == ["round one's own k3_single"]
+    gone = {"init_from": str(tmp_path / "gone.pt")}
+    assert names(ship.earlier_stages(gone, replaced)) == ["round one's own k3_single"]
+    assert ship.earlier_stages(None, tmp_path / "new.pt") == []
