@@ -8,8 +8,10 @@ import torch
 
 from stereonet_ros.core.model import upsample_disparity
 
+PAPER_LOSS_SCALE = 2.0  # the robust loss's c in pixels (section 3.3)
 
-def robust_loss(residual: torch.Tensor, *, alpha: float = 1.0, scale: float = 2.0) -> torch.Tensor:
+
+def robust_loss(residual: torch.Tensor, *, alpha: float = 1.0, scale: float = PAPER_LOSS_SCALE) -> torch.Tensor:
     """Barron's general robust function rho(x, alpha, c) (CVPR 2019, eq. 1), elementwise.
 
     The paper uses alpha = 1, c = 2, where it reduces to sqrt((x/c)^2 + 1) - 1, a smoothed L1.
@@ -36,7 +38,7 @@ def valid_ground_truth(target, max_disparity: float):
 
 
 def hierarchical_loss(disparities: Sequence[torch.Tensor], target: torch.Tensor, *, max_disparity: float,
-                      valid: torch.Tensor | None = None, scale: float = 2.0) -> torch.Tensor:
+                      valid: torch.Tensor | None = None, scale: float = PAPER_LOSS_SCALE) -> torch.Tensor:
     """Sum over levels of the mean robust loss against ground truth (paper eq. 4).
 
     scale: the robust function's c in pixels (paper: 2). Below about c the loss is nearly quadratic,

@@ -133,7 +133,8 @@ def earlier_stages(options: dict | None, target: pathlib.Path) -> list[dict]:
     (``--init-from`` or ``--finetune``), so a variant fine-tuned from the default inherits the
     default's lineage rather than the older stages of the file it replaces; else (no source
     recorded, or the source is gone) that of the file it replaces."""
-    source = next((options[key] for key in ("init_from", "finetune") if (options or {}).get(key)), None)
+    options = options or {}
+    source = options.get("init_from") or options.get("finetune")
     for candidate in ([pathlib.Path(source)] if source else []) + [target]:
         if candidate.is_file():
             return list(load_checkpoint(candidate).metadata.get("training_history") or [])

@@ -38,7 +38,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from stereonet_ros import __version__
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
-from stereonet_ros.core.loss import hierarchical_loss, self_supervised_loss, valid_ground_truth
+from stereonet_ros.core.loss import PAPER_LOSS_SCALE, hierarchical_loss, self_supervised_loss, valid_ground_truth
 from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple
 from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, swap_and_flip
@@ -117,7 +117,7 @@ def _data_arguments(parser) -> None:
                              "core.loss.self_supervised_loss instead of ground truth)")
     parser.add_argument("--self-supervised-weight", type=float, default=1.0,
                         help="weight of the self-supervised loss against the supervised one")
-    parser.add_argument("--loss-scale", type=float, default=2.0, metavar="PIXELS",
+    parser.add_argument("--loss-scale", type=float, default=PAPER_LOSS_SCALE, metavar="PIXELS",
                         help="the robust loss's c (paper: 2); smaller keeps more gradient on errors under c")
     parser.add_argument("--scale-range", default="1-1", metavar="MIN-MAX",
                         help="with --synthetic-fraction: real pairs resized by a log-uniform factor in this range")

@@ -8,7 +8,8 @@ import csv
 import torch
 from ros_helpers import write_constant_checkpoint
 
-from stereonet_ros.core.checkpoint import load_checkpoint
+from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from stereonet_ros.core.model import build_stereonet
 from stereonet_ros.training import ship
 
 
@@ -40,9 +41,6 @@ def test_ship_measures_and_records(tmp_path, shared_stereo):
 
 
 def test_a_fine_tuned_variant_inherits_the_lineage_of_the_file_it_started_from(tmp_path):
-    from stereonet_ros.core.checkpoint import save_checkpoint
-    from stereonet_ros.core.model import build_stereonet
-
     def write(path, stages):
         save_checkpoint(path, build_stereonet(k=3, refinement_levels=1),
                         metadata={"training_history": [{"stage": i + 1, "name": n} for i, n in enumerate(stages)]})
@@ -50,7 +48,10 @@ def test_a_fine_tuned_variant_inherits_the_lineage_of_the_file_it_started_from(t
 
     default = write(tmp_path / "default.pt", ["synthetic", "real"])
     replaced = write(tmp_path / "stereonet_k3_single.pt", ["round one's own k3_single"])
-    names = lambda stages: [stage["name"] for stage in stages]  # noqa: E731
+
+    def names(stages):
+        return [stage["name"] for stage in stages]
+
     assert names(ship.earlier_stages({"init_from": str(default)}, replaced)) == ["synthetic", "real"]
     assert names(ship.earlier_stages({"finetune": str(replaced)}, replaced)) == ["round one's own k3_single"]
     # No source recorded, or the source file is gone: the replaced file's history.
