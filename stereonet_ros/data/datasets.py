@@ -90,20 +90,27 @@ class MixedStereo(Dataset):
     is at least ``min_size`` (H, W): a real pair scaled below it is scaled up to it.
     With ``unlabelled`` pairs, a share ``unlabelled_fraction`` of all samples is drawn from them
     first (scaled and changed like the real ones, ``labelled`` False, disparity all NaN); the
-    rest is mixed as above, exactly as without them.
+    rest is mixed as above, exactly as without them. With ``teacher`` pairs (real pairs whose
+    disparity is the teacher's labels, NaN where it kept none), a share ``teacher_fraction`` of
+    what remains is drawn from them next, scaled, changed and later cropped exactly like a labelled
+    real pair (``labelled`` True: the same robust loss on the kept pixels).
     """
 
     def __init__(self, *, real: Dataset, synthetic: Dataset | None, real_fraction: float, seed: int = 0,
                  length: int = 10_000_000, scale_range: tuple[float, float] = (1.0, 1.0),
                  min_size: tuple[int, int] = (0, 0), unlabelled: Dataset | None = None,
-                 unlabelled_fraction: float = 0.0) -> None:
+                 unlabelled_fraction: float = 0.0, teacher: Dataset | None = None,
+                 teacher_fraction: float = 0.0) -> None:
         if not 0.0 < real_fraction <= 1.0 or (synthetic is None and real_fraction < 1.0):
             raise ValueError(f"real_fraction {real_fraction} must be in (0, 1], and 1 without synthetic data")
         if not 0.0 <= unlabelled_fraction < 1.0 or (unlabelled is None and unlabelled_fraction > 0.0):
             raise ValueError(f"unlabelled_fraction {unlabelled_fraction} must be in [0, 1), and 0 without "
                              "unlabelled pairs")
         self.real, self.synthetic, self.real_fraction = real, synthetic, real_fraction
+        if not 0.0 <= teacher_fraction <= 1.0 or (teacher is None and teacher_fraction > 0.0):
+            raise ValueError(f"teacher_fraction {teacher_fraction} must be in [0, 1], and 0 without teacher pairs")
         self.unlabelled, self.unlabelled_fraction = unlabelled, unlabelled_fraction
+        self.teacher, self.teacher_fraction = teacher, teacher_fraction
         self.seed, self.length, self.scale_range, self.min_size = seed, length, scale_range, min_size
         self.config = getattr(synthetic, "config", None)
 
@@ -116,6 +123,9 @@ class MixedStereo(Dataset):
             sample = self.unlabelled[int(rng.integers(len(self.unlabelled)))]
             # The same photometric change in both views: the self-supervised loss compares them.
             return {**self._rescaled_and_changed(sample, rng, same_change=True), "labelled": torch.tensor(False)}
+        if self.teacher_fraction and rng.random() < self.teacher_fraction:
+            sample = self.teacher[int(rng.integers(len(self.teacher)))]
+            return {**self._rescaled_and_changed(sample, rng), "labelled": torch.tensor(True)}
         if rng.random() >= self.real_fraction:
             return {**self.synthetic[int(index)], "labelled": torch.tensor(True)}
         sample = self.real[int(rng.integers(len(self.real)))]

@@ -15,8 +15,11 @@ and evaluator, so Scene Flow's 35,000 pairs cost a file list, not 100 GB of memo
   d = value / scale with scale from info.txt, 0 = unknown; nonocc.png mask when present).
 * A plain folder: left/, right/, disparity/ with matching names (PNG/PFM/NPY disparity; PNG uint16
   is read as value / 256 like KITTI, 8-bit PNG as value).
-* Unlabelled pairs (the self-supervised term): every folder below the root holding im0.png and
-  im1.png (the Middlebury 2014 and ETH3D two-view layout); their disparity is all NaN.
+* Unlabelled pairs (the self-supervised term, the teacher): every folder below the root holding
+  im0.png and im1.png (the Middlebury 2014 and ETH3D two-view layout); their disparity is all NaN.
+* Sequences without ground truth: every ``left/`` folder below the root with a ``right/`` beside it
+  holding the same file names (``<source>/<sequence>/{left,right}/NNNNNN.png``); disparity all NaN.
+  A sequence's frames are alike, so :func:`scene_of` names the sequence, for splits by scene.
 """
 
 from __future__ import annotations
@@ -245,10 +248,14 @@ def _scaled_disparity(path: pathlib.Path, scale_text: str) -> np.ndarray:
     return disparity
 
 
+RIGHT_VIEW_MAPS = {"disp1.png": "disp5.png", "disp2.png": "disp6.png"}  # Middlebury's left map -> right map
+
+
 def read_pairs_csv(root: pathlib.Path):
     """Every labelled pair that ``root/pairs.csv`` lists (``../shared/data/train``): columns
     benchmark, scene, left, right, disp_left (paths relative to root) and disp_scale. Middlebury's
-    right-view map (disp5.png beside disp1.png) is read too, so the swapped pair trains as well."""
+    right-view maps (disp5.png beside disp1.png, 2005/2006; disp6.png beside disp2.png, 2001) are
+    read too, so the swapped pair trains as well."""
     import csv
     with open(root / "pairs.csv", newline="") as handle:
         rows = list(csv.DictReader(handle))
@@ -259,7 +266,8 @@ def read_pairs_csv(root: pathlib.Path):
 
 def _load_pairs_csv_row(name: str, root: pathlib.Path, row: dict) -> StereoSample:
     disparity_path = root / row["disp_left"]
-    right_path = disparity_path.with_name("disp5.png") if disparity_path.name == "disp1.png" else None
+    right_name = RIGHT_VIEW_MAPS.get(disparity_path.name)
+    right_path = disparity_path.with_name(right_name) if right_name else None
     return StereoSample(name=name, left=_rgb(root / row["left"]), right=_rgb(root / row["right"]),
                         disparity=_scaled_disparity(disparity_path, row["disp_scale"]),
                         disparity_right=(_scaled_disparity(right_path, row["disp_scale"])
@@ -272,16 +280,41 @@ def read_unlabelled_pairs(root: pathlib.Path):
     for left in sorted(pathlib.Path(root).rglob("im0.png")):
         if (left.parent / "im1.png").is_file():
             name = f"unlabelled/{left.parent.relative_to(root).as_posix()}"
-            yield SampleFile(name, functools.partial(_load_unlabelled, name, left))
+            yield SampleFile(name, functools.partial(_load_unlabelled, name, left, left.parent / "im1.png"))
 
 
-def _load_unlabelled(name: str, left_path: pathlib.Path) -> StereoSample:
-    left, right = _rgb(left_path), _rgb(left_path.parent / "im1.png")
+def _load_unlabelled(name: str, left_path: pathlib.Path, right_path: pathlib.Path) -> StereoSample:
+    left, right = _rgb(left_path), _rgb(right_path)
     if left.shape != right.shape:
         raise ValueError(f"{name}: views differ in size ({left.shape[1]}x{left.shape[0]} vs "
                          f"{right.shape[1]}x{right.shape[0]})")
     return StereoSample(name=name, left=left, right=right,
                         disparity=np.full(left.shape[:2], np.nan, dtype=np.float32))
+
+
+def read_sequence_pairs(root: pathlib.Path):
+    """Rectified pairs without ground truth laid out as sequences: each ``left/`` folder under
+    ``root`` with a ``right/`` beside it; frames are the image files present in both, sorted."""
+    root = pathlib.Path(root)
+    for left_dir in sorted(root.rglob("left")):
+        right_dir = left_dir.parent / "right"
+        if not (left_dir.is_dir() and right_dir.is_dir()):
+            continue
+        sequence = left_dir.parent.relative_to(root).as_posix()
+        for left in sorted(p for p in left_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES):
+            if (right_dir / left.name).is_file():
+                name = f"sequences/{sequence}/{left.stem}"
+                yield SampleFile(name, functools.partial(_load_unlabelled, name, left, right_dir / left.name))
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp")
+
+
+def scene_of(name: str) -> str:
+    """The scene a listed pair belongs to, for splits that keep a scene's pairs together: a
+    sequence's frames are one scene (``sequences/kitti/seq_1/000003`` -> ``sequences/kitti/seq_1``);
+    every other pair is its own scene."""
+    return name.rsplit("/", 1)[0] if name.startswith("sequences/") else name
 
 
 READERS = {
@@ -293,6 +326,7 @@ READERS = {
     "middlebury2003": read_middlebury_scaled,
     "folder": read_folder,
     "unlabelled": read_unlabelled_pairs,
+    "sequences": read_sequence_pairs,
 }
 
 

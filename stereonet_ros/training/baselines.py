@@ -17,6 +17,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from stereonet_ros.data.teacher import grey, make_sgbm
+
 
 def fill_from_left(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """KITTI devkit-style hole filling: each invalid pixel takes the nearest valid value to its left
@@ -40,15 +42,10 @@ def _search_range(max_disparity: float) -> int:
     return int(np.ceil(max(max_disparity, 16) / 16.0) * 16)
 
 
-def _grey(image: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
-
-
 def sgbm_matcher(max_disparity: float, *, mode: int = cv2.STEREO_SGBM_MODE_SGBM_3WAY, block_size: int = 5):
     """OpenCV StereoSGBM as the ``sgbm`` baseline runs it (module docstring), for this range."""
-    return cv2.StereoSGBM_create(minDisparity=0, numDisparities=_search_range(max_disparity), blockSize=block_size,
-                                 P1=8 * block_size ** 2, P2=32 * block_size ** 2, disp12MaxDiff=1, uniquenessRatio=10,
-                                 speckleWindowSize=100, speckleRange=2, mode=mode)
+    return make_sgbm(_search_range(max_disparity), block_size=block_size, uniqueness=10, left_right_px=1,
+                     speckle_window=100, speckle_range=2, mode=mode)
 
 
 def stereo_image_proc_matcher(max_disparity: float):
@@ -72,7 +69,7 @@ class MatcherBaseline:
         self.make_matcher = make_matcher
 
     def __call__(self, left: np.ndarray, right: np.ndarray, max_disparity: float) -> tuple[np.ndarray, np.ndarray]:
-        raw = self.make_matcher(max_disparity).compute(_grey(left), _grey(right)).astype(np.float32) / 16.0
+        raw = self.make_matcher(max_disparity).compute(grey(left), grey(right)).astype(np.float32) / 16.0
         valid = raw > 0
         return fill_from_left(raw, valid), valid
 

@@ -43,6 +43,7 @@ from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple
 from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, swap_and_flip
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
+from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teacher_labels, without_labelled_images
 
 STATE_FORMAT = "stereonet_ros.train_state"
 VALIDATION_SEED = 10_000_000  # scenes no training seed reaches (training uses seed + index)
@@ -117,6 +118,20 @@ def _data_arguments(parser) -> None:
                              "core.loss.self_supervised_loss instead of ground truth)")
     parser.add_argument("--self-supervised-weight", type=float, default=1.0,
                         help="weight of the self-supervised loss against the supervised one")
+    parser.add_argument("--teacher-data", action="append", default=[], metavar="READER:FOLDER",
+                        help="real pairs without ground truth labelled by the teacher (SGBM's confident pixels), "
+                             "e.g. unlabelled:../shared/data/train/unlabelled or sequences:...; repeatable. Pairs "
+                             "whose left image is also a labelled pair's are left out (ground truth wins)")
+    parser.add_argument("--teacher-fraction", type=float, default=0.0,
+                        help="share of samples drawn from the teacher's pairs (before the real/synthetic mix)")
+    parser.add_argument("--teacher-uniqueness", type=int, default=TeacherSettings.uniqueness,
+                        help="SGBM uniqueness ratio (percent) of the teacher's labels")
+    parser.add_argument("--teacher-cache", type=pathlib.Path, default=None,
+                        help="folder of cached teacher labels (default: $STEREONET_TEACHER_CACHE or "
+                             "~/.cache/stereonet_ros/teacher)")
+    parser.add_argument("--validation-pairs", default="", metavar="NAME,NAME,...",
+                        help="hold the real pairs whose names contain one of these out of training and validate on "
+                             "them (whole scenes: a name matches every size of a scene) instead of --validate-on")
     parser.add_argument("--loss-scale", type=float, default=PAPER_LOSS_SCALE, metavar="PIXELS",
                         help="the robust loss's c (paper: 2); smaller keeps more gradient on errors under c")
     parser.add_argument("--scale-range", default="1-1", metavar="MIN-MAX",
@@ -216,14 +231,18 @@ def make_dataset(args, config: StereoNetConfig) -> Dataset:
                                     f"{', '.join(TEXTURE_KINDS)}")
             scene = dataclasses.replace(scene, texture_kinds=kinds)
         return SyntheticStereo(length=10_000_000, seed=args.seed, config=scene)
-    from stereonet_ros.data.readers import open_dataset
+    from stereonet_ros.data.readers import BenchmarkDataset, open_dataset
     if args.data_root is None:
         raise TrainingError(f"--data {args.data} needs --data-root")
-    real = open_dataset(args.data, args.data_root, cache=True)
+    training_files, _ = split_validation_pairs(args)
+    real = BenchmarkDataset(training_files, cache=True)
     if bool(args.unlabelled_fraction) != bool(args.unlabelled_root):
         raise TrainingError("--unlabelled-fraction and --unlabelled-root go together")
     unlabelled = open_dataset("unlabelled", args.unlabelled_root, cache=True) if args.unlabelled_root else None
-    if not args.synthetic_fraction and args.scale_range == "1-1" and unlabelled is None:
+    if bool(args.teacher_fraction) != bool(args.teacher_data):
+        raise TrainingError("--teacher-fraction and --teacher-data go together")
+    teacher = make_teacher_dataset(args, training_files) if args.teacher_data else None
+    if not args.synthetic_fraction and args.scale_range == "1-1" and unlabelled is None and teacher is None:
         return real
     crop = tuple(int(v) for v in args.crop.split("x")) if args.crop else (0, 0)
     synthetic = None
@@ -234,7 +253,53 @@ def make_dataset(args, config: StereoNetConfig) -> Dataset:
     low, high = (float(v) for v in args.scale_range.split("-"))
     return MixedStereo(real=real, synthetic=synthetic, real_fraction=1.0 - args.synthetic_fraction, seed=args.seed,
                        scale_range=(low, high), min_size=crop, unlabelled=unlabelled,
-                       unlabelled_fraction=args.unlabelled_fraction)
+                       unlabelled_fraction=args.unlabelled_fraction, teacher=teacher,
+                       teacher_fraction=args.teacher_fraction)
+
+
+def split_validation_pairs(args) -> tuple[list, list]:
+    """The real pairs of --data as (training, held out): held out are those whose name contains one
+    of --validation-pairs (none without it)."""
+    from stereonet_ros.data.readers import READERS
+    if args.data not in READERS:
+        raise TrainingError(f"unknown --data {args.data!r}; known: synthetic, {', '.join(READERS)}")
+    files = list(READERS[args.data](pathlib.Path(args.data_root)))
+    if not files:
+        raise TrainingError(f"no {args.data} samples under {args.data_root}")
+    wanted = [name for name in args.validation_pairs.split(",") if name]
+    unmatched = [name for name in wanted if not any(name in found.name for found in files)]
+    if unmatched:
+        raise TrainingError(f"--validation-pairs: no {args.data} pair is named like {', '.join(unmatched)}")
+    held = [found for found in files if any(name in found.name for name in wanted)]
+    training = [found for found in files if found not in held]
+    if not training:
+        raise TrainingError("--validation-pairs holds out every training pair")
+    return training, held
+
+
+def make_teacher_dataset(args, labelled_files: list) -> Dataset:
+    """The --teacher-data pairs with the teacher's labels (computed now, once, into the cache)."""
+    from stereonet_ros.data.readers import READERS, BenchmarkDataset
+    files = []
+    for entry in args.teacher_data:
+        reader, _, folder = entry.partition(":")
+        if reader not in READERS or not folder:
+            raise TrainingError(f"--teacher-data {entry!r}: expected READER:FOLDER with READER one of "
+                                f"{', '.join(READERS)}")
+        found = list(READERS[reader](pathlib.Path(folder)))
+        if not found:
+            raise TrainingError(f"--teacher-data {entry!r}: no pairs found")
+        files.extend(found)
+    _, held = split_validation_pairs(args)
+    files, dropped = without_labelled_images(files, labelled_files + held)
+    cache = TeacherCache(args.teacher_cache, TeacherSettings(uniqueness=args.teacher_uniqueness,
+                                                             max_disparity=args.max_disparity))
+    dataset = BenchmarkDataset(with_teacher_labels(files, cache), cache=False)
+    density = [float(torch.isfinite(dataset[index]["disparity"]).float().mean()) for index in range(len(dataset))]
+    print(f"stereonet_train: teacher labels for {len(files)} pairs ({cache.computed} computed, the rest cached in "
+          f"{cache.folder}; mean density {100 * sum(density) / len(density):.0f} %); {len(dropped)} left out as "
+          "labelled", flush=True)
+    return BenchmarkDataset(dataset.files, cache=True)
 
 
 def make_optimizer(args, model: torch.nn.Module):
@@ -372,6 +437,9 @@ def validate(model: StereoNet, dataset: Dataset, device: torch.device, dtype, ma
 
 
 def make_validation(args, dataset: Dataset) -> Dataset:
+    if args.validation_pairs:
+        from stereonet_ros.data.readers import BenchmarkDataset
+        return BenchmarkDataset(split_validation_pairs(args)[1])
     if args.validate_on == "synthetic":
         config = getattr(dataset, "config", None) or SceneConfig()
         return SyntheticStereo(length=args.validation_size, seed=VALIDATION_SEED, config=config, augment=False)

@@ -1,6 +1,8 @@
 """Benchmark readers on the real shared samples (skipped where ../shared is absent) and on files
 written here in each format."""
 
+import csv
+
 import cv2
 import numpy as np
 import pytest
@@ -114,15 +116,24 @@ def test_open_dataset_lists_thousands_of_pairs_without_reading_them(tmp_path):
 
 
 def test_training_pairs_csv_reader(shared_train):
-    """The labelled training pairs: every row of pairs.csv, at its stated scale, with Middlebury's
-    right-view maps; lazily listed."""
+    """The labelled training pairs: every row of pairs.csv (counted here independently, so the test
+    follows the file as it grows: 35 rows in round two, 53 now), at its stated scale, with
+    Middlebury's right-view maps; lazily listed."""
+    with open(shared_train / "pairs.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
     files = list(readers.read_pairs_csv(shared_train))
-    assert len(files) == 35
+    assert len(files) == len(rows) >= 53
+    assert all((shared_train / row[column]).is_file() for row in rows for column in ("left", "right", "disp_left"))
     middlebury = next(f for f in files if "middlebury2006/ThirdSize/Baby1" in f.name).load()
     assert middlebury.disparity_right is not None and middlebury.left.shape == (370, 413, 3)
     assert 10 < np.nanmax(middlebury.disparity) <= 255 / 3
     kitti = next(f for f in files if "kitti2015" in f.name).load()
     assert 0.05 < np.isfinite(kitti.disparity).mean() < 0.5 and np.nanmax(kitti.disparity) < 256
+    middlebury2001 = next(f for f in files if "middlebury2001" in f.name).load()
+    assert middlebury2001.disparity_right is not None and 2 < np.nanmax(middlebury2001.disparity) <= 255 / 8
+    middlebury2014 = next(f for f in files if "middlebury2014" in f.name).load()
+    assert middlebury2014.disparity.shape == middlebury2014.left.shape[:2]
+    assert np.isfinite(middlebury2014.disparity).mean() > 0.5
 
 
 def test_unlabelled_pairs_written_here(tmp_path):
@@ -143,6 +154,37 @@ def test_unlabelled_pairs_written_here(tmp_path):
     assert np.array_equal(sample.left, image[..., ::-1])
     with pytest.raises(ValueError, match="views differ in size"):
         files[2].load()
+
+
+def test_sequence_pairs_written_here(tmp_path):
+    image = np.random.default_rng(1).integers(0, 255, (12, 40, 3), dtype=np.uint8)
+    for sequence, frames in (("kitti/seq_b", ("000000", "000002")), ("euroc/seq_a", ("000001",))):
+        for side in ("left", "right"):
+            (tmp_path / sequence / side).mkdir(parents=True)
+        for frame in frames:
+            cv2.imwrite(str(tmp_path / sequence / "left" / f"{frame}.png"), image)
+            cv2.imwrite(str(tmp_path / sequence / "right" / f"{frame}.png"), image[:, ::-1])
+    cv2.imwrite(str(tmp_path / "kitti/seq_b/left/000009.png"), image)  # no right view: not a pair
+    (tmp_path / "kitti/seq_b/calib.txt").write_text("fx 707.09\n")
+    (tmp_path / "lonely/left").mkdir(parents=True)  # no right folder at all
+    cv2.imwrite(str(tmp_path / "lonely/left/000000.png"), image)
+    files = list(readers.read_sequence_pairs(tmp_path))
+    assert [f.name for f in files] == ["sequences/euroc/seq_a/000001", "sequences/kitti/seq_b/000000",
+                                       "sequences/kitti/seq_b/000002"]
+    assert [readers.scene_of(f.name) for f in files] == ["sequences/euroc/seq_a", "sequences/kitti/seq_b",
+                                                         "sequences/kitti/seq_b"]
+    sample = files[1].load()
+    assert np.array_equal(sample.right, image[:, ::-1, ::-1]) and np.isnan(sample.disparity).all()
+    assert readers.open_dataset("sequences", tmp_path)[2]["left"].shape == (3, 12, 40)
+
+
+def test_shared_sequence_pairs(shared_train):
+    files = list(readers.read_sequence_pairs(shared_train / "sequences"))
+    assert len(files) == 95  # sequences/README.md: 95 pairs
+    scenes = {readers.scene_of(f.name) for f in files}
+    assert len(scenes) == 9 and "sequences/euroc_kimera/V1_01_easy_micro" in scenes
+    sample = files[0].load()
+    assert sample.left.shape == sample.right.shape and np.isnan(sample.disparity).all()
 
 
 def test_shared_unlabelled_pairs(shared_train):
