@@ -22,6 +22,8 @@ CONSOLE_SCRIPTS = {
     "stereonet_bench": "stereonet_ros.tools.bench:main",
     "stereonet_export": "stereonet_ros.tools.export:main",
     "stereonet_dds_bench": "stereonet_ros.tools.dds_bench:main",
+    "stereonet_fake_camera": "stereonet_ros.ros.fake_camera:main",
+    "stereonet_delivery_bench": "stereonet_ros.tools.delivery_bench:main",
 }
 
 

@@ -13,7 +13,7 @@
     sync: exact             # exact | approximate: pair left/right by equal stamps or within slop
     slop: 0.01              # approximate sync: largest left/right stamp gap in seconds
     queue_size: 5           # unpaired images kept per side
-    qos_reliability: best_effort  # input QoS: best_effort (sensor data) | reliable
+    qos_reliability: auto   # input QoS: auto (what the publishers offer, as rosbag2 records) | reliable | best_effort
     qos_depth: 5            # input and output QoS history depth
     publish_disparity: true # stereo_msgs/DisparityImage on 'disparity' (changeable at run time)
     publish_depth: true     # 'depth/image' (32FC1 metres) and 'depth/camera_info' (run time)

@@ -4,8 +4,10 @@ events and turns the report into a DiagnosticArray.
 
 Levels (window = the node's status_period):
 * ERROR: pairs arrived and every one of them failed (bad images, inference errors...).
-* WARN: pairs arrived but nothing was published; or more than half of them were dropped because
-  the model is slower than the camera.
+* WARN: pairs arrived but nothing was published; more than LOSS_WARN_FRACTION of one side's images
+  were lost on the way (told from gaps in its stamps, or from the other side's images left without
+  a partner), naming the side, the input QoS and the fix; or more than half of the pairs were
+  dropped because the model is slower than the camera.
 * OK: otherwise, including no input at all and no subscriber (nothing is computed then, by design).
 """
 
@@ -18,7 +20,11 @@ import threading
 import time
 from collections.abc import Callable
 
+from stereonet_ros.pipeline.resources import fastdds_profile
+
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
+LOSS_WARN_FRACTION = 0.1
+SIDES = ("left", "right")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +52,18 @@ class HealthMonitor:
         with self.lock:
             self.events[event].append(self.clock())
 
+    def received(self, side: str, *, missing_before: int = 0) -> None:
+        """One image of ``side`` arrived; ``missing_before``: frames its stamps show were lost just before it."""
+        with self.lock:
+            now = self.clock()
+            self.events[f"received:{side}"].append(now)
+            self.events[f"gap:{side}"].extend([now] * missing_before)
+
+    def unpaired(self, side: str, count: int) -> None:
+        """``count`` images of ``side`` were dropped without a partner: the other side lost theirs."""
+        with self.lock:
+            self.events[f"unpaired:{side}"].extend([self.clock()] * count)
+
     def published(self, latency_s: float) -> None:
         with self.lock:
             now = self.clock()
@@ -58,8 +76,9 @@ class HealthMonitor:
             self.failures[kind] += 1
             self.last_failure = f"{kind}: {message}"
 
-    def report(self, context: dict[str, str] | None = None) -> HealthReport:
-        """The level, a message and key-values (rates per second, latency in ms, totals by kind)."""
+    def report(self, context: dict[str, str] | None = None, *, input_qos: dict[str, str] | None = None) -> HealthReport:
+        """The level, a message and key-values (rates per second, latency in ms, totals by kind);
+        ``input_qos``: side -> the image subscription's QoS, named in a loss warning."""
         with self.lock:
             now = self.clock()
             recent = {event: self._count_recent(times, now) for event, times in self.events.items()}
@@ -74,12 +93,19 @@ class HealthMonitor:
                   "latency max ms": f"{max(latencies):.0f}" if latencies else "-",
                   "dropped (model slower than input)": str(dropped), "failed pairs": str(failed),
                   **{f"errors: {kind}": str(count) for kind, count in sorted(failures.items())}, **(context or {})}
+        lost = {side: max(recent.get(f"gap:{side}", 0), recent.get(f"unpaired:{other}", 0))
+                for side, other in zip(SIDES, reversed(SIDES))}
+        arrived = {side: recent.get(f"received:{side}", 0) for side in SIDES}
+        values.update({f"{side} images lost": str(lost[side]) for side in SIDES})
         window = f"the last {self.window_s:g} s"
         if pairs and failed >= pairs and not published:
             return HealthReport(ERROR, f"every input pair in {window} failed; last: {last_failure}", values)
         if pairs and not published and unwatched < pairs:
             return HealthReport(WARN, f"input pairs arrive ({pairs / self.window_s:.1f}/s) but nothing was published "
                                       f"in {window}: is the model still compiling, or stuck?", values)
+        losing = [side for side in SIDES if lost[side] > LOSS_WARN_FRACTION * (lost[side] + arrived[side])]
+        if losing:
+            return HealthReport(WARN, _loss_message(losing, lost, arrived, window, input_qos or {}), values)
         if pairs and dropped > pairs / 2:
             return HealthReport(WARN, f"{dropped} of {pairs} pairs in {window} dropped: the model is slower than the "
                                       "camera; lower its rate or use a lighter variant (k: 4, fewer refinement levels)",
@@ -95,3 +121,17 @@ class HealthMonitor:
         while times and times[0] < now - self.window_s:
             times.popleft()
         return len(times)
+
+
+def _loss_message(losing: list[str], lost: dict[str, int], arrived: dict[str, int], window: str,
+                  input_qos: dict[str, str]) -> str:
+    try:
+        profile = str(fastdds_profile())
+    except FileNotFoundError:
+        profile = "fastdds_large_shm.xml (shipped with stereonet_ros)"
+    sides = "; ".join(f"{side}: {lost[side]} of {lost[side] + arrived[side]} (input QoS "
+                      f"{input_qos.get(side, 'unknown')})" for side in losing)
+    return (f"images are being lost before they reach this node in {window}, {sides}. Large images sent back to "
+            "back are lost in transport when delivered best effort: have the camera driver publish reliable (with "
+            "qos_reliability auto this node then subscribes reliable), or start the driver with the shipped Fast DDS "
+            f"profile, FASTRTPS_DEFAULT_PROFILES_FILE={profile}")

@@ -76,8 +76,9 @@ PARAMETERS = (
                   choices=("exact", "approximate")),
     ParameterSpec("slop", 0.01, "approximate sync: largest left/right stamp gap in seconds", float_range=(0.0, 1.0)),
     ParameterSpec("queue_size", 5, "unpaired images kept per side", integer_range=(1, 100)),
-    ParameterSpec("qos_reliability", "best_effort", "input QoS reliability (sensor data default: best_effort)",
-                  choices=("best_effort", "reliable")),
+    ParameterSpec("qos_reliability", "auto", "input QoS reliability: auto = what the publishers offer (reliable "
+                  "when all of them offer it, else best_effort; re-decided when they change), or fixed",
+                  choices=("auto", "best_effort", "reliable")),
     ParameterSpec("image_transport", "raw", "input transport, as image_transport names it: raw (sensor_msgs/Image "
                   "on left/image_rect, right/image_rect) or compressed (CompressedImage, jpeg or png, on "
                   "left/image_rect/compressed, right/image_rect/compressed)", choices=("raw", "compressed")),

@@ -54,7 +54,7 @@ class StereoSynchronizer:
         self._latest_info: dict[str, Any] = dict.fromkeys(SIDES)
         self._in_step = dict.fromkeys(SIDES, False)
         self._waiting: tuple[int, Any, Any] | None = None
-        self.unmatched_images = 0  # images dropped without a partner
+        self.unmatched = dict.fromkeys(SIDES, 0)  # images dropped without a partner, per side
 
     def add_image(self, side: str, stamp_ns: int, msg: Any) -> StereoFrame | None:
         """Offer one image; returns the completed frame, if this image completes one."""
@@ -65,13 +65,13 @@ class StereoSynchronizer:
             queue.append((stamp_ns, msg))
             while len(queue) > self.queue_size:
                 queue.popleft()
-                self.unmatched_images += 1
+                self.unmatched[side] += 1
             return None
         partner_stamp, partner = self._images[other][partner_index]
         # Everything up to the partner on the other side, and older on this side, can never pair now.
         for _ in range(partner_index + 1):
             self._images[other].popleft()
-        self.unmatched_images += partner_index
+        self.unmatched[other] += partner_index
         self._drop_older(side, stamp_ns)
         left_stamp, left, right = (stamp_ns, msg, partner) if side == "left" else (partner_stamp, partner, msg)
         if self._waiting is not None:
@@ -111,6 +111,11 @@ class StereoSynchronizer:
         return self._with_infos(stamp, left, right)
 
     @property
+    def unmatched_images(self) -> int:
+        """Images of either side dropped without a partner."""
+        return sum(self.unmatched.values())
+
+    @property
     def waiting_for_info(self) -> bool:
         """True while a complete image pair waits for its first CameraInfo."""
         return self._waiting is not None
@@ -148,7 +153,7 @@ class StereoSynchronizer:
     def _drop_older(self, side: str, stamp_ns: int) -> None:
         queue = self._images[side]
         kept = [(stamp, msg) for stamp, msg in queue if stamp > stamp_ns]
-        self.unmatched_images += len(queue) - len(kept)
+        self.unmatched[side] += len(queue) - len(kept)
         queue.clear()
         queue.extend(kept)
 
@@ -157,3 +162,41 @@ class StereoSynchronizer:
         if side not in SIDES:
             raise ValueError(f"side must be 'left' or 'right', got {side!r}")
         return side
+
+
+class StampGaps:
+    """Frames missing from one camera stream, told from its stamps: a camera publishes at a steady
+    rate, so a step between stamps of about n periods means n - 1 frames never arrived. The period
+    is the median of the last ``window`` steps; nothing is counted until ``min_steps`` steps have
+    been seen, nor while the steps are irregular, nor across a jump of more than ``restart_periods``
+    periods (a driver that restarted, or a bag that looped: the history starts again)."""
+
+    def __init__(self, *, window: int = 21, min_steps: int = 5, restart_periods: int = 50) -> None:
+        self.steps: collections.deque = collections.deque(maxlen=window)
+        self.min_steps, self.restart_periods = min_steps, restart_periods
+        self.last_stamp: int | None = None
+        self.missing = 0
+
+    def observe(self, stamp_ns: int) -> int:
+        """Record one stamp (ns); returns how many frames are missing just before it (usually 0)."""
+        if self.last_stamp is not None and stamp_ns <= self.last_stamp:
+            return 0  # a repeat or out of order: nothing to learn
+        previous, self.last_stamp = self.last_stamp, stamp_ns
+        if previous is None:
+            return 0
+        step, period = stamp_ns - previous, self.steady_period()
+        if period is not None and step > self.restart_periods * period:
+            self.steps.clear()
+            return 0
+        missing = round(step / period) - 1 if period is not None and step > 1.5 * period else 0
+        self.steps.append(period if missing else step)  # the gap does not stretch the period
+        self.missing += missing
+        return missing
+
+    def steady_period(self) -> int | None:
+        """The stream's period in ns when its recent steps agree (80 % within 25 % of the median)."""
+        if len(self.steps) < self.min_steps:
+            return None
+        period = sorted(self.steps)[len(self.steps) // 2]
+        steady = sum(abs(step - period) <= 0.25 * period for step in self.steps) >= 0.8 * len(self.steps)
+        return period if steady else None

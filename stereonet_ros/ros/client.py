@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import array
 import contextlib
+import json
 import pathlib
 import threading
 import time
@@ -19,6 +20,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
@@ -41,12 +43,14 @@ class NodeClient:
     outputs: the output topics to subscribe to (reliable, depth 10).
     publish_inputs: create best-effort publishers for the four input topics (publish_pair).
     record_bag: write every received output (while ``recording`` is set) to this mcap bag.
+    status_topic: record the node's ~/status strings (``statuses``) from this topic.
+    diagnostics: record /diagnostics entries of stereonet nodes as (monotonic s, level, message).
     Use as a context manager; it shuts its context down on exit.
     """
 
     def __init__(self, name: str, *, namespace: str = "", outputs: Iterable[str] = tuple(OUTPUT_CLASSES),
                  publish_inputs: bool = False, record_bag: pathlib.Path | None = None,
-                 status_topic: str | None = None) -> None:
+                 status_topic: str | None = None, diagnostics: bool = False) -> None:
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node = rclpy.create_node(name, context=self.context)
@@ -68,6 +72,9 @@ class NodeClient:
             self.node.create_subscription(OUTPUT_CLASSES[topic], prefix + topic, self._store(topic), reliable)
         if status_topic:
             self.node.create_subscription(String, prefix + status_topic, self._store_status, 10)
+        self.diagnostics: list[tuple[float, int, str]] = []
+        if diagnostics:
+            self.node.create_subscription(DiagnosticArray, "/diagnostics", self._store_diagnostics, 50)
         self.publishers = {}
         if publish_inputs:
             best_effort = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
@@ -93,6 +100,16 @@ class NodeClient:
     def _store_status(self, msg: String) -> None:
         with self.lock:
             self.statuses.append(msg.data)
+
+    def _store_diagnostics(self, msg: DiagnosticArray) -> None:
+        with self.lock:
+            self.diagnostics.extend((time.monotonic(), status.level[0], status.message) for status in msg.status
+                                    if status.name.startswith("stereonet_node"))
+
+    def latest_status(self) -> dict | None:
+        """The last ~/status received, parsed, or None."""
+        with self.lock:
+            return json.loads(self.statuses[-1]) if self.statuses else None
 
     def messages(self, topic: str = "disparity") -> list:
         with self.lock:

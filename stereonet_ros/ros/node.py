@@ -51,11 +51,13 @@ from stereonet_ros.pipeline.parameters import (
     predictor_from_params,
 )
 from stereonet_ros.pipeline.resources import fastdds_profile
-from stereonet_ros.pipeline.sync import StereoSynchronizer
+from stereonet_ros.pipeline.sync import StampGaps, StereoSynchronizer
+from stereonet_ros.ros.qos import InputSubscription
 
 ERROR_THROTTLE_S = 2.0
 INFO_WAIT_S = 0.1
 DIAGNOSTICS_PERIOD_S = 1.0  # diagnostic_updater's default rate
+QOS_REFRESH_S = 0.5  # qos_reliability auto: how often the input topics' publishers are looked at
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -143,6 +145,7 @@ class StereoNetNode(Node):
 
         slop_ns = int(self.params["slop"] * 1e9) if self.params["sync"] == "approximate" else 0
         self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=self.params["queue_size"])
+        self.stamp_gaps = {side: StampGaps() for side in ("left", "right")}
 
         self._mailbox_lock = threading.Condition()
         self._mailbox = None
@@ -187,19 +190,23 @@ class StereoNetNode(Node):
                                f"weights={p['weights']!r})") from error
 
     def _create_interfaces(self) -> None:
-        reliability = (ReliabilityPolicy.RELIABLE if self.params["qos_reliability"] == "reliable"
-                       else ReliabilityPolicy.BEST_EFFORT)
-        qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.params["qos_depth"], reliability=reliability)
+        reliability = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT,
+                       "auto": None}[self.params["qos_reliability"]]
         compressed = self.params["image_transport"] == "compressed"
+        # image_transport's naming: the compressed stream of image_rect is image_rect/compressed.
         suffix = "/compressed" if compressed else ""
         self._image_topics = {side: self.resolve_topic_name(f"{side}/image_rect{suffix}") for side in ("left", "right")}
         self._info_topics = ", ".join(self.resolve_topic_name(f"{side}/camera_info") for side in ("left", "right"))
+        self.inputs: dict[str, InputSubscription] = {}
         for side in ("left", "right"):
-            # image_transport's naming: the compressed stream of image_rect is image_rect/compressed.
-            self.create_subscription(CompressedImage if compressed else Image,
-                                     f"{side}/image_rect" + ("/compressed" if compressed else ""),
-                                     self._image_callback(side), qos_in)
-            self.create_subscription(CameraInfo, f"{side}/camera_info", self._info_callback(side), qos_in)
+            for key, kind, topic, callback in ((side, CompressedImage if compressed else Image,
+                                                f"{side}/image_rect{suffix}", self._image_callback(side)),
+                                               (f"{side}/camera_info", CameraInfo, f"{side}/camera_info",
+                                                self._info_callback(side))):
+                self.inputs[key] = InputSubscription(self, kind, topic, callback, depth=self.params["qos_depth"],
+                                                     reliability=reliability, on_change=self._qos_chosen)
+        if reliability is None:
+            self.create_timer(QOS_REFRESH_S, self._refresh_input_qos)
         # Outputs are reliable: a reliable publisher serves reliable and best-effort subscribers.
         qos_out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.params["qos_depth"],
                              reliability=ReliabilityPolicy.RELIABLE)
@@ -211,6 +218,17 @@ class StereoNetNode(Node):
         self.pub_status = self.create_publisher(String, "~/status", 10)
         # Absolute, as diagnostic_updater publishes: aggregators and rqt_robot_monitor listen there.
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def _qos_chosen(self, topic: str, text: str) -> None:
+        self.get_logger().info(f"{topic}: {text}")
+
+    def _refresh_input_qos(self) -> None:
+        for subscription in self.inputs.values():
+            subscription.refresh()
+
+    def input_qos(self) -> dict[str, str]:
+        """Input topic -> the QoS its subscription uses now (see ros/qos.py)."""
+        return {subscription.resolved_topic: subscription.describe() for subscription in self.inputs.values()}
 
     def _on_set_parameters(self, parameters):
         """Checks synchronously what is cheap to check and refuses with the reason; a model change
@@ -277,8 +295,15 @@ class StereoNetNode(Node):
     # ---- executor thread: pairing only ---------------------------------------------------------
     def _image_callback(self, side: str):
         def callback(msg) -> None:
+            stamp = stamp_to_ns(msg.header.stamp)
             self.stats.received[side] += 1
-            self._offer(self.sync.add_image(side, stamp_to_ns(msg.header.stamp), msg))
+            self.health.received(side, missing_before=self.stamp_gaps[side].observe(stamp))
+            unmatched = dict(self.sync.unmatched)
+            frame = self.sync.add_image(side, stamp, msg)
+            for other, count in self.sync.unmatched.items():
+                if count > unmatched[other]:
+                    self.health.unpaired(other, count - unmatched[other])
+            self._offer(frame)
         return callback
 
     def _info_callback(self, side: str):
@@ -418,15 +443,22 @@ class StereoNetNode(Node):
             self.get_logger().error(message)
 
     def status(self) -> dict[str, Any]:
+        """The ~/status JSON. unmatched: images dropped without a partner, per side; missing: frames
+        that gaps in each side's stamps show never arrived; input_qos: each input's subscription."""
         return {**self.stats.summary(), "unmatched_images": self.sync.unmatched_images,
+                "unmatched": dict(self.sync.unmatched),
+                "missing": {side: gaps.missing for side, gaps in self.stamp_gaps.items()},
+                "input_qos": self.input_qos(),
                 "variant": self.predictor.config.variant_name, "device": str(self.predictor.device),
                 "precision": self.predictor.precision}
 
     def _publish_diagnostics(self) -> None:
+        qos = {side: self.inputs[side].describe() for side in ("left", "right")}
         report = self.health.report({"variant": self.predictor.config.variant_name,
                                      "device": str(self.predictor.device), "precision": self.predictor.precision,
                                      "frames published": str(self.stats.frames),
-                                     "unmatched images": str(self.sync.unmatched_images)})
+                                     "unmatched images": str(self.sync.unmatched_images),
+                                     **{f"input QoS {side}": text for side, text in qos.items()}}, input_qos=qos)
         status = DiagnosticStatus(level=bytes([report.level]), message=report.message,
                                   name=f"stereonet_node: {self.get_fully_qualified_name()}",
                                   hardware_id=str(self.predictor.device),

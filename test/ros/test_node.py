@@ -321,7 +321,12 @@ def test_a_publisher_that_comes_back_and_a_subscriber_that_leaves(rig_factory):
     assert rig.out.wait_for(2)
     for subscription in rig.out.subscriptions:
         rig.peer.destroy_subscription(subscription)
-    assert wait_until(lambda: rig.node.pub_disparity.get_subscription_count() == 0)
+    # Every output's subscriber must be gone from the node's view, not only disparity's: the node
+    # computes a frame while any output has a subscriber (this waited on disparity alone and flaked
+    # when the depth subscriptions' departure was discovered later).
+    outputs = (rig.node.pub_disparity, rig.node.pub_depth, rig.node.pub_depth_info, rig.node.pub_confidence,
+               rig.node.pub_points)
+    assert wait_until(lambda: all(publisher.get_subscription_count() == 0 for publisher in outputs))
     frames = rig.node.status()["frames"]
     rig.send(98_200_000_000)
     assert wait_until(lambda: rig.node.status()["skipped_no_subscriber"] >= 1)
@@ -626,3 +631,42 @@ def test_sigterm_shuts_down_cleanly(tmp_path, checkpoint, when):
     assert "Traceback" not in output, output
     # Unless the environment names one, the node uses the shipped large shared-memory profile.
     assert "Fast DDS profile: " in output and "fastdds_large_shm.xml" in output, output
+
+
+def test_auto_qos_follows_the_publishers_and_a_driver_that_restarts_with_other_qos(rig_factory):
+    """qos_reliability auto: reliable while every publisher offers reliable; a driver that comes
+    back best effort (or a second, best-effort publisher) makes the node re-subscribe best effort,
+    and pairs keep flowing; the choice is in ~/status."""
+    from ros_helpers import BEST_EFFORT
+    rig = rig_factory(qos_reliability="auto")
+    assert wait_until(lambda: set(rig.node.input_qos().values()) == {"reliable (auto)"}), rig.node.input_qos()
+    rig.send(99_000_000_000)
+    assert rig.out.wait_for(1)
+    kinds = {"left/image_rect": Image, "right/image_rect": Image, "left/camera_info": CameraInfo,
+             "right/camera_info": CameraInfo}
+    for name in list(rig.pubs):
+        rig.peer.destroy_publisher(rig.pubs[name])
+    rig.pubs = {name: rig.peer.create_publisher(kind, name, BEST_EFFORT) for name, kind in kinds.items()}
+    assert wait_until(lambda: set(rig.node.input_qos().values()) == {"best_effort (auto)"}), rig.node.input_qos()
+    assert wait_until(lambda: all(p.get_subscription_count() for p in rig.pubs.values()))
+    time.sleep(0.5)  # best effort: the data endpoints match a little after the graph shows them
+    rig.send(99_100_000_000)
+    assert rig.out.wait_for(2)
+    assert rig.node.status()["input_qos"]["/left/image_rect"] == "best_effort (auto)"
+    # Back to one reliable publisher per topic: reliable again.
+    for name in list(rig.pubs):
+        rig.peer.destroy_publisher(rig.pubs[name])
+    rig.pubs = {name: rig.peer.create_publisher(kind, name, RELIABLE) for name, kind in kinds.items()}
+    assert wait_until(lambda: set(rig.node.input_qos().values()) == {"reliable (auto)"}), rig.node.input_qos()
+    # One best-effort publisher beside a reliable one: best effort, or it would never hear that one.
+    extra = rig.peer.create_publisher(Image, "left/image_rect", BEST_EFFORT)
+    assert wait_until(lambda: rig.node.input_qos()["/left/image_rect"] == "best_effort (auto)")
+    assert rig.node.input_qos()["/right/image_rect"] == "reliable (auto)"
+    rig.peer.destroy_publisher(extra)
+
+
+def test_fixed_qos_is_kept_whatever_the_publishers_offer(rig_factory):
+    rig = rig_factory(qos_reliability="best_effort")
+    assert set(rig.node.input_qos().values()) == {"best_effort"}
+    time.sleep(1.0)  # several refresh periods: nothing changes
+    assert set(rig.node.input_qos().values()) == {"best_effort"}

@@ -61,3 +61,45 @@ def test_no_input_and_no_subscriber_are_ok():
     health.record("pair")
     health.record("unwatched")
     assert health.report().level == OK and "nobody subscribes" in health.report().message
+
+
+def test_images_lost_on_one_side_warn_with_the_side_the_qos_and_the_fix():
+    """More than 10 % of one side's images lost in the window: WARN naming that side, its input QoS
+    and the two fixes; under 10 % stays OK. Loss is told from stamp gaps on that side or from the
+    other side's images left without a partner, whichever shows more (both are lower bounds)."""
+    health, clock = monitor()
+    for index in range(20):
+        health.received("left")
+        if index % 4:  # every fourth right image lost: the left one waits for it in vain
+            health.received("right")
+            health.record("pair")
+            health.published(0.1)
+        else:
+            health.unpaired("left", 1)
+        clock.now += 0.2
+    report = health.report(input_qos={"left": "best_effort (auto)", "right": "best_effort (auto)"})
+    assert report.level == WARN, report
+    assert "right: 5 of 20 (input QoS best_effort (auto))" in report.message and "left:" not in report.message
+    assert "publish reliable" in report.message and "FASTRTPS_DEFAULT_PROFILES_FILE=" in report.message
+    assert report.values["right images lost"] == "5" and report.values["left images lost"] == "0"
+    clock.now += 10  # the window has passed: nothing lost lately
+    for _ in range(20):
+        health.received("left", missing_before=0)
+        health.received("right")
+        health.record("pair")
+        health.published(0.1)
+        clock.now += 0.2
+    health.received("left", missing_before=1)  # one of 21: under 10 %
+    assert health.report().level == OK
+
+
+def test_frames_missing_on_both_sides_show_in_stamp_gaps():
+    health, clock = monitor()
+    for index in range(10):
+        for side in ("left", "right"):
+            health.received(side, missing_before=1 if index % 3 == 0 else 0)
+        health.record("pair")
+        health.published(0.1)
+        clock.now += 0.3
+    report = health.report()
+    assert report.level == WARN and "left: 4 of 14" in report.message and "right: 4 of 14" in report.message

@@ -1,6 +1,6 @@
 import pytest
 
-from stereonet_ros.pipeline.sync import StereoSynchronizer
+from stereonet_ros.pipeline.sync import StampGaps, StereoSynchronizer
 
 S = 1_000_000_000
 
@@ -84,3 +84,41 @@ def test_bad_arguments():
         StereoSynchronizer(queue_size=0)
     with pytest.raises(ValueError, match="side"):
         StereoSynchronizer().add_image("middle", 0, None)
+
+
+def test_unmatched_images_are_counted_per_side():
+    """A lost right image leaves its left partner unmatched: the count names the side left over."""
+    sync = StereoSynchronizer()
+    sync.add_info("left", S // 2, "li")  # infos latched (their stamps match no image)
+    sync.add_info("right", S // 2, "ri")
+    for index in range(6):
+        sync.add_image("left", index * S, f"l{index}")
+        if index not in (1, 2):  # right images 1 and 2 lost in transport
+            assert sync.add_image("right", index * S, f"r{index}") is not None
+    assert sync.unmatched == {"left": 2, "right": 0} and sync.unmatched_images == 2
+    sync.add_image("right", 7 * S, "r7")
+    sync.add_image("right", 8 * S, "r8")
+    sync.add_image("left", 8 * S, "l8")  # pairs with r8; r7 can never pair now
+    assert sync.unmatched == {"left": 2, "right": 1}
+
+
+def test_stamp_gaps_count_frames_missing_from_a_steady_stream():
+    gaps = StampGaps()
+    period = S // 30
+    stamps = [index * period for index in range(40) if index not in (12, 20, 21, 22)]
+    found = {stamp: gaps.observe(stamp) for stamp in stamps}
+    assert found[13 * period] == 1 and found[23 * period] == 3 and gaps.missing == 4
+    assert gaps.observe(5 * period) == 0 and gaps.observe(39 * period) == 0  # old and repeated stamps
+    # A restarted driver (a jump of minutes) is not counted as thousands of lost frames.
+    assert gaps.observe(39 * period + 600 * S) == 0 and gaps.missing == 4
+
+
+def test_stamp_gaps_count_nothing_before_the_period_is_known_or_when_irregular():
+    gaps = StampGaps()
+    assert [gaps.observe(stamp) for stamp in (0, S, 5 * S)] == [0, 0, 0]  # two steps: no period yet
+    irregular = StampGaps()
+    stamp = 0
+    for step in (1, 3, 1, 4, 1, 5, 2, 6, 1, 9, 1, 7):
+        stamp += step * S // 10
+        assert irregular.observe(stamp) == 0
+    assert irregular.missing == 0 and irregular.steady_period() is None

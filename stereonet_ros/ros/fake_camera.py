@@ -1,0 +1,85 @@
+"""`stereonet_fake_camera`: a stand-in for a stereo camera driver.
+
+It publishes as one does (camera_info for both sides, then the left and the right image back to
+back, all stamped alike) at a fixed rate, with the QoS it is given and the Fast DDS settings of its
+own process, and prints how many pairs it sent. Run it as its own process beside the node to see
+what arrives (the delivery bench and tests do):
+
+    stereonet_fake_camera --size 640x480 --count 30 --rate 2 --reliability reliable
+"""
+
+from __future__ import annotations
+
+import argparse
+import array
+import sys
+import time
+
+import numpy as np
+import rclpy
+import rclpy.duration
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CameraInfo, Image
+
+from stereonet_ros.ros.client import camera_info_message
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stereonet_fake_camera", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--size", default="640x480", help="WxH of the rgb8 images")
+    parser.add_argument("--count", type=int, default=30, help="pairs to send")
+    parser.add_argument("--rate", type=float, default=2.0, help="pairs per second")
+    parser.add_argument("--reliability", choices=("reliable", "best_effort"), default="reliable")
+    parser.add_argument("--wait-subscribers", type=float, default=20.0,
+                        help="seconds to wait for a subscriber on every topic before sending")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    width, height = (int(v) for v in args.size.split("x"))
+    reliability = ReliabilityPolicy.RELIABLE if args.reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    # A driver's usual QoS: keep last, a short history.
+    qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=reliability)
+    rclpy.init()
+    node = rclpy.create_node("fake_stereo_driver")
+    publishers = {name: node.create_publisher(kind, name, qos) for name, kind in
+                  (("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo),
+                   ("left/image_rect", Image), ("right/image_rect", Image))}
+    deadline = time.monotonic() + args.wait_subscribers
+    while not all(p.get_subscription_count() for p in publishers.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if not all(p.get_subscription_count() for p in publishers.values()):
+        print(f"stereonet_fake_camera: no subscriber on every input topic after {args.wait_subscribers:g} s",
+              file=sys.stderr, flush=True)
+        return 1
+    time.sleep(1.0)  # the data endpoints finish matching after the graph shows the subscription
+    rng = np.random.default_rng(0)
+    views = {side: rng.integers(0, 256, height * width * 3, dtype=np.uint8).tobytes() for side in ("left", "right")}
+    start_ns = time.time_ns()
+    for index in range(args.count):
+        stamp = start_ns + int(index * 1e9 / args.rate)
+        for side, cx in (("left", width / 2), ("right", width / 2 - 4)):
+            publishers[f"{side}/camera_info"].publish(camera_info_message(
+                stamp, "left_optical", width=width, height=height, fx=500.0, cx=cx, cy=height / 2,
+                tx=0.0 if side == "left" else -500.0 * 0.1))
+        for side in ("left", "right"):
+            msg = Image(height=height, width=width, encoding="rgb8", step=width * 3, data=array.array("B", views[side]))
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            msg.header.frame_id = "left_optical"
+            publishers[f"{side}/image_rect"].publish(msg)
+        time.sleep(max(0.0, start_ns / 1e9 + (index + 1) / args.rate - time.time()))
+    if reliability == ReliabilityPolicy.RELIABLE:  # stay until every sample is acknowledged
+        for publisher in publishers.values():
+            publisher.wait_for_all_acked(rclpy.duration.Duration(seconds=20))
+    else:
+        time.sleep(1.0)  # let the last best-effort samples go before the process ends
+    print(f"sent {args.count}", flush=True)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
