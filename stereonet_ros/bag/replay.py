@@ -252,14 +252,12 @@ class _Replayer:
     """One bag's frames: pairing, batching, inference and writing, counted in the Summary."""
 
     def __init__(self, writer, stereo: StereoTopics, predictor: StereoPredictor, params: dict, batch_size: int,
-                 summary: Summary, progress) -> None:
+                 summary: Summary, progress, sync: StereoSynchronizer) -> None:
         self.writer, self.stereo, self.params, self.summary, self.progress = writer, stereo, params, summary, progress
         self.factory = MessageFactory()
         self.pipeline = StereoPipeline(predictor)
         self.batch_size = batch_size
-        slop_ns = int(params["slop"] * 1e9) if params["sync"] == "approximate" else 0
-        self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=params["queue_size"],
-                                       require_info=stereo.left_info is not None)
+        self.sync = sync
         topics = {**OUTPUT_TOPICS, **(dict([POINTS_TOPIC]) if params["publish_points"] else {})}
         self.outputs = {name: writer.add_connection(stereo.output(name), msgtype, typestore=self.factory.typestore)
                         for name, msgtype in topics.items()}
@@ -301,7 +299,6 @@ class _Replayer:
         self.progress.update(len(pending))
 
     def finish(self) -> None:
-        self.offer(self.sync.flush_waiting())
         if self.sync.waiting_for_info:
             self.summary.note(self.summary.skipped, "missing_camera_info", "an image pair never got a CameraInfo on "
                               + ", ".join(self.sync.missing_info_sides()))
@@ -315,31 +312,65 @@ class _Replayer:
             self.summary.skipped["unmatched_images"] = unmatched
 
 
+class BagFrames:
+    """A bag's stereo frames in bag order, paired by the parameters' sync rule, as the replay reads
+    them (``stereonet_adapt`` reads bags through this too). A message that cannot be deserialised
+    costs its pair, noted in ``summary``; the pair still waiting for its CameraInfo at the end is
+    flushed. ``on_message(connection, bag_time_ns, raw)`` sees every input message first."""
+
+    def __init__(self, reader, stereo: StereoTopics, params: dict, summary: Summary, *, on_message=None) -> None:
+        self.reader, self.stereo, self.summary, self.on_message = reader, stereo, summary, on_message
+        slop_ns = int(params["slop"] * 1e9) if params["sync"] == "approximate" else 0
+        self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=params["queue_size"],
+                                       require_info=stereo.left_info is not None)
+        self.roles = {stereo.left_image: ("image", "left"), stereo.right_image: ("image", "right"),
+                      stereo.left_info: ("info", "left"), stereo.right_info: ("info", "right")}
+        self.connections = [c for c in reader.connections if c.topic in self.roles]
+
+    @property
+    def left_images(self) -> int:
+        """Left images the bag's index lists (the frames to expect, before pairing)."""
+        return sum(c.msgcount for c in self.connections if c.topic == self.stereo.left_image)
+
+    def __iter__(self) -> Iterator:
+        for connection, timestamp, raw in self.reader.messages(connections=self.connections):
+            if self.on_message is not None:
+                self.on_message(connection, timestamp, raw)
+            try:
+                msg, stamp = decode_message(self.reader, raw, connection.msgtype)
+            except MessageDecodeError as error:
+                # One damaged message costs its pair, not the recording: the pairs around it go on.
+                self.summary.note(self.summary.skipped, "undecodable_message", f"{connection.topic} at bag time "
+                                  f"{timestamp} ns: {error}")
+                continue
+            kind, side = self.roles[connection.topic]
+            frame = self.sync.add_image(side, stamp, msg) if kind == "image" else self.sync.add_info(side, stamp, msg)
+            if frame is not None:
+                yield frame
+        frame = self.sync.flush_waiting()
+        if frame is not None:
+            yield frame
+
+
 def _replay(reader, writer, stereo: StereoTopics, predictor, params, args, summary: Summary) -> None:
     batch_size = args.batch_size or (4 if predictor.device.type == "cuda" else 1)
-    roles = {stereo.left_image: ("image", "left"), stereo.right_image: ("image", "right"),
-             stereo.left_info: ("info", "left"), stereo.right_info: ("info", "right")}
-    inputs = [c for c in reader.connections if c.topic in roles]
-    copies = {c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest,
-                                          serialization_format="cdr") for c in inputs if args.copy_inputs}
-    total = sum(c.msgcount for c in inputs if c.topic == stereo.left_image)
+    copies = {}
+
+    def copy_input(connection, timestamp: int, raw: bytes) -> None:
+        if connection.id in copies:
+            writer.write(copies[connection.id], timestamp, raw)
+
+    frames = BagFrames(reader, stereo, params, summary, on_message=copy_input)
+    if args.copy_inputs:
+        copies.update({c.id: writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data, rihs01=c.digest,
+                                                   serialization_format="cdr") for c in frames.connections})
     # tqdm draws only on a terminal (disable=None) and never with --no-progress.
-    with tqdm.tqdm(total=total, unit="frame", disable=True if args.no_progress else None, leave=False) as progress:
-        replayer = _Replayer(writer, stereo, predictor, params, batch_size, summary, progress)
+    with tqdm.tqdm(total=frames.left_images, unit="frame", disable=True if args.no_progress else None,
+                   leave=False) as progress:
+        replayer = _Replayer(writer, stereo, predictor, params, batch_size, summary, progress, frames.sync)
         try:
-            for connection, timestamp, raw in reader.messages(connections=inputs):
-                if connection.id in copies:
-                    writer.write(copies[connection.id], timestamp, raw)
-                try:
-                    msg, stamp = decode_message(reader, raw, connection.msgtype)
-                except MessageDecodeError as error:
-                    # One damaged message costs its pair, not the recording: the pairs around it go on.
-                    summary.note(summary.skipped, "undecodable_message", f"{connection.topic} at bag time "
-                                 f"{timestamp} ns: {error}")
-                    continue
-                kind, side = roles[connection.topic]
-                sync = replayer.sync
-                replayer.offer(sync.add_image(side, stamp, msg) if kind == "image" else sync.add_info(side, stamp, msg))
+            for frame in frames:
+                replayer.offer(frame)
         except Interrupted:
             replayer.run_batch()  # what was decoded before the signal is finished and kept
             raise

@@ -20,6 +20,9 @@ and evaluator, so Scene Flow's 35,000 pairs cost a file list, not 100 GB of memo
 * Sequences without ground truth: every ``left/`` folder below the root with a ``right/`` beside it
   holding the same file names (``<source>/<sequence>/{left,right}/NNNNNN.png``); disparity all NaN.
   A sequence's frames are alike, so :func:`scene_of` names the sequence, for splits by scene.
+* Frame folders (DrivingStereo as ``../shared/data/adapt`` holds it): each folder under the root
+  with left.(png|jpg) and right.(png|jpg), and disparity.png (uint16: d = value / 256; 8-bit: d =
+  value; 0 = unknown) where there is ground truth.
 """
 
 from __future__ import annotations
@@ -310,6 +313,29 @@ def read_sequence_pairs(root: pathlib.Path):
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp")
 
 
+def read_frame_folders(root: pathlib.Path):
+    """Each folder under ``root`` (sorted) holding a left and a right image; disparity.png optional."""
+    root = pathlib.Path(root)
+    for folder in sorted(p for p in [root, *root.rglob("*")] if p.is_dir()):
+        views = [next((path for suffix in IMAGE_SUFFIXES if (path := folder / f"{side}{suffix}").is_file()), None)
+                 for side in ("left", "right")]
+        if all(views):
+            name = f"frames/{folder.relative_to(root).as_posix()}" if folder != root else f"frames/{root.name}"
+            yield SampleFile(name, functools.partial(_load_frame_folder, name, *views, folder / "disparity.png"))
+
+
+def _load_frame_folder(name: str, left_path: pathlib.Path, right_path: pathlib.Path,
+                       disparity_path: pathlib.Path) -> StereoSample:
+    sample = _load_unlabelled(name, left_path, right_path)
+    if disparity_path.is_file():
+        raw = cv2.imread(str(disparity_path), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.shape != sample.left.shape[:2]:
+            raise ValueError(f"{disparity_path}: unreadable, or not the size of the images")
+        sample.disparity = raw.astype(np.float32) / (256.0 if raw.dtype == np.uint16 else 1.0)
+        sample.disparity[raw == 0] = np.nan
+    return sample
+
+
 def scene_of(name: str) -> str:
     """The scene a listed pair belongs to, for splits that keep a scene's pairs together: a
     sequence's frames are one scene (``sequences/kitti/seq_1/000003`` -> ``sequences/kitti/seq_1``);
@@ -327,6 +353,7 @@ READERS = {
     "folder": read_folder,
     "unlabelled": read_unlabelled_pairs,
     "sequences": read_sequence_pairs,
+    "frames": read_frame_folders,
 }
 
 

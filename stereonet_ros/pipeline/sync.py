@@ -169,9 +169,10 @@ class StampGaps:
     rate, so a step between stamps of about n periods means n - 1 frames never arrived. The period
     is the median of the last ``window`` steps; nothing is counted until ``min_steps`` steps have
     been seen, nor while the steps are irregular, nor across a jump of more than ``restart_periods``
-    periods (a driver that restarted, or a bag that looped: the history starts again)."""
+    periods: transport loses a few frames at a time, and a longer silence is a pause (a driver
+    restarting, a camera stalled, a bag looping), after which the history starts again."""
 
-    def __init__(self, *, window: int = 21, min_steps: int = 5, restart_periods: int = 50) -> None:
+    def __init__(self, *, window: int = 21, min_steps: int = 5, restart_periods: int = 5) -> None:
         self.steps: collections.deque = collections.deque(maxlen=window)
         self.min_steps, self.restart_periods = min_steps, restart_periods
         self.last_stamp: int | None = None

@@ -192,3 +192,32 @@ def test_shared_unlabelled_pairs(shared_train):
     assert len(files) == 52  # SOURCES.md: 52 pairs
     sample = next(f for f in files if "eth3d" in f.name).load()
     assert sample.left.shape == sample.right.shape and np.isnan(sample.disparity).all()
+
+
+def test_frame_folders_written_here(tmp_path):
+    image = np.random.default_rng(2).integers(0, 255, (10, 30, 3), dtype=np.uint8)
+    disparity = np.zeros((10, 30), np.uint16)
+    disparity[2:5, 3:9] = 5 * 256 + 128  # 5.5 px
+    for frame, with_truth in (("drive_b", True), ("drive_a", False)):
+        (tmp_path / frame).mkdir()
+        cv2.imwrite(str(tmp_path / frame / "left.jpg"), image)
+        cv2.imwrite(str(tmp_path / frame / "right.png"), image)
+        if with_truth:
+            cv2.imwrite(str(tmp_path / frame / "disparity.png"), disparity)
+    (tmp_path / "no_right").mkdir()
+    cv2.imwrite(str(tmp_path / "no_right" / "left.jpg"), image)
+    files = list(readers.read_frame_folders(tmp_path))
+    assert [f.name for f in files] == ["frames/drive_a", "frames/drive_b"]
+    unlabelled, labelled = (f.load() for f in files)
+    assert np.isnan(unlabelled.disparity).all() and unlabelled.left.shape == (10, 30, 3)
+    assert np.nanmax(labelled.disparity) == 5.5 and np.isfinite(labelled.disparity).sum() == 18
+
+
+def test_shared_adaptation_frames(shared_train):
+    root = shared_train.parent / "adapt" / "drivingstereo"
+    if not root.is_dir():
+        pytest.skip(f"{root} not present")
+    files = list(readers.read_frame_folders(root))
+    assert len(files) == 12  # adapt/README.md: 12 frames
+    sample = files[0].load()
+    assert sample.left.shape == (400, 881, 3) and 0.1 < np.isfinite(sample.disparity).mean() < 0.4

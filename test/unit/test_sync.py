@@ -109,8 +109,8 @@ def test_stamp_gaps_count_frames_missing_from_a_steady_stream():
     found = {stamp: gaps.observe(stamp) for stamp in stamps}
     assert found[13 * period] == 1 and found[23 * period] == 3 and gaps.missing == 4
     assert gaps.observe(5 * period) == 0 and gaps.observe(39 * period) == 0  # old and repeated stamps
-    # A restarted driver (a jump of minutes) is not counted as thousands of lost frames.
-    assert gaps.observe(39 * period + 600 * S) == 0 and gaps.missing == 4
+    # A pause (a driver restarting: here 10 periods of silence) is not counted as lost frames.
+    assert gaps.observe(49 * period) == 0 and gaps.missing == 4
 
 
 def test_stamp_gaps_count_nothing_before_the_period_is_known_or_when_irregular():
