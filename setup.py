@@ -24,6 +24,7 @@ CONSOLE_SCRIPTS = {
     "stereonet_dds_bench": "stereonet_ros.tools.dds_bench:main",
     "stereonet_fake_camera": "stereonet_ros.ros.fake_camera:main",
     "stereonet_delivery_bench": "stereonet_ros.tools.delivery_bench:main",
+    "stereonet_adapt": "stereonet_ros.tools.adapt:main",
 }
 
 

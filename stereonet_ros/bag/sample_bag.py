@@ -3,8 +3,9 @@
 Sources: a folder of pairs and a calibration file (--pairs-dir, --calibration), or, by default,
 the pairs bundled with the package (OAK-D Lite captures, MIT licence).
 
-A folder of pairs holds either NAME_left.png / NAME_right.png files or left/NAME.png and
-right/NAME.png; pairs are taken in name order. The calibration is JSON with fx, cx0 (left),
+A folder of pairs holds NAME_left.png / NAME_right.png files, left/NAME.png and right/NAME.png
+(or .jpg), or one folder per frame with left.jpg and right.jpg (or .png); pairs are taken in name
+order. The calibration is JSON with fx, cx0 (left),
 cx1 (right), cy, baseline_meters and optionally fy, width, height (the OAK-D "stereodemo" format).
 
 Topics, under --namespace (default /stereo): left/image_rect and right/image_rect
@@ -47,16 +48,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+
 def find_pairs(folder: pathlib.Path) -> list[tuple[str, pathlib.Path, pathlib.Path]]:
+    """(name, left, right) in name order, from NAME_left.png / NAME_right.png files, left/ and
+    right/ folders with matching names, or one folder per frame holding left.* and right.*
+    (DrivingStereo's layout in ../shared/data/adapt)."""
     pairs = [(p.name[: -len("_left.png")], p, p.with_name(p.name.replace("_left.png", "_right.png")))
              for p in sorted(folder.glob("*_left.png"))]
     if not pairs and (folder / "left").is_dir():
-        pairs = [(p.stem, p, folder / "right" / p.name) for p in sorted((folder / "left").glob("*.png"))]
+        pairs = [(p.stem, p, folder / "right" / p.name) for p in sorted((folder / "left").iterdir())
+                 if p.suffix.lower() in IMAGE_SUFFIXES]
+    if not pairs:
+        for frame in sorted(p for p in folder.iterdir() if p.is_dir()):
+            left = next((frame / f"left{suffix}" for suffix in IMAGE_SUFFIXES if (frame / f"left{suffix}").is_file()),
+                        None)
+            if left is not None:
+                pairs.append((frame.name, left, left.with_name("right" + left.suffix)))
     missing = [str(right) for _, _, right in pairs if not right.is_file()]
     if missing:
         raise ValueError(f"right images missing for: {', '.join(missing)}")
     if not pairs:
-        raise ValueError(f"no pairs in {folder} (expected NAME_left.png/NAME_right.png or left/, right/ folders)")
+        raise ValueError(f"no pairs in {folder} (expected NAME_left.png/NAME_right.png, left/ and right/ folders, or "
+                         "one folder per frame with left.* and right.*)")
     return pairs
 
 

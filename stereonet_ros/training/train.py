@@ -426,7 +426,7 @@ def validate(model: StereoNet, dataset: Dataset, device: torch.device, dtype, ma
         sample = dataset[index]
         left, right, target = pad_batch(sample["left"][None], sample["right"][None], sample["disparity"][None],
                                         model.config.downsample_factor)
-        with _autocast(device, dtype):
+        with autocast_context(device, dtype):
             levels = model(left.to(device), right.to(device))["disparities"]
         target = target.to(device)
         mask = valid_ground_truth(target, max_disparity)
@@ -447,7 +447,8 @@ def make_validation(args, dataset: Dataset) -> Dataset:
     return BenchmarkDataset(list(read_shared_benchmarks(pathlib.Path(args.validate_on))))
 
 
-def _autocast(device: torch.device, dtype):
+def autocast_context(device: torch.device, dtype):
+    """torch.autocast to ``dtype`` on the device's type, or no-op for fp32 (dtype None)."""
     return torch.autocast(device_type=device.type, dtype=dtype) if dtype is not None else contextlib.nullcontext()
 
 
@@ -628,7 +629,7 @@ class Trainer:
         args, device = self.args, self.runtime.device
         set_training_mode(self.model, frozen_batchnorm=batchnorm_frozen_at(args, self.step))
         left, right, target, labelled = self._network_inputs(batch)
-        with _autocast(device, self.dtype):
+        with autocast_context(device, self.dtype):
             output = self.network(left, right)
         loss = hierarchical_loss(output["disparities"], target, max_disparity=self.config.max_disparity,
                                  scale=args.loss_scale)

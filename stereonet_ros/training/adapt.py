@@ -1,0 +1,250 @@
+"""Adaptation to one camera from its own recording, without ground truth: `stereonet_adapt`'s loop.
+
+The frames of the recording get the teacher's labels (data/teacher.py: SGBM's confident pixels);
+the network is fine-tuned on them with the trainer's pieces (the paper's robust loss with c = 0.5
+on the kept pixels, scale and photometric augmentation, random crops, frozen batch norm, AdamW).
+Some frames, spread over the recording, are held back: every evaluation measures on them the
+agreement with the teacher on its confident pixels (EPE, px) and the photometric error of the
+right view warped into the left (mean absolute grey-level difference, 0..255). The weights with
+the best held-back agreement are kept; adaptation stops at the time limit, or when that figure has
+not improved for ``patience`` evaluations, or on Ctrl-C (the best so far is kept).
+
+Fed by a list of pairs, it knows no bags: tools/adapt.py reads the recording. No ground truth is
+read here, ever.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import hashlib
+import os
+import pathlib
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from stereonet_ros.core.loss import hierarchical_loss, valid_ground_truth, warp_right_to_left
+from stereonet_ros.core.model import StereoNet, upsample_disparity
+from stereonet_ros.core.predictor import resolve_precision
+from stereonet_ros.data.datasets import MixedStereo
+from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
+from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teacher_labels
+from stereonet_ros.training.train import autocast_context, pad_batch, random_crop, set_training_mode
+
+STATE_FORMAT = "stereonet_ros.adapt_state"
+MIN_FRAMES = 4
+
+
+class AdaptationError(ValueError):
+    """Inputs the adaptation cannot use (too few frames, a state file of another run)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptationSettings:
+    """minutes: wall-clock budget of this call; max_steps: 0 = no step limit; crop: (H, W) of the
+    training crops, shrunk to fit small frames; lr: AdamW learning rate; loss_scale: the robust
+    loss's c in px; scale_range: random rescaling of a frame (disparities scale with it);
+    evaluate_every: steps between held-back evaluations; patience: evaluations without a better
+    held-back figure before stopping; hold_out_every: one frame in this many is held back."""
+
+    minutes: float = 10.0
+    max_steps: int = 0
+    crop: tuple[int, int] = (128, 320)
+    lr: float = 1e-4
+    loss_scale: float = 0.5
+    scale_range: tuple[float, float] = (0.8, 1.25)
+    evaluate_every: int = 50
+    patience: int = 6
+    hold_out_every: int = 4
+    seed: int = 0
+    precision: str = "auto"
+    teacher: TeacherSettings = TeacherSettings()
+
+
+@dataclasses.dataclass
+class AdaptationResult:
+    before: dict[str, float]
+    after: dict[str, float]
+    best_step: int
+    steps: int
+    minutes: float  # wall-clock minutes of training, over every resumed call
+    stopped: str  # why it ended: time limit, step limit, no improvement, interrupted
+    history: list[dict]
+
+
+def split_frames(count: int, *, every: int) -> tuple[list[int], list[int]]:
+    """Indices (training, held back) of ``count`` frames: one in ``every``, from the middle of each
+    block, so the held-back frames are spread over the recording and are not its last ones."""
+    if count < MIN_FRAMES:
+        raise AdaptationError(f"{count} usable stereo pairs found; adaptation needs at least {MIN_FRAMES}")
+    held = [index for index in range(count) if index % every == every // 2] or [count // 2]
+    return [index for index in range(count) if index not in held], held
+
+
+def frames_fingerprint(pairs: list[tuple[str, np.ndarray, np.ndarray]]) -> str:
+    digest = hashlib.sha256()
+    for name, left, right in pairs:
+        digest.update(name.encode())
+        digest.update(np.ascontiguousarray(left[::7, ::7]).tobytes())
+        digest.update(np.ascontiguousarray(right[::7, ::7]).tobytes())
+    return digest.hexdigest()
+
+
+class Adaptation:
+    """One adaptation run of ``model`` on ``pairs`` ((name, left, right) with (H, W, 3) RGB uint8
+    views), resumable from ``state_path`` (written at every evaluation, atomically)."""
+
+    def __init__(self, model: StereoNet, pairs: list[tuple[str, np.ndarray, np.ndarray]], settings: AdaptationSettings,
+                 *, cache: TeacherCache | None = None, state_path: pathlib.Path | None = None,
+                 device: torch.device = torch.device("cpu")) -> None:
+        self.model, self.settings, self.device, self.state_path = model.to(device), settings, device, state_path
+        self.training_indices, self.held_indices = split_frames(len(pairs), every=settings.hold_out_every)
+        self.names = [name for name, _, _ in pairs]
+        self.fingerprint = frames_fingerprint(pairs)
+        self.cache = cache or TeacherCache(settings=settings.teacher)
+        files = with_teacher_labels([SampleFile(name, functools.partial(StereoSample, name=name, left=left, right=right,
+                                                                        disparity=np.zeros(left.shape[:2], np.float32)))
+                                     for name, left, right in pairs], self.cache)
+        labelled = BenchmarkDataset(files, cache=True)
+        self.held = [labelled[index] for index in self.held_indices]
+        crop = self._crop(pairs[0][1].shape[:2])
+        self.crop = f"{crop[0]}x{crop[1]}"
+        training = BenchmarkDataset([files[index] for index in self.training_indices], cache=True)
+        self.samples = MixedStereo(real=training, synthetic=None, real_fraction=1.0, seed=settings.seed,
+                                   scale_range=settings.scale_range, min_size=crop)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=settings.lr)
+        self.dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[
+            resolve_precision(settings.precision, device)]
+        self.crop_generator = torch.Generator().manual_seed(settings.seed)
+        self.step, self.elapsed_s, self.history = 0, 0.0, []
+        self.best_state, self.best_figure, self.best_step, self.before = None, float("inf"), 0, None
+
+    def _crop(self, size: tuple[int, int]) -> tuple[int, int]:
+        factor = self.model.config.downsample_factor
+        height, width = (min(want, have) // factor * factor for want, have in zip(self.settings.crop, size))
+        if width <= self.model.config.max_disparity // 2 or height < 2 * factor:
+            raise AdaptationError(f"frames of {size[1]}x{size[0]} are too small to adapt on")
+        return height, width
+
+    @torch.no_grad()
+    def evaluate(self) -> dict[str, float]:
+        """Held-back figures of the current weights: teacher_epe_px and teacher_bad2 (% of the
+        teacher's confident pixels more than 2 px off), photometric_error (0..255 grey levels)."""
+        self.model.eval()
+        absolute, photometric, kept = [], [], 0
+        for sample in self.held:
+            left, right, target = pad_batch(sample["left"][None], sample["right"][None], sample["disparity"][None],
+                                            self.model.config.downsample_factor)
+            left, right, target = left.to(self.device), right.to(self.device), target.to(self.device)
+            with autocast_context(self.device, self.dtype):
+                disparity = self.model(left, right)["disparities"][-1].float()
+            disparity = upsample_disparity(disparity, tuple(target.shape[-2:]))
+            mask = valid_ground_truth(target, self.model.config.max_disparity)
+            absolute.append((disparity - target).abs()[mask])
+            kept += int(mask.sum())
+            warped, inside = warp_right_to_left((right + 1) / 2, disparity)
+            difference = ((left + 1) / 2 - warped).abs().mean(1, keepdim=True) * 255
+            photometric.append(difference[inside > 0.5])
+        errors = torch.cat(absolute)
+        return {"teacher_epe_px": float(errors.mean()), "teacher_bad2": float((errors > 2).float().mean() * 100),
+                "photometric_error": float(torch.cat(photometric).mean()), "teacher_pixels": kept}
+
+    def train_step(self) -> float:
+        set_training_mode(self.model, frozen_batchnorm=True)
+        sample = self.samples[self.step]
+        batch = random_crop({key: value[None] if torch.is_tensor(value) and value.dim() >= 1 else value
+                             for key, value in sample.items()}, self.crop, self.crop_generator)
+        left, right, target = (t.to(self.device) for t in pad_batch(batch["left"], batch["right"], batch["disparity"],
+                                                                    self.model.config.downsample_factor))
+        with autocast_context(self.device, self.dtype):
+            output = self.model(left, right)
+        loss = hierarchical_loss(output["disparities"], target, max_disparity=self.model.config.max_disparity,
+                                 scale=self.settings.loss_scale)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.step += 1
+        return float(loss.detach())
+
+    def run(self, *, on_progress: Callable[[int, dict | None], None] = lambda step, figures: None,
+            resume: bool = True) -> AdaptationResult:
+        """Adapt until the time or step limit, no improvement, or Ctrl-C; the model ends holding the
+        best held-back weights. ``on_progress(step, figures)`` is called after every step (figures:
+        the evaluation's, on evaluation steps, else None)."""
+        if resume and self.state_path is not None and self.state_path.is_file():
+            self._load_state()
+        if self.before is None:
+            self.before = self.evaluate()
+            self._keep_if_best(self.before)
+        settings, started, stopped = self.settings, time.monotonic(), ""
+        since_best = sum(1 for entry in self.history if entry["step"] > self.best_step)
+        try:
+            while not stopped:
+                self.train_step()
+                figures = None
+                if self.step % settings.evaluate_every == 0:
+                    figures = self.evaluate()
+                    self.history.append({"step": self.step, **figures})
+                    since_best = 0 if self._keep_if_best(figures) else since_best + 1
+                    self._save_state(self.elapsed_s + time.monotonic() - started)
+                on_progress(self.step, figures)
+                if since_best >= settings.patience:
+                    stopped = f"no improvement on the held-back frames for {settings.patience} evaluations"
+                elif settings.max_steps and self.step >= settings.max_steps:
+                    stopped = f"step limit {settings.max_steps}"
+                elif time.monotonic() - started > settings.minutes * 60:
+                    stopped = f"time limit {settings.minutes:g} min"
+        except KeyboardInterrupt:
+            stopped = "interrupted"
+        self.elapsed_s += time.monotonic() - started
+        self.model.load_state_dict(self.best_state)
+        after = self.before if self.best_step == 0 else next(e for e in self.history if e["step"] == self.best_step)
+        self._save_state(self.elapsed_s)
+        return AdaptationResult(before=self.before, after={k: v for k, v in after.items() if k != "step"},
+                                best_step=self.best_step, steps=self.step, minutes=self.elapsed_s / 60,
+                                stopped=stopped, history=list(self.history))
+
+    def _keep_if_best(self, figures: dict[str, float]) -> bool:
+        if figures["teacher_epe_px"] >= self.best_figure:
+            return False
+        self.best_figure, self.best_step = figures["teacher_epe_px"], self.step
+        self.best_state = copy.deepcopy(self.model.state_dict())
+        return True
+
+    def _save_state(self, elapsed_s: float) -> None:
+        if self.state_path is None:
+            return
+        state = {"format": STATE_FORMAT, "fingerprint": self.fingerprint, "config": self.model.config.to_dict(),
+                 "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step,
+                 "best_state": self.best_state, "best_figure": self.best_figure, "best_step": self.best_step,
+                 "before": self.before, "history": self.history, "elapsed_s": elapsed_s,
+                 "crop_rng": self.crop_generator.get_state()}
+        temporary = self.state_path.with_name(self.state_path.name + ".tmp")
+        torch.save(state, temporary)
+        os.replace(temporary, self.state_path)
+
+    def _load_state(self) -> None:
+        state = torch.load(self.state_path, map_location="cpu", weights_only=True)
+        if state.get("format") != STATE_FORMAT:
+            raise AdaptationError(f"{self.state_path} is not a stereonet_adapt state file")
+        if state["fingerprint"] != self.fingerprint or state["config"] != self.model.config.to_dict():
+            raise AdaptationError(f"{self.state_path} belongs to another recording or variant; pass --restart to "
+                                  "start afresh")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.step, self.best_state, self.best_figure = int(state["step"]), state["best_state"], state["best_figure"]
+        self.best_step, self.before, self.history = int(state["best_step"]), state["before"], state["history"]
+        self.elapsed_s = float(state["elapsed_s"])
+        self.crop_generator.set_state(state["crop_rng"])
+
+
+def image_pairs_from_samples(samples: list[StereoSample]) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(name, left, right) of samples, views as (H, W, 3) RGB uint8 (grey is repeated)."""
+    def rgb(image: np.ndarray) -> np.ndarray:
+        return np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image
+    return [(sample.name, rgb(sample.left), rgb(sample.right)) for sample in samples]
+

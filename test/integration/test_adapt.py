@@ -1,0 +1,139 @@
+"""stereonet_adapt on real bags written by rosbags: a recording of generated scenes with a known
+disparity is adapted for a few dozen steps; the held-back figure improves, and so does the error
+against the known disparity (which the adaptation never reads). Bad inputs give their errors and
+leave no output."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from stereonet_ros.bag.io import MessageFactory, bag_writer
+from stereonet_ros.bag.sample_bag import write_bag
+from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from stereonet_ros.core.model import build_stereonet
+from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+from stereonet_ros.pipeline.messages import ImageFields
+from stereonet_ros.tools import adapt
+
+SCENES = [generate_pair(40 + index, SceneConfig(height=96, width=192, max_disparity=40.0, min_surfaces=2,
+                                                max_surfaces=5)) for index in range(8)]
+CALIBRATION = {"fx": 200.0, "fy": 200.0, "cx_left": 96.0, "cx_right": 96.0, "cy": 48.0, "baseline": 0.1}
+
+
+def _write_pairs(folder, scenes):
+    pairs = []
+    for index, scene in enumerate(scenes):
+        for side, view in (("left", scene.left), ("right", scene.right)):
+            (folder / side).mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(folder / side / f"{index:06d}.png"), view[..., ::-1])
+        pairs.append((f"{index:06d}", folder / "left" / f"{index:06d}.png", folder / "right" / f"{index:06d}.png"))
+    return pairs
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    """A tiny starting network, its YAML, and an mcap recording of the eight scenes (bgr8)."""
+    root = tmp_path_factory.mktemp("adapt")
+    torch.manual_seed(0)
+    start = save_checkpoint(root / "start.pt", build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8),
+                            metadata={"data": "test: untrained"})
+    yaml = root / "params.yaml"
+    yaml.write_text(f"/**:\n  ros__parameters:\n    k: 3\n    refinement_levels: 1\n    max_disparity: 63\n"
+                    f"    weights: {start}\n    device: cpu\n    precision: fp32\n    compile: false\n")
+    pairs = _write_pairs(root / "pairs", SCENES)
+    write_bag(root / "bag", pairs, CALIBRATION, frames=len(pairs), colour=True)
+    return root, start, yaml
+
+
+def _known_error(weights, indices) -> float:
+    """EPE against the generator's true disparity on the given scenes (pixels inside the range)."""
+    predictor = StereoPredictor.from_weights(str(weights), k=3, refinement_levels=1, max_disparity=63, device="cpu",
+                                             precision="fp32")
+    errors = []
+    for index in indices:
+        scene = SCENES[index]
+        disparity = predictor.predict(scene.left, scene.right, color_order="rgb").disparity
+        valid = (~scene.occlusion_left) & (scene.disparity_left < 63)
+        valid[:, :40] = False
+        errors.append(np.abs(disparity - scene.disparity_left)[valid].mean())
+    return float(np.mean(errors))
+
+
+def test_adapting_a_recording_improves_held_back_and_true_error_and_resumes(recording, capsys):
+    root, start, yaml = recording
+    output = root / "adapted.pt"
+    common = [str(root / "bag"), "--output", str(output), "--params-file", str(yaml), "--lr", "5e-4",
+              "--evaluate-every", "10", "--patience", "100", "--minutes", "5", "--no-progress", "--threads", "1"]
+    assert adapt.main([*common, "--max-steps", "120"]) == 0
+    metadata = load_checkpoint(output, expected={"k": 3, "refinement_levels": 1}).metadata["adaptation"]
+    assert metadata["frames_used"] == 8 and len(metadata["frames_held_back"]) == 2
+    assert metadata["after"]["teacher_epe_px"] < 0.8 * metadata["before"]["teacher_epe_px"], metadata
+    held = [2, 6]  # one in four, from the middle of each block: the frames the adaptation never trained on
+    assert metadata["frames_held_back"] == sorted(metadata["frames_held_back"]) and metadata["steps"] == 120
+    assert _known_error(output, held) < 0.8 * _known_error(start, held)
+    printed = capsys.readouterr().out
+    assert "EPE vs teacher (px)" in printed and "120 steps" in printed
+    # The same command continues from the saved state.
+    assert adapt.main([*common, "--max-steps", "130"]) == 0
+    resumed = load_checkpoint(output).metadata["adaptation"]
+    assert resumed["steps"] == 130 and resumed["before"] == metadata["before"]
+
+
+def test_a_folder_of_pairs_adapts_without_ros(recording, tmp_path):
+    root, _, yaml = recording
+    output = tmp_path / "folder.pt"
+    assert adapt.main([str(root / "pairs"), "--output", str(output), "--params-file", str(yaml), "--max-steps", "3",
+                       "--evaluate-every", "3", "--no-progress", "--threads", "1"]) == 0
+    assert load_checkpoint(output).metadata["adaptation"]["frames_used"] == 8
+
+
+def test_bad_inputs_give_their_errors_and_leave_no_output(recording, tmp_path, capsys):
+    root, start, yaml = recording
+    output = tmp_path / "never.pt"
+    # Too few frames: a recording of three pairs.
+    write_bag(tmp_path / "short", _write_pairs(tmp_path / "short_pairs", SCENES[:3]), CALIBRATION, frames=3)
+    cases = [
+        ([str(tmp_path / "short"), "--output", str(output), "--params-file", str(yaml)], 2, "3 usable stereo pairs"),
+        ([str(root / "bag"), "--output", str(tmp_path / "missing" / "x.pt"), "--params-file", str(yaml)], 2,
+         "does not exist"),
+        ([str(tmp_path / "nothing_here"), "--output", str(output), "--params-file", str(yaml)], 1, "does not exist"),
+        ([str(tmp_path / "short_pairs" / "left"), "--output", str(output), "--params-file", str(yaml)], 1,
+         "no stereo pairs"),
+    ]
+    variant_yaml = tmp_path / "variant.yaml"
+    variant_yaml.write_text("/**:\n  ros__parameters:\n    k: 3\n    refinement_levels: 2\n")
+    cases.append(([str(root / "bag"), "--output", str(output), "--params-file", str(variant_yaml)], 2,
+                  "no shipped weights"))
+    # A recording without a stereo pair: one camera's images only.
+    factory = MessageFactory()
+    with bag_writer(tmp_path / "mono", "mcap") as writer:
+        connection = writer.add_connection("/camera/image_raw", "sensor_msgs/msg/Image", typestore=factory.typestore)
+        image = SCENES[0].left
+        fields = ImageFields(height=96, width=192, encoding="rgb8", is_bigendian=0, step=192 * 3, data=image.tobytes())
+        writer.write(connection, 1, factory.serialize(factory.image(factory.header(1, "camera"), fields)))
+    cases.append(([str(tmp_path / "mono"), "--output", str(output), "--params-file", str(yaml)], 1,
+                  "no stereo pair to adapt on"))
+    for arguments, code, message in cases:
+        assert adapt.main([*arguments, "--max-steps", "1", "--no-progress"]) == code, arguments
+        assert message in capsys.readouterr().err, arguments
+        assert not output.exists() and not list(tmp_path.glob("*.adapt_state.pt"))
+
+
+def test_sample_bag_tool_reads_one_folder_per_frame(tmp_path):
+    """DrivingStereo's layout (<frame>/left.jpg, right.jpg), as ../shared/data/adapt holds it."""
+    from stereonet_ros.bag.sample_bag import find_pairs
+    for index, scene in enumerate(SCENES[:2]):
+        frame = tmp_path / "frames" / f"drive_{index}"
+        frame.mkdir(parents=True)
+        cv2.imwrite(str(frame / "left.jpg"), scene.left[..., ::-1])
+        cv2.imwrite(str(frame / "right.jpg"), scene.right[..., ::-1])
+    pairs = find_pairs(tmp_path / "frames")
+    assert [name for name, _, _ in pairs] == ["drive_0", "drive_1"]
+    assert write_bag(tmp_path / "bag", pairs, CALIBRATION, frames=2, colour=True) == 2
+    (tmp_path / "frames" / "drive_1" / "right.jpg").unlink()
+    with pytest.raises(ValueError, match="right images missing"):
+        find_pairs(tmp_path / "frames")
