@@ -24,3 +24,6 @@
     publish_points: false   # 'points2' (PointCloud2, organised x, y, z, rgb; NaN invalid) (run time)
     confidence_threshold: 0.0  # confidence below this = invalid in disparity/depth/points; 0 = off (run time)
     image_transport: raw    # raw (Image on left|right/image_rect) | compressed (CompressedImage on .../compressed)
+    rectify: false          # true: inputs are raw (left|right/image_raw + calibrated camera_info), rectified here
+    publish_rectified: false  # with rectify: the rectified views on left|right/image_rect (run time)
+    input_scale: 1.0        # 0.25..1: run the network at this fraction of the resolution; outputs stay full size (run time)

@@ -169,16 +169,17 @@ class StereoTopics:
 
 def resolve_topics(topics: dict[str, str], *, left_image: str | None = None, right_image: str | None = None,
                    left_info: str | None = None, right_info: str | None = None,
-                   infos_optional: bool = False) -> StereoTopics:
+                   infos_optional: bool = False, image_name: str = "image_rect") -> StereoTopics:
     """Pick the four input topics from ``topics`` (name -> message type).
 
     Given names must exist with the right type. Missing ones default to the node's names under
     one namespace: a topic ending in e.g. 'left/image_rect' (or '.../compressed'). When that fails,
     BagError lists the bag's image and camera_info topics and the flags to pass. With
-    infos_optional, a bag with no camera_info topic at all gives None for both infos.
+    infos_optional, a bag with no camera_info topic at all gives None for both infos. image_name:
+    the images' default name, image_rect, or image_raw for raw images that are rectified here.
     """
-    chosen = {"left_image": _pick("left_image", left_image, topics, None),
-              "right_image": _pick("right_image", right_image, topics, None)}
+    chosen = {"left_image": _pick("left_image", left_image, topics, None, image_name),
+              "right_image": _pick("right_image", right_image, topics, None, image_name)}
     no_infos = INFO_TYPE not in topics.values() and left_info is None and right_info is None
     for role, name, image in (("left_info", left_info, chosen["left_image"]),
                               ("right_info", right_info, chosen["right_image"])):
@@ -186,7 +187,8 @@ def resolve_topics(topics: dict[str, str], *, left_image: str | None = None, rig
     return StereoTopics(**chosen)
 
 
-def _pick(role: str, name: str | None, topics: dict[str, str], image_topic: str | None) -> str:
+def _pick(role: str, name: str | None, topics: dict[str, str], image_topic: str | None,
+          image_name: str = "image_rect") -> str:
     flag = "--" + role.replace("_", "-")
     wanted = IMAGE_TYPES if role.endswith("image") else (INFO_TYPE,)
     if name is not None:
@@ -195,7 +197,7 @@ def _pick(role: str, name: str | None, topics: dict[str, str], image_topic: str 
         if topics[name] not in wanted:
             raise BagError(f"topic {name} has type {topics[name]}, expected {' or '.join(wanted)}")
         return name
-    suffix = DEFAULT_SUFFIXES[role]
+    suffix = DEFAULT_SUFFIXES[role].replace("image_rect", image_name)
     candidates = sorted(t for t, kind in topics.items() if kind in wanted
                         and (t.endswith("/" + suffix) or t.endswith("/" + suffix + "/compressed") or t == suffix))
     if image_topic is not None:

@@ -34,6 +34,7 @@ import sys
 import time
 from collections.abc import Iterator
 
+import numpy as np
 import tqdm
 
 from stereonet_ros.bag.io import (
@@ -52,9 +53,12 @@ from stereonet_ros.bag.io import (
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.frame import FrameSkipped, PreparedFrame, StereoPipeline, batchable
-from stereonet_ros.pipeline.messages import float_image_fields
+from stereonet_ros.pipeline.messages import float_image_fields, image_fields
 from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file, predictor_from_params
+from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier
 from stereonet_ros.pipeline.sync import StereoSynchronizer
+
+RECTIFIED_TOPICS = {"left/image_rect": "sensor_msgs/msg/Image", "right/image_rect": "sensor_msgs/msg/Image"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -132,7 +136,7 @@ def replay(args: argparse.Namespace) -> int:
         raise ReplayError(2, str(error)) from error
     try:
         with bag_reader(args.input_bag) as reader:
-            stereo = _topics(reader, args)
+            stereo = _topics(reader, args, params)
             _announce(predictor, stereo)
             summary, started = Summary(), time.perf_counter()
             try:
@@ -171,11 +175,12 @@ def _params(args) -> dict:
     return params
 
 
-def _topics(reader, args) -> StereoTopics:
+def _topics(reader, args, params: dict) -> StereoTopics:
     try:
         return resolve_topics({c.topic: c.msgtype for c in reader.connections}, left_image=args.left_image,
                               right_image=args.right_image, left_info=args.left_info, right_info=args.right_info,
-                              infos_optional=True)
+                              infos_optional=not params["rectify"],
+                              image_name="image_raw" if params["rectify"] else "image_rect")
     except BagError as error:
         raise ReplayError(2, str(error)) from error
 
@@ -258,7 +263,10 @@ class _Replayer:
         self.pipeline = StereoPipeline(predictor)
         self.batch_size = batch_size
         self.sync = sync
-        topics = {**OUTPUT_TOPICS, **(dict([POINTS_TOPIC]) if params["publish_points"] else {})}
+        topics = {**OUTPUT_TOPICS, **(dict([POINTS_TOPIC]) if params["publish_points"] else {}),
+                  **(RECTIFIED_TOPICS if params["rectify"] and params["publish_rectified"] else {})}
+        self.rectifier = Rectifier() if params["rectify"] else None
+        self.check = None if params["rectify"] else RectificationCheck()
         self.outputs = {name: writer.add_connection(stereo.output(name), msgtype, typestore=self.factory.typestore)
                         for name, msgtype in topics.items()}
         self.pending: list[PreparedFrame] = []
@@ -268,13 +276,17 @@ class _Replayer:
             return
         self.summary.pairs_found += 1
         try:
-            prepared = self.pipeline.prepare(frame)
+            prepared = self.pipeline.prepare(frame, rectifier=self.rectifier, check=self.check)
         except FrameSkipped as skipped:
             self.summary.note(self.summary.skipped, skipped.kind, str(skipped))
             return
         if prepared.calibration_error and self.stereo.left_info is not None:
             self.summary.note(self.summary.warnings, "camera_info (disparity without f/T, no depth)",
                               prepared.calibration_error)
+        if self.check is not None and self.check.not_rectified and not self.summary.warnings["input not rectified"]:
+            self.summary.note(self.summary.warnings, "input not rectified", self.check.message(
+                "If the bag holds raw camera images, replay it with rectify: true in the YAML (the images are "
+                "then read from left/image_raw and right/image_raw and rectified with their camera_info)."))
         if self.pending and not batchable(self.pending[0], prepared):
             self.run_batch()
         self.pending.append(prepared)
@@ -286,7 +298,7 @@ class _Replayer:
         if not pending:
             return
         try:
-            predictions, seconds = self.pipeline.infer(pending)
+            predictions, seconds = self.pipeline.infer(pending, input_scale=self.params["input_scale"])
         except (ValueError, RuntimeError) as error:
             for prepared in pending:
                 self.summary.note(self.summary.skipped, "inference",
@@ -384,7 +396,8 @@ def _write_outputs(writer, outputs, factory: MessageFactory, pipeline: StereoPip
                    prediction, params) -> None:
     frame = prepared.frame
     result = pipeline.outputs(prepared, prediction, points=params["publish_points"], min_depth=params["min_depth"],
-                              max_depth=params["max_depth"], confidence_threshold=params["confidence_threshold"])
+                              max_depth=params["max_depth"], confidence_threshold=params["confidence_threshold"],
+                              input_scale=params["input_scale"])
     header = frame.left_image.header
     stamp = frame.stamp_ns  # bag time = input stamp, so outputs line up with inputs on replay
     if params["publish_disparity"]:
@@ -392,8 +405,16 @@ def _write_outputs(writer, outputs, factory: MessageFactory, pipeline: StereoPip
     if params["publish_depth"] and result.depth is not None:
         writer.write(outputs["depth/image"], stamp, factory.serialize(factory.image(header,
                                                                                       float_image_fields(result.depth))))
-        writer.write(outputs["depth/camera_info"], stamp,
-                     factory.serialize(factory.with_header(frame.left_info, header)))
+        info = frame.left_info
+        if prepared.rectified_infos is not None:  # rectified here: the depth is in P's frame, undistorted
+            rectified = prepared.rectified_infos[0]
+            info = dataclasses.replace(info, d=np.zeros(0), k=np.asarray(rectified.k), r=np.asarray(rectified.r))
+        writer.write(outputs["depth/camera_info"], stamp, factory.serialize(factory.with_header(info, header)))
+    for side in ("left", "right"):
+        if f"{side}/image_rect" in outputs:
+            view = prepared.left if side == "left" else prepared.right
+            writer.write(outputs[f"{side}/image_rect"], stamp,
+                         factory.serialize(factory.image(header, image_fields(view, prepared.color_order))))
     if params["publish_confidence"]:
         writer.write(outputs["confidence"], stamp,
                      factory.serialize(factory.image(header, float_image_fields(result.confidence))))

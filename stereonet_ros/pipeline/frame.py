@@ -10,6 +10,7 @@ import dataclasses
 import time
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
 from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
@@ -23,6 +24,7 @@ from stereonet_ros.pipeline.messages import (
     point_cloud_fields,
     stereo_geometry,
 )
+from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier, rectified_info
 from stereonet_ros.pipeline.sync import StereoFrame
 
 DEFAULT_DELTA_D = 0.25  # px: the classical subpixel figure; used when a checkpoint measured none
@@ -48,6 +50,7 @@ class PreparedFrame:
     color_order: str
     geometry: StereoGeometry | None
     calibration_error: str | None
+    rectified_infos: tuple | None = None  # (left, right) RectifiedInfo when the pair was rectified here
 
     @property
     def size(self) -> tuple[int, int]:
@@ -73,9 +76,13 @@ class StereoPipeline:
         measured = metrics.get("subpixel_precision_px") if isinstance(metrics, dict) else None
         self.delta_d = float(measured) if measured else DEFAULT_DELTA_D
 
-    def prepare(self, frame: StereoFrame) -> PreparedFrame:
+    def prepare(self, frame: StereoFrame, *, rectifier: Rectifier | None = None,
+                check: RectificationCheck | None = None) -> PreparedFrame:
         """Decode (sensor_msgs/Image or CompressedImage, see decode_image) and check one frame;
-        raises FrameSkipped naming the problem, the side and the stamp."""
+        raises FrameSkipped naming the problem, the side and the stamp. With ``rectifier``, the
+        images are raw: they are undistorted and rectified with their CameraInfo first, and the
+        geometry is the rectified one. Without, ``check`` (while undecided) looks at the pair to
+        tell whether it really is rectified."""
         stamp = frame.stamp_ns
         decoded = []
         for side, msg in (("left", frame.left_image), ("right", frame.right_image)):
@@ -94,24 +101,53 @@ class StereoPipeline:
         if min(left.shape[:2]) < self.predictor.minimum_size:
             raise FrameSkipped("too_small", f"frame at stamp {stamp} ns skipped: {left.shape[1]}x{left.shape[0]} is "
                                f"smaller than {self.predictor.minimum_size} pixels")
+        infos = (frame.left_info, frame.right_info)
+        if rectifier is not None:
+            try:
+                left, right = rectifier.rectify(left, right, *infos)
+            except CameraInfoError as error:
+                raise FrameSkipped("rectification", f"frame at stamp {stamp} ns skipped: raw images cannot be "
+                                   f"rectified: {error}") from error
+            infos = tuple(rectified_info(info) for info in infos)
+        elif check is not None and not check.done:
+            check.offer(left, right)
         try:
-            geometry, problem = stereo_geometry(frame.left_info, frame.right_info, image_size=left.shape[:2]), None
+            geometry, problem = stereo_geometry(*infos, image_size=left.shape[:2]), None
         except CameraInfoError as error:
             geometry = None
             problem = f"CameraInfo at stamp {stamp} ns unusable, disparity without f/T, no depth: {error}"
         return PreparedFrame(frame=frame, left=left, right=right, color_order=order, geometry=geometry,
-                             calibration_error=problem)
+                             calibration_error=problem, rectified_infos=infos if rectifier is not None else None)
 
-    def infer(self, prepared: Sequence[PreparedFrame]) -> tuple[list[Prediction], float]:
-        """Predictions for frames of one size and colour order in one pass, and the seconds taken."""
+    def infer(self, prepared: Sequence[PreparedFrame], *, input_scale: float = 1.0) -> tuple[list[Prediction], float]:
+        """Predictions for frames of one size and colour order in one pass, and the seconds taken.
+
+        input_scale < 1 runs the network on the images resized by that factor (area averaging)
+        and brings disparity and confidence back to the input size (bilinear), the disparity's
+        values times the width ratio: a coarser, faster answer at the input's resolution."""
         start = time.perf_counter()
-        predictions = self.predictor.predict_batch([p.left for p in prepared], [p.right for p in prepared],
+        height, width = prepared[0].size
+        if input_scale >= 1.0:
+            predictions = self.predictor.predict_batch([p.left for p in prepared], [p.right for p in prepared],
+                                                       color_order=prepared[0].color_order)
+            return predictions, time.perf_counter() - start
+        size = (max(1, round(width * input_scale)), max(1, round(height * input_scale)))
+        if min(size) < self.predictor.minimum_size:
+            raise ValueError(f"input_scale {input_scale:g} makes {width}x{height} images {size[0]}x{size[1]}, smaller "
+                             f"than the network's {self.predictor.minimum_size} pixels")
+        small = [[cv2.resize(view, size, interpolation=cv2.INTER_AREA) for view in (p.left, p.right)] for p in prepared]
+        predictions = self.predictor.predict_batch([views[0] for views in small], [views[1] for views in small],
                                                    color_order=prepared[0].color_order)
+        ratio = width / size[0]
+        predictions = [Prediction(disparity=cv2.resize(p.disparity, (width, height),
+                                                       interpolation=cv2.INTER_LINEAR) * np.float32(ratio),
+                                  confidence=cv2.resize(p.confidence, (width, height), interpolation=cv2.INTER_LINEAR))
+                       for p in predictions]
         return predictions, time.perf_counter() - start
 
     def outputs(self, prepared: PreparedFrame, prediction: Prediction, *, depth: bool = True,
                 points: bool = False, min_depth: float = 0.0, max_depth: float = 0.0,
-                confidence_threshold: float = 0.0) -> FrameOutputs:
+                confidence_threshold: float = 0.0, input_scale: float = 1.0) -> FrameOutputs:
         """The frame's outputs. Pixels whose confidence is below ``confidence_threshold`` are
         invalid in every output (disparity min_disparity - 1, depth and points NaN); the
         confidence image itself is never masked. ``points`` needs depth, so it computes it."""
@@ -124,7 +160,8 @@ class StereoPipeline:
             if invalid is not None:
                 depth_image[invalid] = np.nan
         fields = disparity_fields(prediction.disparity, geometry=geometry, invalid=invalid,
-                                  max_search=float(self.predictor.config.max_disparity), delta_d=self.delta_d)
+                                  max_search=float(self.predictor.config.max_disparity) / min(input_scale, 1.0),
+                                  delta_d=self.delta_d)
         cloud = None
         if points and depth_image is not None:
             cloud = point_cloud_fields(geometry.points(depth_image), prepared.left, prepared.color_order)

@@ -45,6 +45,7 @@ class HealthMonitor:
         self.latencies: collections.deque = collections.deque()  # (time, seconds)
         self.failures: collections.Counter = collections.Counter()
         self.last_failure = ""
+        self.conditions: dict[str, str] = {}
 
     def record(self, event: str) -> None:
         """One of: pair (a complete pair reached the worker's mailbox), dropped (a waiting pair was
@@ -69,6 +70,12 @@ class HealthMonitor:
             now = self.clock()
             self.events["published"].append(now)
             self.latencies.append((now, latency_s))
+
+    def warn(self, condition: str, message: str) -> None:
+        """A standing condition (e.g. input that does not look rectified): WARN with this message
+        for as long as nothing worse is wrong."""
+        with self.lock:
+            self.conditions[condition] = message
 
     def failed(self, kind: str, message: str) -> None:
         with self.lock:
@@ -103,6 +110,10 @@ class HealthMonitor:
         if pairs and not published and unwatched < pairs:
             return HealthReport(WARN, f"input pairs arrive ({pairs / self.window_s:.1f}/s) but nothing was published "
                                       f"in {window}: is the model still compiling, or stuck?", values)
+        with self.lock:
+            conditions = dict(self.conditions)
+        if conditions:
+            return HealthReport(WARN, "; ".join(conditions.values()), values)
         losing = [side for side in SIDES if lost[side] > LOSS_WARN_FRACTION * (lost[side] + arrived[side])]
         if losing:
             return HealthReport(WARN, _loss_message(losing, lost, arrived, window, input_qos or {}), values)

@@ -131,6 +131,21 @@ def float_image_fields(array: np.ndarray) -> ImageFields:
                        is_bigendian=int(HOST_IS_BIGENDIAN), step=data.shape[1] * 4, data=data.tobytes())
 
 
+def image_fields(array: np.ndarray, color_order: str) -> ImageFields:
+    """A decoded image ((H, W) uint8/uint16 grey, or (H, W, 3) uint8 in ``color_order``) -> Image
+    fields: mono8, mono16, rgb8 or bgr8, rows unpadded, host byte order."""
+    data = np.ascontiguousarray(array)
+    if data.ndim == 3 and data.dtype == np.uint8:
+        encoding, channels = ("rgb8" if color_order == "rgb" else "bgr8"), 3
+    elif data.ndim == 2 and data.dtype in (np.uint8, np.uint16):
+        encoding, channels = ("mono8" if data.dtype == np.uint8 else "mono16"), 1
+    else:
+        raise ValueError(f"no Image encoding for shape {data.shape}, dtype {data.dtype}")
+    return ImageFields(height=data.shape[0], width=data.shape[1], encoding=encoding,
+                       is_bigendian=int(HOST_IS_BIGENDIAN and data.dtype.itemsize > 1),
+                       step=data.shape[1] * channels * data.dtype.itemsize, data=data.tobytes())
+
+
 def mono8_image_fields(array: np.ndarray) -> ImageFields:
     """(H, W) uint8 array -> mono8 Image fields (rows unpadded)."""
     if array.ndim != 2 or array.dtype != np.uint8:
@@ -230,7 +245,8 @@ def disparity_fields(disparity: np.ndarray, *, geometry: StereoGeometry | None, 
     )
 
 
-def _matrix(values: Any, rows: int, cols: int, name: str) -> np.ndarray:
+def camera_matrix(values: Any, rows: int, cols: int, name: str) -> np.ndarray:
+    """A CameraInfo matrix field (``name``: k, r or p) as a (rows, cols) float64 array, checked."""
     try:
         array = np.asarray(values, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError) as error:
@@ -254,7 +270,7 @@ def stereo_geometry(left_info: Any, right_info: Any, *, image_size: tuple[int, i
     for side, info in (("left", left_info), ("right", right_info)):
         if (int(info.height), int(info.width)) not in ((height, width), (0, 0)):
             raise CameraInfoError(f"{side} CameraInfo is {info.width}x{info.height} but the image is {width}x{height}")
-        p = _matrix(info.p, 3, 4, "p")
+        p = camera_matrix(info.p, 3, 4, "p")
         if not np.isfinite(p).all():
             raise CameraInfoError(f"{side} CameraInfo P holds NaN or infinity: {p.reshape(-1).tolist()}")
         if p[0, 0] == 0:
@@ -263,17 +279,32 @@ def stereo_geometry(left_info: Any, right_info: Any, *, image_size: tuple[int, i
             raise CameraInfoError(f"{side} CameraInfo P puts the principal point at ({p[0, 2]:g}, {p[1, 2]:g}), "
                                   f"outside the {width}x{height} image: P does not belong to these images")
         distortion = np.asarray(info.d, dtype=np.float64)
-        k = _matrix(info.k, 3, 3, "k")
-        r = _matrix(info.r, 3, 3, "r")
+        k = camera_matrix(info.k, 3, 3, "k")
+        r = camera_matrix(info.r, 3, 3, "r")
         if distortion.size and np.any(distortion != 0) and np.allclose(r, np.eye(3)) and np.allclose(p[:, :3], k):
             raise CameraInfoError(f"{side} CameraInfo looks unrectified: non-zero distortion but R is identity and "
                                   "P equals K; feed rectified images with their rectified calibration")
-    p_left = _matrix(left_info.p, 3, 4, "p")
-    p_right = _matrix(right_info.p, 3, 4, "p")
+    p_left = camera_matrix(left_info.p, 3, 4, "p")
+    p_right = camera_matrix(right_info.p, 3, 4, "p")
+    check_rectified_projections(p_left, p_right)
+    return StereoGeometry.from_projections(p_left, p_right)
+
+
+def check_rectified_projections(p_left: np.ndarray, p_right: np.ndarray) -> None:
+    """The two 3x4 projection matrices must describe one rectified pair: the same fx (P[0,0]), fy
+    (P[1,1]) and cy (P[1,2]), no vertical offset (Ty: P[1,3] = 0), and the left camera as the
+    reference (its Tx, P[0,3], = 0). Raises CameraInfoError naming the field. The one check for
+    rectified input and for the calibration that rectifies raw input."""
     if p_left[0, 3] != 0:
         raise CameraInfoError(f"left CameraInfo has P[0,3] = {p_left[0, 3]}: the left (reference) camera should "
                               "have none (are left and right swapped?)")
-    if not np.isclose(p_left[1, 2], p_right[1, 2], atol=0.5) or not np.isclose(p_left[1, 1], p_right[1, 1], rtol=1e-3):
-        raise CameraInfoError(f"left and right rows are not aligned (cy {p_left[1, 2]} vs {p_right[1, 2]}, "
-                              f"fy {p_left[1, 1]} vs {p_right[1, 1]}): the pair is not rectified together")
-    return StereoGeometry.from_projections(p_left, p_right)
+    for name, (row, column), tolerance in (("fx (P[0,0])", (0, 0), {"rtol": 1e-3}),
+                                           ("fy (P[1,1])", (1, 1), {"rtol": 1e-3}),
+                                           ("cy (P[1,2])", (1, 2), {"atol": 0.5})):
+        if not np.isclose(p_left[row, column], p_right[row, column], **tolerance):
+            raise CameraInfoError(f"left and right {name} differ ({p_left[row, column]} vs {p_right[row, column]}): "
+                                  "the two projection matrices do not describe a rectified pair")
+    for side, p in (("left", p_left), ("right", p_right)):
+        if p[1, 3] != 0:
+            raise CameraInfoError(f"{side} CameraInfo has Ty (P[1,3]) = {p[1, 3]}: a rectified pair has no vertical "
+                                  "offset between its cameras")

@@ -83,6 +83,14 @@ PARAMETERS = (
                   "on left/image_rect, right/image_rect) or compressed (CompressedImage, jpeg or png, on "
                   "left/image_rect/compressed, right/image_rect/compressed)", choices=("raw", "compressed")),
     ParameterSpec("qos_depth", 5, "input and output QoS history depth", integer_range=(1, 100)),
+    ParameterSpec("rectify", False, "the inputs are raw (left/image_raw, right/image_raw with their calibrated "
+                  "camera_info): undistort and rectify them before the network (maps built once per calibration); "
+                  "outputs are in the rectified left frame"),
+    ParameterSpec("publish_rectified", False, "with rectify: publish the rectified images on left/image_rect and "
+                  "right/image_rect", runtime_changeable=True),
+    ParameterSpec("input_scale", 1.0, "run the network at this fraction of the input resolution (faster, coarser); "
+                  "disparity, depth and points stay at the input resolution", float_range=(0.25, 1.0),
+                  runtime_changeable=True),
     ParameterSpec("publish_disparity", True, "publish stereo_msgs/DisparityImage on 'disparity'",
                   runtime_changeable=True),
     ParameterSpec("publish_depth", True, "publish 'depth/image' (32FC1 metres) and 'depth/camera_info'",

@@ -41,7 +41,13 @@ from stereo_msgs.msg import DisparityImage
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.health import HealthMonitor
-from stereonet_ros.pipeline.messages import POINT_FIELDS, POINTFIELD_FLOAT32, float_image_fields, stamp_to_ns
+from stereonet_ros.pipeline.messages import (
+    POINT_FIELDS,
+    POINTFIELD_FLOAT32,
+    float_image_fields,
+    image_fields,
+    stamp_to_ns,
+)
 from stereonet_ros.pipeline.parameters import (
     MODEL_PARAMETERS,
     PARAMETERS,
@@ -50,6 +56,7 @@ from stereonet_ros.pipeline.parameters import (
     check_model_parameters,
     predictor_from_params,
 )
+from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier
 from stereonet_ros.pipeline.resources import fastdds_profile
 from stereonet_ros.pipeline.sync import StampGaps, StereoSynchronizer
 from stereonet_ros.ros.qos import InputSubscription
@@ -146,6 +153,9 @@ class StereoNetNode(Node):
         slop_ns = int(self.params["slop"] * 1e9) if self.params["sync"] == "approximate" else 0
         self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=self.params["queue_size"])
         self.stamp_gaps = {side: StampGaps() for side in ("left", "right")}
+        self.rectifier = Rectifier() if self.params["rectify"] else None
+        self.input_check = None if self.params["rectify"] else RectificationCheck()
+        self._input_warned = False
 
         self._mailbox_lock = threading.Condition()
         self._mailbox = None
@@ -195,12 +205,13 @@ class StereoNetNode(Node):
         compressed = self.params["image_transport"] == "compressed"
         # image_transport's naming: the compressed stream of image_rect is image_rect/compressed.
         suffix = "/compressed" if compressed else ""
-        self._image_topics = {side: self.resolve_topic_name(f"{side}/image_rect{suffix}") for side in ("left", "right")}
+        image = "image_raw" if self.params["rectify"] else "image_rect"
+        self._image_topics = {side: self.resolve_topic_name(f"{side}/{image}{suffix}") for side in ("left", "right")}
         self._info_topics = ", ".join(self.resolve_topic_name(f"{side}/camera_info") for side in ("left", "right"))
         self.inputs: dict[str, InputSubscription] = {}
         for side in ("left", "right"):
             for key, kind, topic, callback in ((side, CompressedImage if compressed else Image,
-                                                f"{side}/image_rect{suffix}", self._image_callback(side)),
+                                                f"{side}/{image}{suffix}", self._image_callback(side)),
                                                (f"{side}/camera_info", CameraInfo, f"{side}/camera_info",
                                                 self._info_callback(side))):
                 self.inputs[key] = InputSubscription(self, kind, topic, callback, depth=self.params["qos_depth"],
@@ -215,6 +226,9 @@ class StereoNetNode(Node):
         self.pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", qos_out)
         self.pub_confidence = self.create_publisher(Image, "confidence", qos_out)
         self.pub_points = self.create_publisher(PointCloud2, "points2", qos_out)
+        # With rectify, the rectified views for viewers to overlay (image_proc's names).
+        self.pub_rectified = ({side: self.create_publisher(Image, f"{side}/image_rect", qos_out)
+                               for side in ("left", "right")} if self.params["rectify"] else {})
         self.pub_status = self.create_publisher(String, "~/status", 10)
         # Absolute, as diagnostic_updater publishes: aggregators and rqt_robot_monitor listen there.
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -356,16 +370,18 @@ class StereoNetNode(Node):
         started = time.perf_counter()
         pipeline = self.pipeline  # one model for the whole frame, even if a switch lands meanwhile
         try:
-            prepared = pipeline.prepare(frame)
+            prepared = pipeline.prepare(frame, rectifier=self.rectifier, check=self.input_check)
         except FrameSkipped as skipped:
             topics = [self._image_topics[skipped.side]] if skipped.side else list(self._image_topics.values())
             self._error(skipped.kind, f"{', '.join(topics)}: {skipped}", frame_failed=True)
             return
+        self._warn_if_not_rectified()
         # Disparity is still published without usable calibration; the status says why depth is not.
         self.stats.depth_missing = prepared.calibration_error or ""
         if prepared.calibration_error:
             self._error("camera_info", f"{self._info_topics}: {prepared.calibration_error}")
         wanted = self._wanted_outputs(prepared)
+        self._publish_rectified(frame.left_image.header, prepared)
         if not any(wanted.values()):
             self.stats.skipped_no_subscriber += 1
             self.health.record("unwatched")
@@ -373,7 +389,7 @@ class StereoNetNode(Node):
         decode_s = time.perf_counter() - started
         self._note_input(prepared)
         try:
-            (prediction,), inference_s = pipeline.infer([prepared])
+            (prediction,), inference_s = pipeline.infer([prepared], input_scale=self.params["input_scale"])
         except ValueError as error:
             self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}", frame_failed=True)
             return
@@ -384,12 +400,33 @@ class StereoNetNode(Node):
             return
         outputs = pipeline.outputs(prepared, prediction, depth=wanted["depth"], points=wanted["points"],
                                         min_depth=self.params["min_depth"], max_depth=self.params["max_depth"],
-                                        confidence_threshold=self.params["confidence_threshold"])
+                                        confidence_threshold=self.params["confidence_threshold"],
+                                        input_scale=self.params["input_scale"])
         header = frame.left_image.header
-        self._publish(header, frame, outputs, wanted)
+        self._publish(header, frame, prepared, outputs, wanted)
         self.health.published(_stamp_age_s(self, header.stamp))
         self.stats.record(decode=decode_s, inference=inference_s, frame=time.perf_counter() - started,
                           pipeline=time.monotonic() - queued_at, latency=_stamp_age_s(self, header.stamp))
+
+    def _warn_if_not_rectified(self) -> None:
+        """Once: the images called rectified do not look rectified (pipeline/rectify.py's check)."""
+        if self._input_warned or self.input_check is None or not self.input_check.not_rectified:
+            return
+        self._input_warned = True
+        message = self.input_check.message(f"If {self._image_topics['left']} carries raw camera images, start the "
+                                           "node with rectify: true (it subscribes to left/image_raw and "
+                                           "right/image_raw and rectifies them with their camera_info).")
+        self.stats.input_warning = message
+        self.health.warn("input_not_rectified", message)
+        self.get_logger().warning(message)
+
+    def _publish_rectified(self, header, prepared) -> None:
+        if not (self.pub_rectified and self.params["publish_rectified"]):
+            return
+        for side, view in (("left", prepared.left), ("right", prepared.right)):
+            if self.pub_rectified[side].get_subscription_count():
+                fields = image_fields(view, prepared.color_order)
+                self.pub_rectified[side].publish(_image_from_fields(header, fields))
 
     def _note_input(self, prepared) -> None:
         """Remember the input's size (a new model compiles for it) and say when it changes: the
@@ -416,12 +453,15 @@ class StereoNetNode(Node):
             "points": self.params["publish_points"] and calibrated and self.pub_points.get_subscription_count() > 0,
         }
 
-    def _publish(self, header, frame, outputs, wanted: dict[str, bool]) -> None:
+    def _publish(self, header, frame, prepared, outputs, wanted: dict[str, bool]) -> None:
         if wanted["disparity"]:
             self.pub_disparity.publish(_disparity_msg(header, outputs.disparity))
         if wanted["depth"]:
             self.pub_depth.publish(_image_msg(header, outputs.depth))
             info = _copy_camera_info(frame.left_info)
+            if prepared.rectified_infos is not None:  # rectified here: the depth is in P's frame, undistorted
+                rectified = prepared.rectified_infos[0]
+                info.d, info.k, info.r = [], list(rectified.k), list(rectified.r)
             info.header = header
             self.pub_depth_info.publish(info)
         if wanted["confidence"]:
@@ -507,6 +547,7 @@ class _Stats:
         self.size_changes = 0
         self.input_size = ""
         self.depth_missing = ""  # why the last frame had no depth (unusable CameraInfo), or empty
+        self.input_warning = ""  # the input does not look rectified (said once), or empty
         self.errors: dict[str, int] = {}
         self.last_errors: dict[str, str] = {}  # kind -> the latest message, for the status
         self.received = {"left": 0, "right": 0}
@@ -533,6 +574,7 @@ class _Stats:
                 "input_size": self.input_size,
                 "size_changes": self.size_changes,
                 "depth_missing": self.depth_missing,
+                "input_warning": self.input_warning,
                 "skipped_no_subscriber": self.skipped_no_subscriber,
                 "received": dict(self.received),
                 "errors": dict(self.errors),

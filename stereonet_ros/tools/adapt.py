@@ -37,6 +37,7 @@ from stereonet_ros.core.predictor import resolve_device
 from stereonet_ros.data.readers import read_frame_folders, read_sequence_pairs
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file, predictor_from_params
+from stereonet_ros.pipeline.rectify import Rectifier
 from stereonet_ros.training.adapt import Adaptation, AdaptationError, AdaptationSettings, image_pairs_from_samples
 
 
@@ -175,11 +176,13 @@ def _spread(count: int, limit: int) -> list[int]:
 def _bag_pairs(path: pathlib.Path, params: dict, predictor, *, limit: int,
                topics: dict[str, str | None]) -> tuple[list, str | None]:
     summary, pipeline, pairs = Summary(), StereoPipeline(predictor), []
+    rectifier = Rectifier() if params["rectify"] else None  # raw recordings are rectified as the replay does
     try:
         with bag_reader(path) as reader:
             try:
-                stereo = resolve_topics({c.topic: c.msgtype for c in reader.connections}, infos_optional=True,
-                                        **topics)
+                stereo = resolve_topics({c.topic: c.msgtype for c in reader.connections},
+                                        infos_optional=not params["rectify"],
+                                        image_name="image_raw" if params["rectify"] else "image_rect", **topics)
             except BagError as error:
                 raise AdaptError(1, f"{path}: no stereo pair to adapt on: {error}") from error
             frames = BagFrames(reader, stereo, params, summary)
@@ -189,7 +192,7 @@ def _bag_pairs(path: pathlib.Path, params: dict, predictor, *, limit: int,
                     if ordinal not in wanted:
                         continue
                     try:
-                        prepared = pipeline.prepare(frame)
+                        prepared = pipeline.prepare(frame, rectifier=rectifier)
                     except FrameSkipped as skipped:
                         summary.note(summary.skipped, skipped.kind, str(skipped))
                         continue
