@@ -7,7 +7,8 @@ Levels (window = the node's status_period):
 * WARN: pairs arrived but nothing was published; more than LOSS_WARN_FRACTION of one side's images
   were lost on the way (told from gaps in its stamps, or from the other side's images left without
   a partner), naming the side, the input QoS and the fix; or more than half of the pairs were
-  dropped because the model is slower than the camera.
+  dropped because the model is slower than the camera; or a standing condition was raised (warn():
+  input that does not look rectified).
 * OK: otherwise, including no input at all and no subscriber (nothing is computed then, by design).
 """
 

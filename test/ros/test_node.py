@@ -670,3 +670,22 @@ def test_fixed_qos_is_kept_whatever_the_publishers_offer(rig_factory):
     assert set(rig.node.input_qos().values()) == {"best_effort"}
     time.sleep(1.0)  # several refresh periods: nothing changes
     assert set(rig.node.input_qos().values()) == {"best_effort"}
+
+
+def test_input_scale_at_run_time_keeps_outputs_at_the_input_size_and_consistent(rig_factory):
+    """input_scale 0.5: the network sees half the resolution; the constant network then answers
+    28 px of the half-size image, i.e. 56 px of the input, and disparity, its range and depth all
+    say so at the input's size."""
+    rig = rig_factory()
+    assert rig.node.set_parameters([Parameter("input_scale", value=0.5)])[0].successful
+    rig.send(52_000_000_000)
+    assert rig.out.wait_for(1) and rig.out.wait_for(1, "depth/image")
+    disparity = rig.out.messages["disparity"][0]
+    assert (disparity.image.width, disparity.image.height) == (96, 64)
+    values = np.frombuffer(disparity.image.data, np.float32)
+    np.testing.assert_allclose(values, 2 * CONSTANT_DISPARITY - (CX_LEFT - CX_RIGHT), atol=1e-3)
+    assert disparity.max_disparity == pytest.approx(CONSTANT_D / 0.5 - (CX_LEFT - CX_RIGHT))
+    depth = np.frombuffer(rig.out.messages["depth/image"][0].data, np.float32)
+    np.testing.assert_allclose(depth, FX * BASELINE / (2 * CONSTANT_DISPARITY - (CX_LEFT - CX_RIGHT)), rtol=1e-4)
+    refused = rig.node.set_parameters([Parameter("input_scale", value=0.1)])[0]
+    assert not refused.successful
