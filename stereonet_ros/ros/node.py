@@ -165,7 +165,9 @@ class StereoNetNode(Node):
         self.stats = _Stats()
         self.health = HealthMonitor(window_s=self.params["status_period"])
         self._create_interfaces()
+        self._pending_switch = None
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
         self._worker = threading.Thread(target=self._work, name="stereonet_inference", daemon=True)
         self._worker.start()
         self.create_timer(self.params["status_period"], self._report_status)
@@ -278,9 +280,16 @@ class StereoNetNode(Node):
         self.params.update(changed)
         if model_change:
             self._switching.acquire()
-            threading.Thread(target=self._switch_model, args=(previous, dict(candidate)), daemon=True,
-                             name="stereonet_model_switch").start()
+            # Started once rclpy has stored the new values (post-set callback): a switch that fails
+            # at once must not revert them before they are stored, or the store would undo the revert.
+            self._pending_switch = (previous, dict(candidate))
         return SetParametersResult(successful=True)
+
+    def _after_set_parameters(self, parameters) -> None:
+        pending, self._pending_switch = self._pending_switch, None
+        if pending is not None:
+            threading.Thread(target=self._switch_model, args=pending, daemon=True,
+                             name="stereonet_model_switch").start()
 
     def _switch_model(self, previous: dict[str, Any], candidate: dict[str, Any]) -> None:
         """Build the new predictor (and compile it for the camera's last size) while the old one

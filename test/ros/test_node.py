@@ -521,11 +521,11 @@ def test_load_keeps_newest_and_counts_drops(rig_factory):
     infer = rig.node.pipeline.infer
     busy, release = threading.Event(), threading.Event()
 
-    def held_infer(prepared):
+    def held_infer(prepared, **options):
         if not busy.is_set():
             busy.set()
             assert release.wait(timeout=30), "the test never released the worker"
-        return infer(prepared)
+        return infer(prepared, **options)
     rig.node.pipeline.infer = held_infer
     first = 60_000_000_000
     rig.send(first)
