@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import torch
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
@@ -23,6 +24,14 @@ CONSTANT_DISPARITY = 28.0
 
 RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE)
 BEST_EFFORT = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+def replaceable_publisher(node, msg_type, topic, qos):
+    """A publisher a test may destroy while an executor spins its node: without rclpy's default
+    QoS-event handler, which a multi-threaded executor can still be adding to its wait set after
+    the publisher is destroyed, killing the executor thread with InvalidHandle (ros2/rclpy#1284)."""
+    return node.create_publisher(msg_type, topic, qos,
+                                 event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
 
 
 def write_constant_checkpoint(path, *, k=CONSTANT_K, levels=CONSTANT_LEVELS):
@@ -84,8 +93,10 @@ class Collector:
         self.messages = {"disparity": [], "depth/image": [], "depth/camera_info": [], "confidence": [], "points2": []}
         types = {"disparity": DisparityImage, "depth/image": Image, "depth/camera_info": CameraInfo,
                  "confidence": Image, "points2": PointCloud2}
-        self.subscriptions = [node.create_subscription(types[t], prefix + t, self._store(t), RELIABLE)
-                              for t in self.messages]
+        # Destroyable while spinning (see replaceable_publisher): no default QoS-event handlers.
+        quiet = SubscriptionEventCallbacks(use_default_callbacks=False)
+        self.subscriptions = [node.create_subscription(types[t], prefix + t, self._store(t), RELIABLE,
+                                                       event_callbacks=quiet) for t in self.messages]
 
     def _store(self, topic):
         def callback(msg):

@@ -32,6 +32,7 @@ from ros_helpers import (
     Spinner,
     make_image,
     make_info,
+    replaceable_publisher,
     stamp_ns,
     wait_until,
     write_constant_checkpoint,
@@ -71,7 +72,7 @@ class Rig:
         qos = RELIABLE
         compressed = overrides.get("image_transport") == "compressed"
         image = (CompressedImage, "/compressed") if compressed else (Image, "")
-        self.pubs = {name: self.peer.create_publisher(kind, name + suffix, qos) for name, kind, suffix in
+        self.pubs = {name: replaceable_publisher(self.peer, kind, name + suffix, qos) for name, kind, suffix in
                      (("left/image_rect", *image), ("right/image_rect", *image),
                       ("left/camera_info", CameraInfo, ""), ("right/camera_info", CameraInfo, ""))}
         self.out = Collector(self.peer)
@@ -315,7 +316,7 @@ def test_a_publisher_that_comes_back_and_a_subscriber_that_leaves(rig_factory):
     assert wait_until(lambda: rig.node.count_publishers("left/image_rect") == 0)
     kinds = {"left/image_rect": Image, "right/image_rect": Image, "left/camera_info": CameraInfo,
              "right/camera_info": CameraInfo}
-    rig.pubs = {name: rig.peer.create_publisher(kind, name, RELIABLE) for name, kind in kinds.items()}
+    rig.pubs = {name: replaceable_publisher(rig.peer, kind, name, RELIABLE) for name, kind in kinds.items()}
     assert wait_until(lambda: all(p.get_subscription_count() for p in rig.pubs.values()))
     rig.send(98_100_000_000)
     assert rig.out.wait_for(2)
@@ -646,7 +647,7 @@ def test_auto_qos_follows_the_publishers_and_a_driver_that_restarts_with_other_q
              "right/camera_info": CameraInfo}
     for name in list(rig.pubs):
         rig.peer.destroy_publisher(rig.pubs[name])
-    rig.pubs = {name: rig.peer.create_publisher(kind, name, BEST_EFFORT) for name, kind in kinds.items()}
+    rig.pubs = {name: replaceable_publisher(rig.peer, kind, name, BEST_EFFORT) for name, kind in kinds.items()}
     assert wait_until(lambda: set(rig.node.input_qos().values()) == {"best_effort (auto)"}), rig.node.input_qos()
     assert wait_until(lambda: all(p.get_subscription_count() for p in rig.pubs.values()))
     time.sleep(0.5)  # best effort: the data endpoints match a little after the graph shows them
@@ -656,10 +657,10 @@ def test_auto_qos_follows_the_publishers_and_a_driver_that_restarts_with_other_q
     # Back to one reliable publisher per topic: reliable again.
     for name in list(rig.pubs):
         rig.peer.destroy_publisher(rig.pubs[name])
-    rig.pubs = {name: rig.peer.create_publisher(kind, name, RELIABLE) for name, kind in kinds.items()}
+    rig.pubs = {name: replaceable_publisher(rig.peer, kind, name, RELIABLE) for name, kind in kinds.items()}
     assert wait_until(lambda: set(rig.node.input_qos().values()) == {"reliable (auto)"}), rig.node.input_qos()
     # One best-effort publisher beside a reliable one: best effort, or it would never hear that one.
-    extra = rig.peer.create_publisher(Image, "left/image_rect", BEST_EFFORT)
+    extra = replaceable_publisher(rig.peer, Image, "left/image_rect", BEST_EFFORT)
     assert wait_until(lambda: rig.node.input_qos()["/left/image_rect"] == "best_effort (auto)")
     assert rig.node.input_qos()["/right/image_rect"] == "reliable (auto)"
     rig.peer.destroy_publisher(extra)
