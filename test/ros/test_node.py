@@ -283,7 +283,7 @@ def test_diagnostics_report_ok_warn_and_error_with_an_actionable_message(rig_fac
 
     release = threading.Event()
     infer = rig.node.pipeline.infer
-    rig.node.pipeline.infer = lambda prepared: (release.wait(timeout=60), infer(prepared))[1]
+    rig.node.pipeline.infer = lambda prepared, **options: (release.wait(timeout=60), infer(prepared, **options))[1]
     try:
         diagnostics.send_until(1, "nothing was published", lambda i: rig.send(base + 20_000_000_000 + i * 10_000_000))
     finally:
