@@ -12,6 +12,7 @@ import logging
 import os
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 import torch
 
@@ -187,8 +188,14 @@ class StereoPredictor:
         return self.predict_batch([left], [right], color_order=color_order)[0]
 
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *,
-                      color_order: str = "rgb") -> list[Prediction]:
-        """Several pairs of one size in one forward pass (faster per frame on a GPU)."""
+                      color_order: str = "rgb", input_scale: float = 1.0) -> list[Prediction]:
+        """Several pairs of one size in one forward pass (faster per frame on a GPU).
+
+        input_scale < 1 runs the network on the images resized by that factor (area averaging)
+        and brings disparity and confidence back to the input size (bilinear), the disparity's
+        values times the width ratio: a coarser, faster answer at the input's resolution."""
+        if input_scale < 1.0:
+            return self._predict_scaled(lefts, rights, color_order=color_order, input_scale=input_scale)
         if color_order not in COLOR_ORDERS:
             raise ValueError(f"color_order must be one of {COLOR_ORDERS}, got {color_order!r}")
         if len(lefts) != len(rights) or not lefts:
@@ -222,6 +229,22 @@ class StereoPredictor:
         disparity = output["disparity"][:, 0, :height, :width].float().cpu().numpy()
         confidence = output["confidence"][:, 0, :height, :width].float().cpu().numpy()
         return [Prediction(disparity=d, confidence=c) for d, c in zip(disparity, confidence)]
+
+    def _predict_scaled(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str,
+                        input_scale: float) -> list[Prediction]:
+        if not 0.0 < input_scale < 1.0:
+            raise ValueError(f"input_scale must be in (0, 1], got {input_scale}")
+        height, width = lefts[0].shape[:2]
+        size = (max(1, round(width * input_scale)), max(1, round(height * input_scale)))
+        if min(size) < self.minimum_size:
+            raise ValueError(f"input_scale {input_scale:g} makes {width}x{height} images {size[0]}x{size[1]}, smaller "
+                             f"than the network's {self.minimum_size} pixels")
+        small = [cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in (*lefts, *rights)]
+        predictions = self.predict_batch(small[:len(lefts)], small[len(lefts):], color_order=color_order)
+        ratio = np.float32(width / size[0])
+        return [Prediction(disparity=cv2.resize(p.disparity, (width, height), interpolation=cv2.INTER_LINEAR) * ratio,
+                           confidence=cv2.resize(p.confidence, (width, height), interpolation=cv2.INTER_LINEAR))
+                for p in predictions]
 
     def _forward(self, left: torch.Tensor, right: torch.Tensor) -> dict:
         if self._compiled is not None:

@@ -10,7 +10,6 @@ import dataclasses
 import time
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 
 from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
@@ -120,29 +119,11 @@ class StereoPipeline:
                              calibration_error=problem, rectified_infos=infos if rectifier is not None else None)
 
     def infer(self, prepared: Sequence[PreparedFrame], *, input_scale: float = 1.0) -> tuple[list[Prediction], float]:
-        """Predictions for frames of one size and colour order in one pass, and the seconds taken.
-
-        input_scale < 1 runs the network on the images resized by that factor (area averaging)
-        and brings disparity and confidence back to the input size (bilinear), the disparity's
-        values times the width ratio: a coarser, faster answer at the input's resolution."""
+        """Predictions for frames of one size and colour order in one pass, and the seconds taken;
+        input_scale < 1 runs the network at that fraction of the resolution (see predict_batch)."""
         start = time.perf_counter()
-        height, width = prepared[0].size
-        if input_scale >= 1.0:
-            predictions = self.predictor.predict_batch([p.left for p in prepared], [p.right for p in prepared],
-                                                       color_order=prepared[0].color_order)
-            return predictions, time.perf_counter() - start
-        size = (max(1, round(width * input_scale)), max(1, round(height * input_scale)))
-        if min(size) < self.predictor.minimum_size:
-            raise ValueError(f"input_scale {input_scale:g} makes {width}x{height} images {size[0]}x{size[1]}, smaller "
-                             f"than the network's {self.predictor.minimum_size} pixels")
-        small = [[cv2.resize(view, size, interpolation=cv2.INTER_AREA) for view in (p.left, p.right)] for p in prepared]
-        predictions = self.predictor.predict_batch([views[0] for views in small], [views[1] for views in small],
-                                                   color_order=prepared[0].color_order)
-        ratio = width / size[0]
-        predictions = [Prediction(disparity=cv2.resize(p.disparity, (width, height),
-                                                       interpolation=cv2.INTER_LINEAR) * np.float32(ratio),
-                                  confidence=cv2.resize(p.confidence, (width, height), interpolation=cv2.INTER_LINEAR))
-                       for p in predictions]
+        predictions = self.predictor.predict_batch([p.left for p in prepared], [p.right for p in prepared],
+                                                   color_order=prepared[0].color_order, input_scale=input_scale)
         return predictions, time.perf_counter() - start
 
     def outputs(self, prepared: PreparedFrame, prediction: Prediction, *, depth: bool = True,

@@ -92,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-disparity", type=int, default=192, help="model search range D")
     parser.add_argument("--baseline", action="append", choices=tuple(BASELINES) + ("none",), default=[],
                         help="a classical matcher to run beside the network (repeat for several)")
+    parser.add_argument("--input-scale", type=float, default=1.0,
+                        help="run the network at this fraction of the resolution, as the node's input_scale does")
     parser.add_argument("--no-levels", action="store_true", help="skip the per-level figures (one forward pass less)")
     parser.add_argument("--confidence-thresholds", default="", metavar="T,T,...",
                         help="also the network's figures over the pixels whose confidence is at least T, with the "
@@ -131,8 +133,8 @@ class Evaluation:
     """Accumulates per scene and overall metrics for the network, its levels and the baselines."""
 
     def __init__(self, predictor: StereoPredictor, baselines: list[str], *, levels: bool,
-                 thresholds: tuple[float, ...] = ()) -> None:
-        self.predictor, self.levels = predictor, levels
+                 thresholds: tuple[float, ...] = (), input_scale: float = 1.0) -> None:
+        self.predictor, self.levels, self.input_scale = predictor, levels, input_scale
         self.kept = {threshold: Accumulator() for threshold in thresholds}
         self.methods = {"stereonet": None, **{name: BASELINES[name]() for name in baselines}}
         self.totals = {name: Accumulator() for name in self.methods}
@@ -149,7 +151,7 @@ class Evaluation:
         for name, method in self.methods.items():
             start = time.perf_counter()
             if method is None:
-                output = self.predictor.predict(sample.left, sample.right)
+                output = self.predictor.predict_batch([sample.left], [sample.right], input_scale=self.input_scale)[0]
                 prediction, valid = output.disparity, None
                 for threshold, kept in self.kept.items():
                     kept.add(np.where(output.confidence >= threshold, prediction, np.nan), sample.disparity,
@@ -205,7 +207,10 @@ def evaluate(args) -> dict:
     predictor = load_predictor(args)
     baselines = [name for name in dict.fromkeys(args.baseline) if name != "none"]
     thresholds = tuple(float(v) for v in args.confidence_thresholds.split(",") if v)
-    evaluation = Evaluation(predictor, baselines, levels=not args.no_levels, thresholds=thresholds)
+    if args.input_scale < 1.0 and not args.no_levels:
+        raise EvaluationError("--input-scale below 1 goes with --no-levels (the levels are measured at full size)")
+    evaluation = Evaluation(predictor, baselines, levels=not args.no_levels, thresholds=thresholds,
+                            input_scale=args.input_scale)
     for sample in _samples(args):
         _print_row(evaluation.add(sample), evaluation.methods)
     if not evaluation.scenes:

@@ -91,3 +91,22 @@ def test_batch_matches_single(predictor):
     with pytest.raises(ValueError, match="one size"):
         other = np.zeros((16, 16), np.uint8)
         predictor.predict_batch([pairs[0][0], other], [pairs[0][1], other])
+
+
+def test_input_scale_runs_the_network_smaller_and_answers_at_the_input_size():
+    """input_scale 0.5: the network sees the area-downscaled pair; its disparity comes back at the
+    input size with values doubled (pixels of the input), confidence resized alike."""
+    import cv2
+
+    torch.manual_seed(0)
+    predictor = StereoPredictor(build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8).eval(),
+                                device="cpu", precision="fp32")
+    rng = np.random.default_rng(3)
+    left, right = (rng.integers(0, 255, (64, 128), dtype=np.uint8) for _ in range(2))
+    scaled = predictor.predict_batch([left], [right], input_scale=0.5)[0]
+    small = predictor.predict(cv2.resize(left, (64, 32), interpolation=cv2.INTER_AREA),
+                              cv2.resize(right, (64, 32), interpolation=cv2.INTER_AREA))
+    assert scaled.disparity.shape == scaled.confidence.shape == (64, 128)
+    np.testing.assert_allclose(scaled.disparity, cv2.resize(small.disparity, (128, 64)) * 2, rtol=1e-5)
+    with pytest.raises(ValueError, match="smaller than the network"):
+        predictor.predict_batch([left], [right], input_scale=0.1)
