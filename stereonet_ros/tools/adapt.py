@@ -122,6 +122,7 @@ def adapt(args: argparse.Namespace) -> int:
         "frames_adapted_on": [adaptation.names[i] for i in adaptation.training_indices],
         "frames_held_back": [adaptation.names[i] for i in adaptation.held_indices], "minutes": round(result.minutes, 2),
         "steps": result.steps, "best_step": result.best_step, "stopped": result.stopped, "device": str(device),
+        "skipped_steps": result.skipped_steps, "restores": result.restores,
         "precision": str(adaptation.dtype or "fp32"), "before": result.before, "after": result.after,
         "teacher": "OpenCV SGBM's confident pixels (uniqueness 15, left-right check 1 px)", "damaged_input": damage}
     metadata["data"] = f"{metadata.get('data', '')}; adapted to {args.input.name} (no ground truth)".lstrip("; ")

@@ -37,6 +37,7 @@ from stereonet_ros.training.train import autocast_context, pad_batch, random_cro
 
 STATE_FORMAT = "stereonet_ros.adapt_state"
 MIN_FRAMES = 4
+MAX_GRADIENT_NORM = 10.0
 
 
 class AdaptationError(ValueError):
@@ -74,6 +75,8 @@ class AdaptationResult:
     minutes: float  # wall-clock minutes of training, over every resumed call
     stopped: str  # why it ended: time limit, step limit, no improvement, interrupted
     history: list[dict]
+    skipped_steps: int = 0  # steps whose loss or gradient was not finite (not applied)
+    restores: int = 0  # times a non-finite evaluation sent the weights back to the best ones
 
 
 def split_frames(count: int, *, every: int) -> tuple[list[int], list[int]]:
@@ -121,6 +124,7 @@ class Adaptation:
             resolve_precision(settings.precision, device)]
         self.crop_generator = torch.Generator().manual_seed(settings.seed)
         self.step, self.elapsed_s, self.history = 0, 0.0, []
+        self.skipped_steps, self.restores = 0, 0  # non-finite steps skipped; returns to the best weights
         self.best_state, self.best_figure, self.best_step, self.before = None, float("inf"), 0, None
 
     def _crop(self, size: tuple[int, int]) -> tuple[int, int]:
@@ -165,9 +169,19 @@ class Adaptation:
         loss = hierarchical_loss(output["disparities"], target, max_disparity=self.model.config.max_disparity,
                                  scale=self.settings.loss_scale)
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optimizer.step()
         self.step += 1
+        if not torch.isfinite(loss):  # a bf16 overflow: this step must not touch the weights
+            self.skipped_steps += 1
+            return float("nan")
+        loss.backward()
+        # Measured: an unclipped run went to NaN weights near step 400 in bf16 (another with the same
+        # seed did not): one outsized step is enough, so steps are clipped and non-finite ones skipped.
+        gradient_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), MAX_GRADIENT_NORM)
+        if not torch.isfinite(gradient_norm):
+            self.optimizer.zero_grad(set_to_none=True)
+            self.skipped_steps += 1
+            return float("nan")
+        self.optimizer.step()
         return float(loss.detach())
 
     def run(self, *, on_progress: Callable[[int, dict | None], None] = lambda step, figures: None,
@@ -190,6 +204,8 @@ class Adaptation:
                     figures = self.evaluate()
                     self.history.append({"step": self.step, **figures})
                     since_best = 0 if self._keep_if_best(figures) else since_best + 1
+                    if not np.isfinite(figures["teacher_epe_px"]):  # diverged anyway: back to the best weights
+                        self._restore_best()
                     self._save_state(self.elapsed_s + time.monotonic() - started)
                 on_progress(self.step, figures)
                 if since_best >= settings.patience:
@@ -206,14 +222,20 @@ class Adaptation:
         self._save_state(self.elapsed_s)
         return AdaptationResult(before=self.before, after={k: v for k, v in after.items() if k != "step"},
                                 best_step=self.best_step, steps=self.step, minutes=self.elapsed_s / 60,
-                                stopped=stopped, history=list(self.history))
+                                stopped=stopped, history=list(self.history), skipped_steps=self.skipped_steps,
+                                restores=self.restores)
 
     def _keep_if_best(self, figures: dict[str, float]) -> bool:
-        if figures["teacher_epe_px"] >= self.best_figure:
+        if not np.isfinite(figures["teacher_epe_px"]) or figures["teacher_epe_px"] >= self.best_figure:
             return False
         self.best_figure, self.best_step = figures["teacher_epe_px"], self.step
         self.best_state = copy.deepcopy(self.model.state_dict())
         return True
+
+    def _restore_best(self) -> None:
+        self.model.load_state_dict(self.best_state)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.settings.lr)
+        self.restores += 1
 
     def _save_state(self, elapsed_s: float) -> None:
         if self.state_path is None:
@@ -222,7 +244,8 @@ class Adaptation:
                  "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(), "step": self.step,
                  "best_state": self.best_state, "best_figure": self.best_figure, "best_step": self.best_step,
                  "before": self.before, "history": self.history, "elapsed_s": elapsed_s,
-                 "crop_rng": self.crop_generator.get_state()}
+                 "crop_rng": self.crop_generator.get_state(), "skipped_steps": self.skipped_steps,
+                 "restores": self.restores}
         temporary = self.state_path.with_name(self.state_path.name + ".tmp")
         torch.save(state, temporary)
         os.replace(temporary, self.state_path)
@@ -240,6 +263,7 @@ class Adaptation:
         self.best_step, self.before, self.history = int(state["best_step"]), state["before"], state["history"]
         self.elapsed_s = float(state["elapsed_s"])
         self.crop_generator.set_state(state["crop_rng"])
+        self.skipped_steps, self.restores = int(state.get("skipped_steps", 0)), int(state.get("restores", 0))
 
 
 def image_pairs_from_samples(samples: list[StereoSample]) -> list[tuple[str, np.ndarray, np.ndarray]]:

@@ -137,3 +137,26 @@ def test_sample_bag_tool_reads_one_folder_per_frame(tmp_path):
     (tmp_path / "frames" / "drive_1" / "right.jpg").unlink()
     with pytest.raises(ValueError, match="right images missing"):
         find_pairs(tmp_path / "frames")
+
+
+def test_weights_that_go_non_finite_are_not_kept_and_the_best_come_back():
+    """A bf16 run once went to NaN weights near step 400: such steps are skipped, a NaN held-back
+    figure never counts as the best, and the weights return to the best ones."""
+    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    torch.manual_seed(0)
+    model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
+    pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
+    adaptation = Adaptation(model, pairs, AdaptationSettings(max_steps=12, evaluate_every=4, patience=100,
+                                                             lr=5e-4, precision="fp32"))
+
+    def poison(step, figures):
+        if step == 5:  # as a diverging step would leave them
+            with torch.no_grad():
+                next(adaptation.model.parameters()).fill_(float("nan"))
+    result = adaptation.run(on_progress=poison, resume=False)
+    assert result.restores >= 1 and result.skipped_steps >= 1
+    assert all(torch.isfinite(p).all() for p in adaptation.model.parameters())
+    poisoned = next(entry for entry in result.history if entry["step"] == 8)
+    assert np.isnan(poisoned["teacher_epe_px"]) and result.best_step != 8
+    after, before = result.after["teacher_epe_px"], result.before["teacher_epe_px"]
+    assert np.isfinite(after) and after < before
