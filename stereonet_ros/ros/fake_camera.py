@@ -54,7 +54,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stereonet_fake_camera: no subscriber on every input topic after {args.wait_subscribers:g} s",
               file=sys.stderr, flush=True)
         return 1
-    time.sleep(1.0)  # the data endpoints finish matching after the graph shows the subscription
+    # The graph shows the subscription before the subscriber has matched this writer; a sample
+    # sent before that is not delivered (volatile), reliable or not. Measured under a heavy load
+    # (five busy processes on two cores): 1 s was once not enough for the first left image.
+    time.sleep(2.0)
     rng = np.random.default_rng(0)
     views = {side: rng.integers(0, 256, height * width * 3, dtype=np.uint8).tobytes() for side in ("left", "right")}
     start_ns = time.time_ns()
