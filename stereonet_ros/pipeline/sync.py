@@ -165,21 +165,25 @@ class StereoSynchronizer:
 
 
 class StampGaps:
-    """Frames missing from one camera stream, told from its stamps: a camera publishes at a steady
-    rate, so a step between stamps of about n periods means n - 1 frames never arrived. The period
-    is the median of the last ``window`` steps; nothing is counted until ``min_steps`` steps have
-    been seen, nor while the steps are irregular, nor across a jump of more than ``restart_periods``
-    periods: transport loses a few frames at a time, and a longer silence is a pause (a driver
-    restarting, a camera stalled, a bag looping), after which the history starts again."""
+    """Frames missing from one camera stream, told from its stamps: a camera publishes at a fixed
+    rate, so its steps between stamps are whole multiples of the period, and a step of n periods
+    means n - 1 frames never arrived. The period is the shortest of the last ``window`` steps
+    (losses only lengthen steps); nothing is counted until ``min_steps`` steps have been seen, nor
+    while the steps are not whole multiples of it (a stream without a fixed rate), nor across a
+    step of more than ``restart_periods`` periods: transport loses a few frames at a time, and a
+    longer silence is a pause (a driver restarting, a camera stalled, a bag looping), after which
+    the history starts again. When the period first becomes known, the steps seen before it are
+    counted too."""
 
     def __init__(self, *, window: int = 21, min_steps: int = 5, restart_periods: int = 5) -> None:
         self.steps: collections.deque = collections.deque(maxlen=window)
         self.min_steps, self.restart_periods = min_steps, restart_periods
         self.last_stamp: int | None = None
         self.missing = 0
+        self._counted = False  # whether the steps in the history have been counted
 
     def observe(self, stamp_ns: int) -> int:
-        """Record one stamp (ns); returns how many frames are missing just before it (usually 0)."""
+        """Record one stamp (ns); returns how many frames are missing before it (usually 0)."""
         if self.last_stamp is not None and stamp_ns <= self.last_stamp:
             return 0  # a repeat or out of order: nothing to learn
         previous, self.last_stamp = self.last_stamp, stamp_ns
@@ -188,16 +192,27 @@ class StampGaps:
         step, period = stamp_ns - previous, self.steady_period()
         if period is not None and step > self.restart_periods * period:
             self.steps.clear()
+            self._counted = False
             return 0
-        missing = round(step / period) - 1 if period is not None and step > 1.5 * period else 0
-        self.steps.append(period if missing else step)  # the gap does not stretch the period
+        self.steps.append(step)
+        period = self.steady_period()
+        if period is None:
+            return 0
+        counted = list(self.steps) if not self._counted else [step]
+        self._counted = True
+        missing = sum(self._missing_in(value, period) for value in counted)
         self.missing += missing
         return missing
 
+    def _missing_in(self, step: int, period: int) -> int:
+        periods = round(step / period)
+        return periods - 1 if 1 < periods <= self.restart_periods else 0
+
     def steady_period(self) -> int | None:
-        """The stream's period in ns when its recent steps agree (80 % within 25 % of the median)."""
+        """The stream's period in ns when its recent steps are whole multiples (within 20 %) of the
+        shortest one, 80 % of them at least; else None."""
         if len(self.steps) < self.min_steps:
             return None
-        period = sorted(self.steps)[len(self.steps) // 2]
-        steady = sum(abs(step - period) <= 0.25 * period for step in self.steps) >= 0.8 * len(self.steps)
-        return period if steady else None
+        period = min(self.steps)
+        whole = sum(abs(step / period - round(step / period)) <= 0.2 for step in self.steps)
+        return period if whole >= 0.8 * len(self.steps) else None

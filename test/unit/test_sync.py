@@ -116,9 +116,18 @@ def test_stamp_gaps_count_frames_missing_from_a_steady_stream():
 def test_stamp_gaps_count_nothing_before_the_period_is_known_or_when_irregular():
     gaps = StampGaps()
     assert [gaps.observe(stamp) for stamp in (0, S, 5 * S)] == [0, 0, 0]  # two steps: no period yet
-    irregular = StampGaps()
+    irregular = StampGaps()  # no fixed rate: steps are not whole multiples of the shortest
     stamp = 0
-    for step in (1, 3, 1, 4, 1, 5, 2, 6, 1, 9, 1, 7):
-        stamp += step * S // 10
+    for step in (1.0, 1.37, 2.6, 1.9, 3.3, 1.15, 4.7, 2.2, 1.05, 3.85, 1.6, 2.45):
+        stamp += int(step * S / 10)
         assert irregular.observe(stamp) == 0
     assert irregular.missing == 0 and irregular.steady_period() is None
+
+
+def test_stamp_gaps_see_heavy_loss_and_count_what_came_before_the_period_was_known():
+    """Three frames in four lost at 2 Hz: steps of 1-5 periods, the shortest is the period."""
+    gaps = StampGaps()
+    kept = [0, 1, 4, 6, 7, 10, 14, 15, 18, 19, 23, 27, 28]
+    found = [gaps.observe(index * S // 2) for index in kept]
+    assert gaps.missing == sum(b - a - 1 for a, b in zip(kept, kept[1:]) if b - a <= 5) == 16
+    assert sum(found) == gaps.missing
