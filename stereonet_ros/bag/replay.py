@@ -54,7 +54,7 @@ from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.frame import FrameSkipped, PreparedFrame, StereoPipeline, batchable
 from stereonet_ros.pipeline.messages import float_image_fields, image_fields
-from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file, predictor_from_params
+from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
 from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier
 from stereonet_ros.pipeline.sync import StereoSynchronizer
 
@@ -164,7 +164,7 @@ def replay(args: argparse.Namespace) -> int:
 def _params(args) -> dict:
     """The YAML's parameters (or the defaults) with the command line's overrides."""
     try:
-        params = load_params_file(args.params_file) if args.params_file else {s.name: s.default for s in PARAMETERS}
+        params = load_params_file(args.params_file)
     except ValueError as error:
         raise ReplayError(2, str(error)) from error
     for name in ("weights", "device", "precision"):

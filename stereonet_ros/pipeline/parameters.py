@@ -120,11 +120,12 @@ def check_consistency(values: dict[str, Any]) -> None:
                          "(refinement_levels must be in 0..k)")
 
 
-def load_params_file(path: str | os.PathLike, *, node_name: str = "stereonet_node") -> dict[str, Any]:
+def load_params_file(path: str | os.PathLike | None, *, node_name: str = "stereonet_node") -> dict[str, Any]:
     """All parameters from a ROS 2 parameter YAML (the node's --params-file), defaults filled in
-    for those the file does not set; checked as a whole (see read_params_file)."""
+    for those the file does not set; checked as a whole (see read_params_file). None: the defaults."""
     values = {spec.name: spec.default for spec in PARAMETERS}
-    values.update(read_params_file(path, node_name=node_name))
+    if path is not None:
+        values.update(read_params_file(path, node_name=node_name))
     check_consistency(values)
     return values
 

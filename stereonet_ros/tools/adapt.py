@@ -36,7 +36,7 @@ from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, reso
 from stereonet_ros.core.predictor import resolve_device
 from stereonet_ros.data.readers import read_frame_folders, read_sequence_pairs
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
-from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file, predictor_from_params
+from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
 from stereonet_ros.pipeline.rectify import Rectifier
 from stereonet_ros.training.adapt import Adaptation, AdaptationError, AdaptationSettings, image_pairs_from_samples
 
@@ -135,7 +135,7 @@ def adapt(args: argparse.Namespace) -> int:
 
 def _params(args) -> dict:
     try:
-        params = load_params_file(args.params_file) if args.params_file else {s.name: s.default for s in PARAMETERS}
+        params = load_params_file(args.params_file)
     except ValueError as error:
         raise AdaptError(2, str(error)) from error
     params["compile"] = False  # the predictor only checks the weights and decodes frames here
