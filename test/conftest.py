@@ -36,3 +36,15 @@ def shared_train() -> pathlib.Path:
     if not (SHARED_TRAIN / "pairs.csv").is_file():
         pytest.skip(f"shared training data not present at {SHARED_TRAIN}")
     return SHARED_TRAIN
+
+
+@pytest.fixture
+def context():
+    """An rclpy context of the test's own, shut down after it (rclpy imported here, not at the top:
+    the unit tests of the ROS-free layers run without ROS)."""
+    import rclpy
+    from rclpy.context import Context
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)

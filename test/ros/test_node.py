@@ -14,10 +14,8 @@ import time
 import cv2
 import numpy as np
 import pytest
-import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import (
@@ -50,14 +48,6 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     return write_constant_checkpoint(tmp_path_factory.mktemp("weights") / "constant_k3_single.pt")
-
-
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
 
 
 class Rig:

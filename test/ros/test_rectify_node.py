@@ -12,9 +12,7 @@ import sys
 
 import numpy as np
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import RELIABLE, Collector, Spinner, wait_until
@@ -24,14 +22,6 @@ from stereonet_ros.ros.node import StereoNetNode
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "integration"))
 from test_rectify import HEIGHT, SAMPLE, WIDTH, raw_info, unrectify  # noqa: E402
-
-
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
 
 
 def _image(view: np.ndarray, stamp: int) -> Image:
