@@ -25,6 +25,8 @@ CONSOLE_SCRIPTS = {
     "stereonet_fake_camera": "stereonet_ros.ros.fake_camera:main",
     "stereonet_delivery_bench": "stereonet_ros.tools.delivery_bench:main",
     "stereonet_adapt": "stereonet_ros.tools.adapt:main",
+    "stereonet_fleet": "stereonet_ros.fleet.fleet:main",
+    "stereonet_fleet_bench": "stereonet_ros.tools.fleet_bench:main",
 }
 
 
@@ -71,6 +73,7 @@ setup(
                 "ros-jazzy-std-msgs", "ros-jazzy-diagnostic-msgs", "ros-jazzy-ament-index-python"],
         "train": ["scikit-image"],  # natural-image textures for the synthetic generator (bundled images)
         "export": ["onnx", "onnxruntime"],
+        "fleet": ["ray>=2.40"],  # stereonet_fleet: many bags on a Ray cluster
         "test": ["pytest", "hypothesis", "ruff"],
     },
     zip_safe=False,

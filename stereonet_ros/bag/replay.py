@@ -29,6 +29,7 @@ import os
 import pathlib
 import shutil
 import signal
+import socket
 import statistics
 import sys
 import time
@@ -112,35 +113,54 @@ class ReplayError(Exception):
         self.code = code
 
 
+@dataclasses.dataclass
+class ReplayResult:
+    """One finished replay: ``code`` is the exit status main() returns (0 done, 3 done with a damaged
+    input, 130 interrupted), ``output`` the finished bag (OUTPUT_BAG, or OUTPUT_BAG.interrupted),
+    ``damage`` what was wrong with the input where it was read only up to the damage."""
+
+    code: int
+    output: pathlib.Path
+    summary: Summary
+    wall_s: float
+    damage: str | None = None
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        return replay(args)
+        return replay(args).code
     except ReplayError as error:
         print(f"stereonet_replay: error: {error}", file=sys.stderr)
         return error.code
 
 
-def replay(args: argparse.Namespace) -> int:
-    """The whole replay for parsed arguments; returns 0, or 130 when interrupted (the partial bag
-    is kept as OUTPUT.interrupted). Raises ReplayError for everything else."""
-    params = _params(args)
+def replay(args: argparse.Namespace, *, params: dict | None = None, predictor: StereoPredictor | None = None,
+           handle_signals: bool = True) -> ReplayResult:
+    """The whole replay for parsed arguments (``build_parser()``). Raises ReplayError for what
+    cannot run or finish. ``params``: the parameters already read (``replay_params(args)``), and
+    ``predictor`` one already built from them (a caller replaying many bags reads and builds once).
+    ``handle_signals=False`` leaves SIGINT/SIGTERM alone (a worker process that is stopped then
+    leaves only its staging folder, never a partial bag)."""
+    params = replay_params(args) if params is None else params
     output = args.output_bag.resolve()
     if output.exists() and not args.overwrite:
         raise ReplayError(2, f"output bag {output} exists; pass --overwrite to replace it")
     if output == args.input_bag.resolve():
         raise ReplayError(2, "output bag and input bag are the same path")
-    try:
-        predictor = predictor_from_params(params)
-    except (CheckpointError, ValueError) as error:
-        raise ReplayError(2, str(error)) from error
+    if predictor is None:
+        try:
+            predictor = predictor_from_params(params)
+        except (CheckpointError, ValueError) as error:
+            raise ReplayError(2, str(error)) from error
+    signals = _signals_raise_interrupted() if handle_signals else contextlib.nullcontext()
     try:
         with bag_reader(args.input_bag) as reader:
             stereo = _topics(reader, args, params)
             _announce(predictor, stereo)
             summary, started = Summary(), time.perf_counter()
             try:
-                with atomic_bag(output, args.storage) as target, _signals_raise_interrupted():
+                with atomic_bag(output, args.storage) as target, signals:
                     try:
                         _replay(reader, target.writer, stereo, predictor, params, args, summary)
                     except Interrupted as signal_name:
@@ -152,17 +172,19 @@ def replay(args: argparse.Namespace) -> int:
             damage = getattr(reader, "damage", None)  # a salvaged recording: the part before the damage
     except BagError as error:
         raise ReplayError(1, str(error)) from error
+    wall_s = time.perf_counter() - started
     interrupted = target.final != output
-    _print_summary(summary, stereo, target.final, time.perf_counter() - started, interrupted=interrupted)
+    _print_summary(summary, stereo, target.final, wall_s, interrupted=interrupted)
     if damage and not interrupted:
         print(f"WARNING: the input bag is damaged and was read up to the damage ({damage}); the output holds "
               f"the {summary.processed} pairs before it")
-        return 3
-    return 130 if interrupted else 0
+    code = 130 if interrupted else 3 if damage else 0
+    return ReplayResult(code=code, output=target.final, summary=summary, wall_s=wall_s, damage=damage)
 
 
-def _params(args) -> dict:
-    """The YAML's parameters (or the defaults) with the command line's overrides."""
+def replay_params(args: argparse.Namespace) -> dict:
+    """The YAML's parameters (or the defaults) with the command line's overrides; ReplayError
+    (exit status 2) where they are invalid."""
     try:
         params = load_params_file(args.params_file)
     except ValueError as error:
@@ -211,7 +233,7 @@ def atomic_bag(output: pathlib.Path, storage: str) -> Iterator[OutputTarget]:
     any recording. Staging folders left by a replay that was killed (SIGKILL, power loss) are
     removed first, once their process is gone."""
     _remove_stale_staging(output)
-    staging = output.parent / f".{output.name}.partial-{os.getpid()}"
+    staging = output.parent / f".{output.name}.partial-{socket.gethostname()}-{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
     try:
@@ -224,8 +246,11 @@ def atomic_bag(output: pathlib.Path, storage: str) -> Iterator[OutputTarget]:
 
 
 def _remove_stale_staging(output: pathlib.Path) -> None:
-    for staging in output.parent.glob(f".{glob.escape(output.name)}.partial-*"):
-        pid = staging.name.rsplit("-", 1)[-1]
+    """Staging folders are named after the host and process that write them, so on a filesystem
+    shared by several machines (a fleet replay) only this host's dead processes' folders go."""
+    prefix = f".{output.name}.partial-{socket.gethostname()}-"
+    for staging in output.parent.glob(f"{glob.escape(prefix)}*"):
+        pid = staging.name[len(prefix):]
         if pid.isdigit() and not _process_alive(int(pid)):
             shutil.rmtree(staging, ignore_errors=True)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import pathlib
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -140,16 +141,20 @@ def test_an_independent_mcap_reader_decodes_our_output(tmp_path, pairs, weights)
 
 def test_staging_left_by_a_killed_replay_is_removed(tmp_path, pairs, weights):
     """A replay killed with SIGKILL leaves its hidden staging folder; the next run removes it (its
-    process is gone) and succeeds; a folder of a live process is left alone."""
+    process is gone) and succeeds; a folder of a live process, or of a process on another host
+    sharing the filesystem, is left alone."""
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    stale = tmp_path / f".out.partial-{dead.pid}"
+    host = socket.gethostname()
+    stale = tmp_path / f".out.partial-{host}-{dead.pid}"
     (stale / "out_0").mkdir(parents=True)
-    alive = tmp_path / f".out.partial-{os.getppid()}"  # another replay, still running
+    alive = tmp_path / f".out.partial-{host}-{os.getppid()}"  # another replay, still running
     alive.mkdir()
+    elsewhere = tmp_path / f".out.partial-another-host-{dead.pid}"  # its pid means nothing here
+    elsewhere.mkdir()
     assert run_replay(make_bag(tmp_path / "in", pairs, frames=1), tmp_path / "out", "--weights", weights) == 0
     assert not stale.exists() and (tmp_path / "out" / "out_0.mcap").is_file()
-    assert alive.is_dir()
+    assert alive.is_dir() and elsewhere.is_dir()
 
 
 def test_copy_inputs_and_rclpy_can_read_what_we_wrote(tmp_path, pairs, weights):

@@ -1,5 +1,6 @@
 """The layering drawn in the README, enforced: each subpackage imports only the layers below it,
-rclpy (and the ROS message packages) only under ros/, rosbags only under bag/, tools nothing imports."""
+rclpy (and the ROS message packages) only under ros/, rosbags only under bag/, ray only under fleet/,
+tools nothing imports."""
 
 from __future__ import annotations
 
@@ -16,12 +17,13 @@ ALLOWED = {
     "data": {"data", "core"},
     "bag": {"bag", "pipeline", "core", "data"},
     "ros": {"ros", "bag", "pipeline", "core", "data"},
+    "fleet": {"fleet", "bag", "pipeline", "core", "data"},
     "training": {"training", "data", "core"},
-    "tools": {"tools", "ros", "bag", "pipeline", "core", "data", "training"},
+    "tools": {"tools", "ros", "bag", "pipeline", "core", "data", "training", "fleet"},
 }
 ROS_MODULES = {"rclpy", "sensor_msgs", "stereo_msgs", "std_msgs", "builtin_interfaces", "rcl_interfaces",
                "diagnostic_msgs", "rosidl_runtime_py"}
-EXTERNAL_HOME = {**{name: "ros" for name in ROS_MODULES}, "rosbags": "bag"}
+EXTERNAL_HOME = {**{name: "ros" for name in ROS_MODULES}, "rosbags": "bag", "ray": "fleet"}
 
 
 def _modules() -> list[pathlib.Path]:
