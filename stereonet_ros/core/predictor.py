@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from stereonet_ros.core.checkpoint import Checkpoint, load_checkpoint, resolve_weights
+from stereonet_ros.core.confidence import ConfidenceCalibration
 from stereonet_ros.core.fast import input_transform, prepare_for_inference
 from stereonet_ros.core.model import StereoNet, pad_to_multiple
 
@@ -28,7 +29,9 @@ COLOR_ORDERS = ("rgb", "bgr")
 @dataclasses.dataclass
 class Prediction:
     """disparity: (H, W) float32, pixels, left-image convention x_right = x_left - d.
-    confidence: (H, W) float32 in 0..1 (softmax mass near the chosen disparity)."""
+    confidence: (H, W) float32 in 0..1: the probability that the disparity is within 2 px where the
+    checkpoint carries a calibration (core/confidence.py; the shipped files do), else the softmax
+    mass within one candidate of the chosen disparity."""
 
     disparity: np.ndarray
     confidence: np.ndarray
@@ -148,6 +151,8 @@ class StereoPredictor:
         self.model = model.eval().to(self.device)
         self.config = model.config
         self.metadata = dict(metadata or {})
+        # None: the raw softmax mass (a checkpoint without a fitted calibration, or while fitting one)
+        self.calibration = ConfidenceCalibration.from_metadata(self.metadata)
         self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
         self._channels_last = optimize
         self.network = (prepare_for_inference(self.model, device=self.device, dtype=self._dtype)
@@ -227,7 +232,10 @@ class StereoPredictor:
         with torch.inference_mode(), self._autocast():
             output = self._forward(left_batch, right_batch)
         disparity = output["disparity"][:, 0, :height, :width].float().cpu().numpy()
-        confidence = output["confidence"][:, 0, :height, :width].float().cpu().numpy()
+        confidence = output["confidence"][:, 0, :height, :width].float()
+        if self.calibration is not None:
+            confidence = self.calibration.apply(confidence)
+        confidence = confidence.cpu().numpy()
         return [Prediction(disparity=d, confidence=c) for d, c in zip(disparity, confidence)]
 
     def _predict_scaled(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str,

@@ -98,8 +98,9 @@ PARAMETERS = (
     ParameterSpec("publish_confidence", True, "publish 'confidence' (32FC1, 0..1)", runtime_changeable=True),
     ParameterSpec("publish_points", False, "publish 'points2' (sensor_msgs/PointCloud2: organised x, y, z, rgb in "
                   "the left optical frame, NaN where invalid)", runtime_changeable=True),
-    ParameterSpec("confidence_threshold", 0.0, "pixels with confidence below this are invalid in disparity, depth "
-                  "and points (0 = off; the confidence image is never masked)", float_range=(0.0, 1.0),
+    ParameterSpec("confidence_threshold", 0.0, "pixels with confidence (with the shipped weights: the probability "
+                  "of an error <= 2 px) below this are invalid in disparity, depth and points (0 = off; the "
+                  "confidence image is never masked)", float_range=(0.0, 1.0),
                   runtime_changeable=True),
     ParameterSpec("min_depth", 0.0, "depth below this (m) becomes NaN; 0 = no limit", float_range=(0.0, 1000.0),
                   runtime_changeable=True),

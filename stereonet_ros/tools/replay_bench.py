@@ -2,13 +2,17 @@
 
 For each size, writes a temporary bag of the bundled pair resized (raw mono8, mcap), replays it
 with the given variant and reports the replay's frames/s and ms per frame next to the model-only
-median measured in this process on the same frame: the gap is the bag I/O, decoding and
-message building overhead. --breakdown times each stage of one frame's work outside the
-network (the same functions the node and the replay call), as ms and as % of the network's own
-time (predict: normalisation, padding, forward pass and copy back):
+median measured in this process on the same frame (the gap is the bag I/O, decoding and
+message building overhead), and the replay's own "model time per frame" (its summary: inference
+with the tensor conversions and the confidence calibration around the network) against OpenCV
+SGBM (MODE_SGBM, as stereo_image_proc runs it) on the same frame in the same process.
+--breakdown times each stage of one frame's work outside the network (the same functions the
+node and the replay call), as ms and as % of the network's own time (predict: normalisation,
+padding, forward pass, confidence calibration and copy back):
 
     decode (bag message -> numpy), checks (sizes, encodings, CameraInfo -> geometry),
-    normalisation (to the network's tensor), depth, disparity fields, confidence fields,
+    inside predict(): normalisation (to the network's tensor), network forward, calibration
+    (the confidence's), copy back (to numpy); outside: depth, disparity fields, confidence fields,
     cloud (points2, when asked), serialisation (the CDR of each output message).
 """
 
@@ -30,6 +34,7 @@ from stereonet_ros.bag import replay
 from stereonet_ros.bag.io import MessageFactory, bag_reader
 from stereonet_ros.bag.sample_bag import write_bag
 from stereonet_ros.core.checkpoint import shipped_or_random_weights
+from stereonet_ros.core.fast import input_transform
 from stereonet_ros.core.model import pad_to_multiple
 from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
 from stereonet_ros.pipeline.frame import StereoPipeline
@@ -40,8 +45,10 @@ from stereonet_ros.pipeline.messages import (
     point_cloud_fields,
     stereo_geometry,
 )
+from stereonet_ros.pipeline.parameters import load_params_file
 from stereonet_ros.pipeline.sync import StereoFrame
 from stereonet_ros.tools.common import model_only_ms, scaled_sample
+from stereonet_ros.training.baselines import sgbm_matcher
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,14 +74,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"stereonet_replay_bench: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}"
           f"{'' if args.no_compile else ' compiled'}, "
           f"{args.frames} frames per size, weights {'shipped' if trained else 'random (timing only)'}")
-    print(f"{'size':>9} | {'model-only ms':>13} | {'replay frames/s':>15} | {'replay ms/frame':>15} | overhead")
-    for size, model_ms, fps, per_frame in rows:
-        print(f"{size:>9} | {model_ms:13.0f} | {fps:15.2f} | {per_frame:15.0f} | {per_frame / model_ms - 1:+7.1%}")
+    print(f"{'size':>9} | {'model-only ms':>13} | {'replay frames/s':>15} | {'replay ms/frame':>15} | overhead | "
+          f"replay model time ms | SGBM ms | model time / SGBM")
+    for size, model_ms, fps, per_frame, replay_model_ms, sgbm_ms in rows:
+        print(f"{size:>9} | {model_ms:13.0f} | {fps:15.2f} | {per_frame:15.0f} | {per_frame / model_ms - 1:+7.1%} | "
+              f"{replay_model_ms:20.1f} | {sgbm_ms:7.1f} | {replay_model_ms / sgbm_ms:16.2f}x")
     return 0
 
 
-def _bench_size(args, weights, folder: pathlib.Path, width: int, height: int) -> tuple[float, float, float] | None:
-    """(model-only ms, replay frames/s, replay ms/frame) for a bag of the pair at this size."""
+def _bench_size(args, weights, folder: pathlib.Path, width: int, height: int) -> tuple[float, ...] | None:
+    """(model-only ms, replay frames/s, replay ms/frame, the replay's median model time per frame
+    in ms, SGBM's median ms on the same frame) for a bag of the pair at this size."""
     folder.mkdir()
     left, right, calibration = scaled_sample(width, height)
     for side, image in (("left", left), ("right", right)):
@@ -85,25 +95,35 @@ def _bench_size(args, weights, folder: pathlib.Path, width: int, height: int) ->
     model_ms = model_only_ms(predictor, left, right)
     if args.breakdown:
         _print_breakdown(folder / "in", predictor, model_ms)
+    grey = [cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image for image in (left, right)]
+    sgbm = sgbm_matcher(192, mode=cv2.STEREO_SGBM_MODE_SGBM)
+    sgbm_ms = statistics.median(_timed_ms(lambda: sgbm.compute(*grey)) for _ in range(5))
+    replay_args = replay.build_parser().parse_args([str(folder / "in"), str(folder / "out"), "--no-progress"])
+    params = {**load_params_file(None), "k": args.k, "refinement_levels": args.refinement_levels,
+              "weights": str(weights), "device": "cpu", "precision": args.precision, "compile": not args.no_compile}
     start = time.perf_counter()
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-        code = replay.main([str(folder / "in"), str(folder / "out"), "--weights", str(weights), "--device", "cpu",
-                            "--precision", args.precision, "--no-progress",
-                            *(["--no-compile"] if args.no_compile else [])])
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            result = replay.replay(replay_args, params=params)
+    except replay.ReplayError:
+        return None
     wall = time.perf_counter() - start
-    return None if code != 0 else (model_ms, args.frames / wall, wall / args.frames * 1e3)
+    # The first frame waits for compilation; the median of the rest is the steady state.
+    replay_model_ms = statistics.median(result.summary.model_s[1:] or result.summary.model_s) * 1e3
+    return model_ms, args.frames / wall, wall / args.frames * 1e3, replay_model_ms, sgbm_ms
+
+
+def _timed_ms(function) -> float:
+    start = time.perf_counter()
+    function()
+    return (time.perf_counter() - start) * 1e3
+
+
+INSIDE_PREDICT = ("normalisation", "network forward", "calibration", "copy back")
 
 
 def _print_breakdown(bag: pathlib.Path, predictor: StereoPredictor, model_ms: float, repeats: int = 5) -> None:
-    with bag_reader(bag) as reader:
-        roles = {"/stereo/left/image_rect": "left_image", "/stereo/right/image_rect": "right_image",
-                 "/stereo/left/camera_info": "left_info", "/stereo/right/camera_info": "right_info"}
-        first = {}
-        for connection, _, raw in reader.messages():
-            role = roles.get(connection.topic)
-            if role and role not in first:
-                first[role] = reader.deserialize(raw, connection.msgtype)
-    frame = StereoFrame(stamp_ns=0, **first)
+    frame = _first_frame(bag)
     pipeline, factory = StereoPipeline(predictor), MessageFactory()
     prepared = pipeline.prepare(frame)
     prediction = predictor.predict(prepared.left, prepared.right)
@@ -112,9 +132,7 @@ def _print_breakdown(bag: pathlib.Path, predictor: StereoPredictor, model_ms: fl
     stages = {
         "decode": lambda: (decode_image(frame.left_image), decode_image(frame.right_image)),
         "checks": lambda: stereo_geometry(frame.left_info, frame.right_info, image_size=prepared.size),
-        "normalisation": lambda: pad_to_multiple(torch.stack([image_to_tensor(prepared.left),
-                                                              image_to_tensor(prepared.right)]),
-                                                 predictor.config.downsample_factor),
+        **_predict_stages(predictor, prepared),
         "depth": lambda: prepared.geometry.disparity_to_depth(prediction.disparity),
         "disparity fields": lambda: disparity_fields(prediction.disparity, geometry=prepared.geometry,
                                                      max_search=192.0, delta_d=0.25),
@@ -126,7 +144,7 @@ def _print_breakdown(bag: pathlib.Path, predictor: StereoPredictor, model_ms: fl
             factory.point_cloud(header, outputs.points))],
     }
     height, width = prepared.size
-    print(f"  {width}x{height} outside the network (network, predict(): {model_ms:.0f} ms):")
+    print(f"  {width}x{height}, one frame's stages (predict(), all of the first four: {model_ms:.0f} ms):")
     total = 0.0
     for name, stage in stages.items():
         stage()
@@ -136,9 +154,47 @@ def _print_breakdown(bag: pathlib.Path, predictor: StereoPredictor, model_ms: fl
             stage()
             times.append(time.perf_counter() - start)
         ms = statistics.median(times) * 1e3
-        total += ms if name != "normalisation" else 0.0  # normalisation is inside predict()
+        total += ms if name not in INSIDE_PREDICT else 0.0
         print(f"    {name:18} {ms:7.2f} ms  {100 * ms / model_ms:5.1f} %")
-    print(f"    {'all but normalisation':18} {total:7.2f} ms  {100 * total / model_ms:5.1f} %")
+    print(f"    {'outside predict()':18} {total:7.2f} ms  {100 * total / model_ms:5.1f} %")
+
+
+def _first_frame(bag: pathlib.Path) -> StereoFrame:
+    with bag_reader(bag) as reader:
+        roles = {"/stereo/left/image_rect": "left_image", "/stereo/right/image_rect": "right_image",
+                 "/stereo/left/camera_info": "left_info", "/stereo/right/camera_info": "right_info"}
+        first = {}
+        for connection, _, raw in reader.messages():
+            role = roles.get(connection.topic)
+            if role and role not in first:
+                first[role] = reader.deserialize(raw, connection.msgtype)
+    return StereoFrame(stamp_ns=0, **first)
+
+
+def _predict_stages(predictor: StereoPredictor, prepared) -> dict:
+    """What predict_batch does, stage by stage (INSIDE_PREDICT), as callables to time."""
+    height, width = prepared.size
+
+    def network_input():
+        batch = pad_to_multiple(torch.stack([image_to_tensor(prepared.left), image_to_tensor(prepared.right)]),
+                                predictor.config.downsample_factor)
+        return input_transform(batch, dtype=predictor._dtype, channels_last=predictor._channels_last).chunk(2)
+
+    inputs = network_input()
+
+    def network_output():
+        with torch.inference_mode():
+            return predictor._forward(*inputs)
+
+    forward = network_output()
+    return {
+        "normalisation": network_input,
+        "network forward": network_output,
+        "calibration": lambda: None if predictor.calibration is None else predictor.calibration.apply(
+            forward["confidence"]),
+        "copy back": lambda: [t[:, 0, :height, :width].float().cpu().numpy()
+                              for t in (forward["disparity"], forward["confidence"])],
+    }
 
 
 if __name__ == "__main__":

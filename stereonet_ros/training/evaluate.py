@@ -20,6 +20,7 @@ data/readers.py with --data-root.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import sys
@@ -34,6 +35,7 @@ from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
 from stereonet_ros.data import readers
 from stereonet_ros.data.readers import StereoSample
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+from stereonet_ros.training import calibration
 from stereonet_ros.training.baselines import BASELINES
 from stereonet_ros.training.metrics import Accumulator
 
@@ -98,6 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--confidence-thresholds", default="", metavar="T,T,...",
                         help="also the network's figures over the pixels whose confidence is at least T, with the "
                              "fraction of ground-truth pixels kept (what the node's confidence_threshold buys)")
+    parser.add_argument("--confidence-report", action="store_true",
+                        help="also how confidence relates to errors: bad-2 per decile of confidence, the mean "
+                             "confidence there (calibrated: the claimed probability of an error <= 2 px), AUROC and "
+                             "the calibration error")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--precision", default="fp32", choices=("auto", "fp32", "fp16", "bf16"))
     parser.add_argument("--reference", action="store_true", help="the reference implementation (no fast path)")
@@ -133,8 +139,10 @@ class Evaluation:
     """Accumulates per scene and overall metrics for the network, its levels and the baselines."""
 
     def __init__(self, predictor: StereoPredictor, baselines: list[str], *, levels: bool,
-                 thresholds: tuple[float, ...] = (), input_scale: float = 1.0) -> None:
+                 thresholds: tuple[float, ...] = (), input_scale: float = 1.0, confidence_report: bool = False) -> None:
         self.predictor, self.levels, self.input_scale = predictor, levels, input_scale
+        self.confidence_pixels: list | None = [] if confidence_report else None
+        self._pixel_rng = np.random.default_rng(0)
         self.kept = {threshold: Accumulator() for threshold in thresholds}
         self.methods = {"stereonet": None, **{name: BASELINES[name]() for name in baselines}}
         self.totals = {name: Accumulator() for name in self.methods}
@@ -153,6 +161,9 @@ class Evaluation:
             if method is None:
                 output = self.predictor.predict_batch([sample.left], [sample.right], input_scale=self.input_scale)[0]
                 prediction, valid = output.disparity, None
+                if self.confidence_pixels is not None:
+                    self.confidence_pixels.append(calibration.scene_pixels(output, sample, max_disparity=bound,
+                                                                           rng=self._pixel_rng))
                 for threshold, kept in self.kept.items():
                     kept.add(np.where(output.confidence >= threshold, prediction, np.nan), sample.disparity,
                              max_disparity=bound)
@@ -198,6 +209,9 @@ class Evaluation:
             overall["confidence_thresholds"] = [{"threshold": threshold, **kept.metrics(),
                                                  "kept_fraction": kept.pixels / everything if everything else 0.0}
                                                 for threshold, kept in self.kept.items()]
+        if self.confidence_pixels:
+            overall["confidence_report"] = dataclasses.asdict(calibration.report(calibration.merge(
+                self.confidence_pixels)))
         return overall
 
 
@@ -210,7 +224,7 @@ def evaluate(args) -> dict:
     if args.input_scale < 1.0 and not args.no_levels:
         raise EvaluationError("--input-scale below 1 goes with --no-levels (the levels are measured at full size)")
     evaluation = Evaluation(predictor, baselines, levels=not args.no_levels, thresholds=thresholds,
-                            input_scale=args.input_scale)
+                            input_scale=args.input_scale, confidence_report=args.confidence_report)
     for sample in _samples(args):
         _print_row(evaluation.add(sample), evaluation.methods)
     if not evaluation.scenes:
@@ -220,6 +234,8 @@ def evaluate(args) -> dict:
     for row in overall.get("confidence_thresholds", []):
         print(f"confidence >= {row['threshold']:.2f}: keeps {row['kept_fraction'] * 100:5.1f}% of the ground-truth "
               f"pixels; over them EPE {row['epe']:.2f} bad-2 {row['bad2']:.1f}% bad-1 {row['bad1']:.1f}%")
+    if "confidence_report" in overall:
+        _print_confidence_report(overall["confidence_report"], calibrated=predictor.calibration is not None)
     print(f"weights: {predictor.metadata.get('path')} ({predictor.config.variant_name}, "
           f"{predictor.metadata.get('iterations', '?')} iterations); {predictor.describe()}; model time per frame "
           f"median {overall['stereonet']['ms_median']:.0f} ms")
@@ -237,6 +253,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0
+
+
+def _print_confidence_report(report: dict, *, calibrated: bool) -> None:
+    kind = "calibrated: P(error <= 2 px)" if calibrated else "raw softmax mass, not calibrated"
+    print(f"confidence ({kind}): AUROC against bad-2 {report['auroc']:.3f}, calibration error "
+          f"{report['calibration_error']:.3f}")
+    for index, row in enumerate(report["deciles"]):
+        print(f"  decile {index + 1:2d}: confidence {row['low']:.4f}-{row['high']:.4f} "
+              f"(mean {row['mean_confidence']:.3f})  within 2 px {row['within_px'] * 100:5.1f}%  "
+              f"bad-2 {row['bad_pct']:5.1f}%")
 
 
 def _print_row(row: dict, methods) -> None:

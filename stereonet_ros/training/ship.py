@@ -10,6 +10,12 @@ hardware) and a status line; copies the run's log.csv beside it; and appends a r
 learning curve beside it (``<file>_curve.csv``: steps, CPU hours of the run, development EPE,
 bad-2, D1 and each level's EPE). ``--json`` keeps the evaluations scene by scene.
 
+Before it is measured, the file gets its confidence calibration (core/confidence.py): a monotone
+map from the network's softmax mass to the probability of an error <= 2 px, fitted on labelled
+training pairs (``--calibration-data``, default the pairs.csv of ../shared/data/train), so that the
+figures and the node's confidence_threshold are in those units. ``--calibrate FILE`` fits and
+measures only that, for a file already shipped, and rewrites it.
+
     stereonet_ship_weights --run runs/k3_multi --stage "real + synthetic mix" --hardware "2-core EPYC, fp32"
 """
 
@@ -25,24 +31,94 @@ import sys
 
 import torch
 
-from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, shipped_weights_path
-from stereonet_ros.training import evaluate, train
+from stereonet_ros.core.checkpoint import (
+    Checkpoint,
+    CheckpointError,
+    load_checkpoint,
+    save_checkpoint,
+    shipped_weights_path,
+)
+from stereonet_ros.core.confidence import ConfidenceCalibration
+from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.data import readers
+from stereonet_ros.training import calibration, evaluate, train
 
-CONFIDENCE_THRESHOLDS = (0.2, 0.4, 0.6, 0.8)  # what the node's confidence_threshold buys, measured per file
+# What the node's confidence_threshold buys, measured per file; calibrated: P(error <= 2 px)
+CONFIDENCE_THRESHOLDS = (0.5, 0.7, 0.8, 0.9)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_ship_weights", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--run", type=pathlib.Path, required=True, help="training run folder (model.pt, log.csv)")
-    parser.add_argument("--stage", required=True, help="what this run was, for the training history")
+    target = parser.add_mutually_exclusive_group(required=True)
+    target.add_argument("--run", type=pathlib.Path, help="training run folder (model.pt, log.csv)")
+    target.add_argument("--calibrate", type=pathlib.Path, metavar="FILE",
+                        help="only fit and measure the confidence calibration of this checkpoint, and rewrite it")
+    parser.add_argument("--stage", help="what this run was, for the training history (with --run)")
+    parser.add_argument("--calibration-data", metavar="READER:FOLDER", default=None,
+                        help="labelled pairs to fit the confidence calibration on (a reader of data/readers.py; "
+                             "default pairs_csv:../shared/data/train)")
     parser.add_argument("--hardware", default=f"{platform.machine()} CPU", help="where it ran")
     parser.add_argument("--status", default="", help="one line on how far the file is from its targets")
     parser.add_argument("--data-root", type=pathlib.Path, help="development scenes (default: ../shared/data/stereo)")
     parser.add_argument("--synthetic-count", type=int, default=20, help="synthetic test scenes")
     parser.add_argument("--output", type=pathlib.Path, help="default: the shipped file of the run's variant")
     parser.add_argument("--json", type=pathlib.Path, help="also write both evaluations, scene by scene, here")
+    parser.add_argument("--readme", type=pathlib.Path, help="rewrite this README's confidence tables from the file")
     return parser
+
+
+def default_calibration_data() -> str:
+    candidates = [root.parent / "train" for root in evaluate.shared_root_candidates()]
+    found = next((path for path in candidates if (path / "pairs.csv").is_file()), None)
+    if found is None:
+        raise ValueError(f"no training pairs to calibrate confidence on (looked for pairs.csv in "
+                         f"{' and '.join(map(str, candidates))}); pass --calibration-data READER:FOLDER")
+    return f"pairs_csv:{found}"
+
+
+def fit_confidence_calibration(checkpoint: Checkpoint, args) -> ConfidenceCalibration:
+    """The calibration of ``checkpoint``'s raw confidence on the labelled pairs of --calibration-data."""
+    reader, _, folder = (args.calibration_data or default_calibration_data()).partition(":")
+    if reader not in readers.READERS or not folder:
+        raise ValueError(f"--calibration-data {args.calibration_data}: expected READER:FOLDER with a reader of "
+                         f"{', '.join(readers.READERS)}")
+    predictor = StereoPredictor(checkpoint.build_model(), device="cpu", precision="fp32", optimize=False)
+    pixels = calibration.collect(predictor, (found.load() for found in readers.READERS[reader](pathlib.Path(folder))),
+                                 raw=True)
+    return calibration.fit(pixels, fitted_on=f"{reader} {pathlib.Path(folder).name}: {pixels.error.size} pixels")
+
+
+def with_calibration(checkpoint: Checkpoint, path: pathlib.Path, args) -> pathlib.Path:
+    """``checkpoint`` with its fitted calibration in its metadata, written to ``path``."""
+    fitted = fit_confidence_calibration(checkpoint, args)
+    return save_checkpoint(path, checkpoint.build_model(), metadata={**checkpoint.metadata, **fitted.to_metadata()})
+
+
+def confidence_metrics(shared_overall: dict) -> dict:
+    report = shared_overall["confidence_report"]
+    return {"confidence_thresholds": [{key: row[key] for key in ("threshold", "kept_fraction", "epe", "bad2")}
+                                      for row in shared_overall["confidence_thresholds"]],
+            "confidence_auroc_bad2": report["auroc"], "confidence_calibration_error": report["calibration_error"],
+            "confidence_deciles": [{key: row[key] for key in ("low", "high", "mean_confidence", "bad_pct")}
+                                   for row in report["deciles"]]}
+
+
+def recalibrate(path: pathlib.Path, args) -> pathlib.Path:
+    """--calibrate: fit, measure the thresholds and deciles on the development set, rewrite ``path``."""
+    checkpoint = load_checkpoint(path)
+    candidate = with_calibration(checkpoint, path.with_name(f".{path.name}.calibrating"), args)
+    try:
+        shared = evaluate.evaluate(evaluate.build_parser().parse_args(
+            ["--weights", str(candidate), "--device", "cpu", "--precision", "fp32", "--reference", "--data", "shared",
+             "--no-levels", "--confidence-report", "--confidence-thresholds", ",".join(map(str, CONFIDENCE_THRESHOLDS)),
+             *(["--data-root", str(args.data_root)] if args.data_root else [])]))["overall"]
+        calibrated = load_checkpoint(candidate)
+        metrics = {**calibrated.metadata.get("metrics", {}), **confidence_metrics(shared)}
+        save_checkpoint(path, calibrated.build_model(), metadata={**calibrated.metadata, "metrics": metrics})
+    finally:
+        candidate.unlink(missing_ok=True)
+    return path
 
 
 def measure(model_path: pathlib.Path, args) -> tuple[dict, dict]:
@@ -52,7 +128,7 @@ def measure(model_path: pathlib.Path, args) -> tuple[dict, dict]:
     evaluations = {
         "shared": evaluate.evaluate(evaluate.build_parser().parse_args(
             [*common, "--data", "shared", "--baseline", "sgbm", "--baseline", "stereo_image_proc",
-             "--confidence-thresholds", ",".join(map(str, CONFIDENCE_THRESHOLDS)),
+             "--confidence-thresholds", ",".join(map(str, CONFIDENCE_THRESHOLDS)), "--confidence-report",
              *(["--data-root", str(args.data_root)] if args.data_root else [])])),
         "synthetic": evaluate.evaluate(evaluate.build_parser().parse_args(
             [*common, "--data", "synthetic", "--count", str(args.synthetic_count), "--baseline", "sgbm",
@@ -64,8 +140,7 @@ def measure(model_path: pathlib.Path, args) -> tuple[dict, dict]:
                "subpixel_precision_px": shared["stereonet"]["subpixel"],
                "shared_real_level_epe_px": [level["epe"] for level in shared["levels"]],
                "shared_real_level_bad1_pct": [level["bad1"] for level in shared["levels"]],
-               "confidence_thresholds": [{key: row[key] for key in ("threshold", "kept_fraction", "epe", "bad2")}
-                                         for row in shared["confidence_thresholds"]]}
+               **confidence_metrics(shared)}
     for method, prefix in (("stereonet", ""), ("sgbm", "sgbm_"), ("stereo_image_proc", "stereo_image_proc_")):
         figures = shared[method]
         metrics.update({f"{prefix}shared_real_epe_px": figures["epe"], f"{prefix}shared_real_bad2_pct": figures["bad2"],
@@ -98,7 +173,9 @@ def append_curve(curve: pathlib.Path, steps: int, hours: float, metrics: dict) -
 
 
 def ship(args) -> pathlib.Path:
-    run_model = args.run / "model.pt"
+    if not args.stage:
+        raise ValueError("--run needs --stage (what the run was, for the training history)")
+    run_model = with_calibration(load_checkpoint(args.run / "model.pt"), args.run / "model_calibrated.pt", args)
     checkpoint = load_checkpoint(run_model)
     config = checkpoint.config
     target = args.output or shipped_weights_path(k=config.k, refinement_levels=config.refinement_levels)
@@ -166,10 +243,51 @@ def _status(metrics: dict) -> str:
             f"{metrics['sgbm_shared_real_bad2_pct']:.1f} %)")
 
 
+def readme_tables(metrics: dict) -> dict[str, str]:
+    """The README's confidence tables (marker name -> markdown) from a shipped file's metrics."""
+    thresholds = ["| confidence_threshold | ground-truth pixels kept | EPE over them px | bad-2 over them % |",
+                  "|---|---|---|---|",
+                  f"| 0 (off) | 100.0 % | {metrics['shared_real_epe_px']:.2f} | "
+                  f"{metrics['shared_real_bad2_pct']:.1f} |"]
+    thresholds += [f"| {row['threshold']:g} | {row['kept_fraction'] * 100:.1f} % | {row['epe']:.2f} | "
+                   f"{row['bad2']:.1f} |" for row in metrics["confidence_thresholds"]]
+    deciles = ["| decile of confidence | confidence | mean confidence (claimed P) | observed within 2 px "
+               "| bad-2 % |", "|---|---|---|---|---|"]
+    deciles += [f"| {index} | {row['low']:.3f}-{row['high']:.3f} | {row['mean_confidence']:.3f} | "
+                f"{1 - row['bad_pct'] / 100:.3f} | {row['bad_pct']:.1f} |"
+                for index, row in enumerate(metrics["confidence_deciles"], start=1)]
+    deciles.append(f"\nAUROC of confidence against bad-2: {metrics['confidence_auroc_bad2']:.3f}; calibration error "
+                   f"(mean gap between claimed and observed, over the deciles): "
+                   f"{metrics['confidence_calibration_error']:.3f}.")
+    return {"confidence table": "\n".join(thresholds), "confidence deciles": "\n".join(deciles)}
+
+
+def update_readme(readme: pathlib.Path, metrics: dict) -> None:
+    """Rewrite the blocks between ``<!-- NAME -->`` and ``<!-- /NAME -->`` from the metrics."""
+    text = readme.read_text()
+    for name, table in readme_tables(metrics).items():
+        start, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+        if start not in text or end not in text:
+            raise ValueError(f"{readme} has no '{start}' ... '{end}' block")
+        head, rest = text.split(start, 1)
+        text = f"{head}{start}\n{table}\n{end}{rest.split(end, 1)[1]}"
+    readme.write_text(text)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.calibrate is not None:
+            target = recalibrate(args.calibrate, args)
+            metrics = load_checkpoint(target).metadata["metrics"]
+            print(f"calibrated {target}: confidence AUROC against bad-2 {metrics['confidence_auroc_bad2']:.3f}, "
+                  f"calibration error {metrics['confidence_calibration_error']:.3f} on the development set")
+            if args.readme is not None:
+                update_readme(args.readme, metrics)
+            return 0
         target = ship(args)
+        if args.readme is not None:
+            update_readme(args.readme, load_checkpoint(target).metadata["metrics"])
     except (CheckpointError, evaluate.EvaluationError, ValueError, OSError) as error:
         print(f"stereonet_ship_weights: error: {error}", file=sys.stderr)
         return 2

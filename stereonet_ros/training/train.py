@@ -480,6 +480,10 @@ def main(argv: list[str] | None = None) -> int:
     runtime = setup_runtime()
     try:
         Trainer(args, runtime).run()
+        if runtime.distributed:
+            # Every rank reaches teardown together: a rank that destroyed its gloo group while its peer
+            # still used the connection was seen to abort ("terminate called without an active exception").
+            dist.barrier()
     except TrainingError as error:
         print(f"stereonet_train: error: {error}", file=sys.stderr)
         return 2

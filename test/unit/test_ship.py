@@ -4,13 +4,30 @@ history, its log and a learning-curve row."""
 from __future__ import annotations
 
 import csv
+import pathlib
 
+import cv2
+import numpy as np
 import torch
 from ros_helpers import write_constant_checkpoint
 
-from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint, shipped_weights_path
+from stereonet_ros.core.confidence import ConfidenceCalibration
 from stereonet_ros.core.model import build_stereonet
+from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 from stereonet_ros.training import ship
+
+
+def labelled_folder(root):
+    """Two generated pairs with ground truth, as data/readers.py's ``folder`` reader reads them."""
+    for folder in ("left", "right", "disparity"):
+        (root / folder).mkdir(parents=True)
+    for seed in (3, 4):
+        pair = generate_pair(seed, SceneConfig(height=64, width=128, max_disparity=24))
+        cv2.imwrite(str(root / "left" / f"{seed}.png"), pair.left[..., ::-1])
+        cv2.imwrite(str(root / "right" / f"{seed}.png"), pair.right[..., ::-1])
+        np.save(root / "disparity" / f"{seed}.npy", pair.disparity_left)
+    return f"folder:{root}"
 
 
 def test_ship_measures_and_records(tmp_path, shared_stereo):
@@ -23,7 +40,8 @@ def test_ship_measures_and_records(tmp_path, shared_stereo):
     output = tmp_path / "weights" / "stereonet_k3_multi.pt"
     output.parent.mkdir()
     args = ["--run", str(run), "--stage", "test stage", "--hardware", "test CPU", "--output", str(output),
-            "--data-root", str(shared_stereo), "--synthetic-count", "1", "--json", str(tmp_path / "e.json")]
+            "--data-root", str(shared_stereo), "--synthetic-count", "1", "--json", str(tmp_path / "e.json"),
+            "--calibration-data", labelled_folder(tmp_path / "labelled")]
     assert ship.main(args) == 0
     assert ship.main(args) == 0  # shipped again further on: the same stage, not a new one
     metadata = load_checkpoint(output).metadata
@@ -32,6 +50,10 @@ def test_ship_measures_and_records(tmp_path, shared_stereo):
                 "subpixel_precision_px", "synthetic_test_epe_px"):
         assert metrics[key] >= 0, key
     assert len(metrics["shared_real_level_epe_px"]) == 4
+    # The file carries its confidence calibration, and its thresholds were measured in those units.
+    assert ConfidenceCalibration.from_metadata(metadata).fitted_on.startswith("folder labelled")
+    assert [row["threshold"] for row in metrics["confidence_thresholds"]] == list(ship.CONFIDENCE_THRESHOLDS)
+    assert len(metrics["confidence_deciles"]) == 10 and 0 <= metrics["confidence_calibration_error"] <= 1
     assert [stage["name"] for stage in metadata["training_history"]] == ["test stage"]
     assert metadata["training_history"][0]["options"] == {"lr": 2e-4, "crop": "128x320"}
     assert "not yet better than SGBM" in metadata["status"]
@@ -59,3 +81,25 @@ def test_a_fine_tuned_variant_inherits_the_lineage_of_the_file_it_started_from(t
     gone = {"init_from": str(tmp_path / "gone.pt")}
     assert names(ship.earlier_stages(gone, replaced)) == ["round one's own k3_single"]
     assert ship.earlier_stages(None, tmp_path / "new.pt") == []
+
+
+def test_calibrate_rewrites_a_shipped_file_with_its_calibration(tmp_path, shared_stereo):
+    path = tmp_path / "stereonet_k3_single.pt"
+    torch.manual_seed(0)
+    save_checkpoint(path, build_stereonet(k=3, refinement_levels=1).eval(), metadata={"metrics": {"kept": 1.0}})
+    assert ship.main(["--calibrate", str(path), "--data-root", str(shared_stereo),
+                      "--calibration-data", labelled_folder(tmp_path / "labelled")]) == 0
+    metadata = load_checkpoint(path).metadata
+    calibration = ConfidenceCalibration.from_metadata(metadata)
+    assert calibration is not None and list(calibration.probabilities) == sorted(calibration.probabilities)
+    assert metadata["metrics"]["kept"] == 1.0 and "confidence_auroc_bad2" in metadata["metrics"]
+    assert not list(tmp_path.glob(".*calibrating"))
+
+
+def test_readme_confidence_tables_are_the_shipped_files_figures():
+    """The README's threshold and decile tables are rendered from the shipped K=3 multi's metadata
+    (`stereonet_ship_weights --readme README.md`), so they cannot drift from the file."""
+    readme = (pathlib.Path(__file__).resolve().parents[2] / "README.md").read_text()
+    metrics = load_checkpoint(shipped_weights_path(k=3, refinement_levels=3)).metadata["metrics"]
+    for name, table in ship.readme_tables(metrics).items():
+        assert f"<!-- {name} -->\n{table}\n<!-- /{name} -->" in readme, f"README's '{name}' is not the shipped file's"
