@@ -97,7 +97,10 @@ def _bench_size(args, weights, folder: pathlib.Path, width: int, height: int) ->
         _print_breakdown(folder / "in", predictor, model_ms)
     grey = [cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image for image in (left, right)]
     sgbm = sgbm_matcher(192, mode=cv2.STEREO_SGBM_MODE_SGBM)
-    sgbm_ms = statistics.median(_timed_ms(lambda: sgbm.compute(*grey)) for _ in range(5))
+    try:
+        sgbm_ms = statistics.median(_timed_ms(lambda: sgbm.compute(*grey)) for _ in range(5))
+    except cv2.error:  # narrower than SGBM's search range: nothing to compare with
+        sgbm_ms = float("nan")
     replay_args = replay.build_parser().parse_args([str(folder / "in"), str(folder / "out"), "--no-progress"])
     params = {**load_params_file(None), "k": args.k, "refinement_levels": args.refinement_levels,
               "weights": str(weights), "device": "cpu", "precision": args.precision, "compile": not args.no_compile}
