@@ -372,7 +372,8 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as error:
             raise FleetError(str(error)) from error
         try:  # wrong weights are found here, once, not by every task
-            predictor_from_params({**params, "device": "cpu", "compile": False})
+            # on this CPU and in fp32 whatever the YAML says: only the checkpoint is being checked here
+            predictor_from_params({**params, "device": "cpu", "compile": False, "precision": "fp32"})
         except (CheckpointError, ValueError) as error:
             raise FleetError(str(error)) from error
         jobs = plan(args.inputs, args.output)

@@ -164,6 +164,27 @@ class StereoSynchronizer:
         return side
 
 
+class SequenceGaps:
+    """Samples lost between one publisher and this subscriber, told from the publication sequence
+    number DDS gives every sample a writer sends (rmw's message info): consecutive per publisher,
+    so a jump of n means n - 1 samples never arrived. Exact where the stamps cannot tell (a few
+    frames received out of many); meaningful for one publisher only (the caller checks). A number
+    that does not increase (a restarted publisher counts from 1 again) starts again."""
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.missing = 0
+
+    def observe(self, sequence: int) -> int:
+        """Record one sample's sequence number; returns how many samples are missing before it."""
+        previous, self.last = self.last, sequence
+        if previous is None or sequence <= previous:
+            return 0
+        missing = sequence - previous - 1
+        self.missing += missing
+        return missing
+
+
 class StampGaps:
     """Frames missing from one camera stream, told from its stamps: a camera publishes at a fixed
     rate, so its steps between stamps are whole multiples of the period, and a step of n periods

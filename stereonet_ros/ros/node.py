@@ -58,7 +58,7 @@ from stereonet_ros.pipeline.parameters import (
 )
 from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier
 from stereonet_ros.pipeline.resources import fastdds_profile
-from stereonet_ros.pipeline.sync import StampGaps, StereoSynchronizer
+from stereonet_ros.pipeline.sync import SequenceGaps, StampGaps, StereoSynchronizer
 from stereonet_ros.ros.qos import InputSubscription
 
 ERROR_THROTTLE_S = 2.0
@@ -153,6 +153,8 @@ class StereoNetNode(Node):
         slop_ns = int(self.params["slop"] * 1e9) if self.params["sync"] == "approximate" else 0
         self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=self.params["queue_size"])
         self.stamp_gaps = {side: StampGaps() for side in ("left", "right")}
+        self.sequence_gaps = {side: SequenceGaps() for side in ("left", "right")}
+        self.missing = {side: 0 for side in ("left", "right")}
         self.rectifier = Rectifier() if self.params["rectify"] else None
         self.input_check = None if self.params["rectify"] else RectificationCheck()
         self._input_warned = False
@@ -317,10 +319,12 @@ class StereoNetNode(Node):
 
     # ---- executor thread: pairing only ---------------------------------------------------------
     def _image_callback(self, side: str):
-        def callback(msg) -> None:
+        def callback(msg, info) -> None:
             stamp = stamp_to_ns(msg.header.stamp)
             self.stats.received[side] += 1
-            self.health.received(side, missing_before=self.stamp_gaps[side].observe(stamp))
+            missing = self._missing_before(side, stamp, info)
+            self.missing[side] += missing
+            self.health.received(side, missing_before=missing)
             unmatched = dict(self.sync.unmatched)
             frame = self.sync.add_image(side, stamp, msg)
             for other, count in self.sync.unmatched.items():
@@ -328,6 +332,15 @@ class StereoNetNode(Node):
                     self.health.unpaired(other, count - unmatched[other])
             self._offer(frame)
         return callback
+
+    def _missing_before(self, side: str, stamp: int, info: dict) -> int:
+        """Images of ``side`` lost just before this one: from the publisher's sequence numbers where
+        the topic has one publisher (exact), else from gaps in the stamps (needs a few frames)."""
+        by_stamp = self.stamp_gaps[side].observe(stamp)
+        sequence = info.get("publication_sequence_number")
+        if sequence is None or self.count_publishers(self._image_topics[side]) != 1:
+            return by_stamp
+        return self.sequence_gaps[side].observe(sequence)
 
     def _info_callback(self, side: str):
         def callback(msg) -> None:
@@ -492,11 +505,12 @@ class StereoNetNode(Node):
             self.get_logger().error(message)
 
     def status(self) -> dict[str, Any]:
-        """The ~/status JSON. unmatched: images dropped without a partner, per side; missing: frames
-        that gaps in each side's stamps show never arrived; input_qos: each input's subscription."""
+        """The ~/status JSON. unmatched: images dropped without a partner, per side; missing: images
+        that never arrived, per side (the publisher's sequence numbers, or gaps in the stamps);
+        input_qos: each input's subscription."""
         return {**self.stats.summary(), "unmatched_images": self.sync.unmatched_images,
                 "unmatched": dict(self.sync.unmatched),
-                "missing": {side: gaps.missing for side, gaps in self.stamp_gaps.items()},
+                "missing": dict(self.missing),
                 "input_qos": self.input_qos(),
                 "variant": self.predictor.config.variant_name, "device": str(self.predictor.device),
                 "precision": self.predictor.precision}

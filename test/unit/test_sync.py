@@ -1,6 +1,6 @@
 import pytest
 
-from stereonet_ros.pipeline.sync import StampGaps, StereoSynchronizer
+from stereonet_ros.pipeline.sync import SequenceGaps, StampGaps, StereoSynchronizer
 
 S = 1_000_000_000
 
@@ -131,3 +131,11 @@ def test_stamp_gaps_see_heavy_loss_and_count_what_came_before_the_period_was_kno
     found = [gaps.observe(index * S // 2) for index in kept]
     assert gaps.missing == sum(b - a - 1 for a, b in zip(kept, kept[1:]) if b - a <= 5) == 16
     assert sum(found) == gaps.missing
+
+
+def test_sequence_gaps_count_what_one_publisher_sent_and_we_never_got():
+    gaps = SequenceGaps()
+    assert [gaps.observe(n) for n in (7, 8, 11, 12, 20)] == [0, 0, 2, 0, 7]  # joined at 7: nothing before counts
+    assert gaps.missing == 9
+    assert [gaps.observe(n) for n in (1, 2, 4)] == [0, 0, 1]  # a restarted publisher counts from 1 again
+    assert gaps.missing == 10
