@@ -151,12 +151,7 @@ def _print_breakdown(bag: pathlib.Path, predictor: StereoPredictor, model_ms: fl
     total = 0.0
     for name, stage in stages.items():
         stage()
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            stage()
-            times.append(time.perf_counter() - start)
-        ms = statistics.median(times) * 1e3
+        ms = statistics.median(_timed_ms(stage) for _ in range(repeats))
         total += ms if name not in INSIDE_PREDICT else 0.0
         print(f"    {name:18} {ms:7.2f} ms  {100 * ms / model_ms:5.1f} %")
     print(f"    {'outside predict()':18} {total:7.2f} ms  {100 * total / model_ms:5.1f} %")

@@ -95,6 +95,15 @@ def with_calibration(checkpoint: Checkpoint, path: pathlib.Path, args) -> pathli
     return save_checkpoint(path, checkpoint.build_model(), metadata={**checkpoint.metadata, **fitted.to_metadata()})
 
 
+def evaluate_development(model_path: pathlib.Path, args, *options: str) -> dict:
+    """stereonet_eval of ``model_path`` on the development set (fp32 reference, the confidence
+    thresholds and report) with ``options`` added; its JSON document."""
+    return evaluate.evaluate(evaluate.build_parser().parse_args(
+        ["--weights", str(model_path), "--device", "cpu", "--precision", "fp32", "--reference", "--data", "shared",
+         "--confidence-thresholds", ",".join(map(str, CONFIDENCE_THRESHOLDS)), "--confidence-report", *options,
+         *(["--data-root", str(args.data_root)] if args.data_root else [])]))
+
+
 def confidence_metrics(shared_overall: dict) -> dict:
     report = shared_overall["confidence_report"]
     return {"confidence_thresholds": [{key: row[key] for key in ("threshold", "kept_fraction", "epe", "bad2")}
@@ -106,13 +115,9 @@ def confidence_metrics(shared_overall: dict) -> dict:
 
 def recalibrate(path: pathlib.Path, args) -> pathlib.Path:
     """--calibrate: fit, measure the thresholds and deciles on the development set, rewrite ``path``."""
-    checkpoint = load_checkpoint(path)
-    candidate = with_calibration(checkpoint, path.with_name(f".{path.name}.calibrating"), args)
+    candidate = with_calibration(load_checkpoint(path), path.with_name(f".{path.name}.calibrating"), args)
     try:
-        shared = evaluate.evaluate(evaluate.build_parser().parse_args(
-            ["--weights", str(candidate), "--device", "cpu", "--precision", "fp32", "--reference", "--data", "shared",
-             "--no-levels", "--confidence-report", "--confidence-thresholds", ",".join(map(str, CONFIDENCE_THRESHOLDS)),
-             *(["--data-root", str(args.data_root)] if args.data_root else [])]))["overall"]
+        shared = evaluate_development(candidate, args, "--no-levels")["overall"]
         calibrated = load_checkpoint(candidate)
         metrics = {**calibrated.metadata.get("metrics", {}), **confidence_metrics(shared)}
         save_checkpoint(path, calibrated.build_model(), metadata={**calibrated.metadata, "metrics": metrics})
@@ -124,15 +129,11 @@ def recalibrate(path: pathlib.Path, args) -> pathlib.Path:
 def measure(model_path: pathlib.Path, args) -> tuple[dict, dict]:
     """The metrics a shipped file carries: development set (network, its levels, both baselines)
     and the synthetic test split; pixels and percent. Also returns both evaluations whole."""
-    common = ["--weights", str(model_path), "--device", "cpu", "--precision", "fp32", "--reference"]
     evaluations = {
-        "shared": evaluate.evaluate(evaluate.build_parser().parse_args(
-            [*common, "--data", "shared", "--baseline", "sgbm", "--baseline", "stereo_image_proc",
-             "--confidence-thresholds", ",".join(map(str, CONFIDENCE_THRESHOLDS)), "--confidence-report",
-             *(["--data-root", str(args.data_root)] if args.data_root else [])])),
+        "shared": evaluate_development(model_path, args, "--baseline", "sgbm", "--baseline", "stereo_image_proc"),
         "synthetic": evaluate.evaluate(evaluate.build_parser().parse_args(
-            [*common, "--data", "synthetic", "--count", str(args.synthetic_count), "--baseline", "sgbm",
-             "--no-levels"]))}
+            ["--weights", str(model_path), "--device", "cpu", "--precision", "fp32", "--reference", "--data",
+             "synthetic", "--count", str(args.synthetic_count), "--baseline", "sgbm", "--no-levels"]))}
     shared, synthetic = evaluations["shared"]["overall"], evaluations["synthetic"]["overall"]
     metrics = {"synthetic_test_epe_px": synthetic["stereonet"]["epe"],
                "synthetic_test_bad2_pct": synthetic["stereonet"]["bad2"],
