@@ -24,6 +24,7 @@
   <!-- rosbags (offline replay) has no rosdep key: pip install rosbags -->
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-pytest-timeout</test_depend>
   <test_depend>python3-hypothesis</test_depend>
 
   <export>

@@ -74,7 +74,7 @@ setup(
         "train": ["scikit-image"],  # natural-image textures for the synthetic generator (bundled images)
         "export": ["onnx", "onnxruntime"],
         "fleet": ["ray>=2.40"],  # stereonet_fleet: many bags on a Ray cluster
-        "test": ["pytest", "hypothesis", "ruff"],
+        "test": ["pytest", "pytest-timeout", "hypothesis", "ruff"],
     },
     zip_safe=False,
     maintainer="stereonet_ros maintainers",

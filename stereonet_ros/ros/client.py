@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterable
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import CameraInfo, Image
@@ -83,8 +83,18 @@ class NodeClient:
                                for topic, kind in INPUT_TOPICS}
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
-        self.spinner = threading.Thread(target=self.executor.spin, daemon=True)
+        self._stop_spinning = threading.Event()
+        self.spinner = threading.Thread(target=self._spin, daemon=True)
         self.spinner.start()
+
+    def _spin(self) -> None:
+        # Our own loop with a short wait, so close() can end it and join it before anything the wait
+        # set holds is destroyed: Executor.shutdown() from another thread destroys its guard condition
+        # while spin() may be building its next wait set, which can then wait forever on nothing
+        # (ros2/rclpy#968), and destroying a node another thread waits on is unsupported (ros2/rclpy#663).
+        with contextlib.suppress(ExternalShutdownException):  # SIGINT shut the context down
+            while not self._stop_spinning.is_set() and self.context.ok():
+                self.executor.spin_once(timeout_sec=0.1)
 
     def _store(self, topic: str) -> Callable:
         def callback(msg) -> None:
@@ -158,6 +168,8 @@ class NodeClient:
             self.publishers[f"{side}/image_rect"].publish(msg)
 
     def close(self) -> None:
+        self._stop_spinning.set()
+        self.spinner.join()  # within one spin_once timeout, 0.1 s, plus the callback in progress
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import select
 import subprocess
 import sys
 import textwrap
@@ -74,8 +75,10 @@ def deliver(width: int, height: int, count: int, rate: float, *, profile: str | 
     subscriber = subprocess.Popen([sys.executable, "-c", SUBSCRIBER, str(listen_s), str(count), qos], env=env,
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        if subscriber.stdout.readline().strip() != "ready":
-            raise RuntimeError("the subscriber did not start")
+        # Bounded: a subscriber that never starts must fail the measurement, not hang it.
+        started = select.select([subscriber.stdout], [], [], 60.0)[0]
+        if not started or subscriber.stdout.readline().strip() != "ready":
+            raise RuntimeError("the subscriber did not start within 60 s")
         subprocess.run([sys.executable, "-c", PUBLISHER, str(width), str(height), str(count), str(rate), qos],
                        env=env, check=True, capture_output=True, text=True, timeout=listen_s + 30)
         output, _ = subscriber.communicate(timeout=listen_s + 30)
