@@ -18,6 +18,7 @@ import time
 import numpy as np
 import rclpy
 import rclpy.duration
+from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -44,20 +45,29 @@ def main(argv: list[str] | None = None) -> int:
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=reliability)
     rclpy.init()
     node = rclpy.create_node("fake_stereo_driver")
-    publishers = {name: node.create_publisher(kind, name, qos) for name, kind in
-                  (("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo),
-                   ("left/image_rect", Image), ("right/image_rect", Image))}
+    # Readers matched by each writer, from DDS's own matched events: the graph shows a subscription
+    # before this writer has matched it, and a sample written before the match is never delivered
+    # (volatile durability), reliable or not. Waiting on the graph plus a fixed 2 s lost the first
+    # two left images once under heavy load (two training runs beside the suite).
+    matched = {}
+
+    def on_matched(name: str):
+        return lambda info: matched.__setitem__(name, info.current_count)
+
+    publishers = {name: node.create_publisher(kind, name, qos,
+                                              event_callbacks=PublisherEventCallbacks(matched=on_matched(name)))
+                  for name, kind in (("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo),
+                                     ("left/image_rect", Image), ("right/image_rect", Image))}
     deadline = time.monotonic() + args.wait_subscribers
-    while not all(p.get_subscription_count() for p in publishers.values()) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    if not all(p.get_subscription_count() for p in publishers.values()):
-        print(f"stereonet_fake_camera: no subscriber on every input topic after {args.wait_subscribers:g} s",
+    while not all(matched.get(name, 0) for name in publishers) and time.monotonic() < deadline:
+        rclpy.spin_once(node, timeout_sec=0.05)
+    if not all(matched.get(name, 0) for name in publishers):
+        print(f"stereonet_fake_camera: no subscriber matched on every input topic after {args.wait_subscribers:g} s",
               file=sys.stderr, flush=True)
         return 1
-    # The graph shows the subscription before the subscriber has matched this writer; a sample
-    # sent before that is not delivered (volatile), reliable or not. Measured under a heavy load
-    # (five busy processes on two cores): 1 s was once not enough for the first left image.
-    time.sleep(2.0)
+    # The reader matches this writer at about the same time; until it has, a reliable sample is
+    # repaired by the protocol but a best-effort one is dropped: a margin for that side.
+    time.sleep(1.0)
     rng = np.random.default_rng(0)
     views = {side: rng.integers(0, 256, height * width * 3, dtype=np.uint8).tobytes() for side in ("left", "right")}
     start_ns = time.time_ns()
