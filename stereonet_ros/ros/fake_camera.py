@@ -49,10 +49,12 @@ def main(argv: list[str] | None = None) -> int:
     # before this writer has matched it, and a sample written before the match is never delivered
     # (volatile durability), reliable or not. Waiting on the graph plus a fixed 2 s lost the first
     # two left images once under heavy load (two training runs beside the suite).
-    matched = {}
+    matched: dict[str, int] = {}
 
     def on_matched(name: str):
-        return lambda info: matched.__setitem__(name, info.current_count)
+        def record(info) -> None:
+            matched[name] = info.current_count
+        return record
 
     publishers = {name: node.create_publisher(kind, name, qos,
                                               event_callbacks=PublisherEventCallbacks(matched=on_matched(name)))
