@@ -108,20 +108,22 @@ class HealthMonitor:
         window = f"the last {self.window_s:g} s"
         if pairs and failed >= pairs and not published:
             return HealthReport(ERROR, f"every input pair in {window} failed; last: {last_failure}", values)
+        # Every cause at once: one warning must not hide another (lost images went unreported while
+        # the node also warned that nothing was published).
+        warnings = []
         if pairs and not published and unwatched < pairs:
-            return HealthReport(WARN, f"input pairs arrive ({pairs / self.window_s:.1f}/s) but nothing was published "
-                                      f"in {window}: is the model still compiling, or stuck?", values)
+            warnings.append(f"input pairs arrive ({pairs / self.window_s:.1f}/s) but nothing was published "
+                            f"in {window}: is the model still compiling, or stuck?")
         with self.lock:
-            conditions = dict(self.conditions)
-        if conditions:
-            return HealthReport(WARN, "; ".join(conditions.values()), values)
+            warnings.extend(self.conditions.values())
         losing = [side for side in SIDES if lost[side] > LOSS_WARN_FRACTION * (lost[side] + arrived[side])]
         if losing:
-            return HealthReport(WARN, _loss_message(losing, lost, arrived, window, input_qos or {}), values)
+            warnings.append(_loss_message(losing, lost, arrived, window, input_qos or {}))
         if pairs and dropped > pairs / 2:
-            return HealthReport(WARN, f"{dropped} of {pairs} pairs in {window} dropped: the model is slower than the "
-                                      "camera; lower its rate or use a lighter variant (k: 4, fewer refinement levels)",
-                                values)
+            warnings.append(f"{dropped} of {pairs} pairs in {window} dropped: the model is slower than the camera; "
+                            "lower its rate or use a lighter variant (k: 4, fewer refinement levels)")
+        if warnings:
+            return HealthReport(WARN, "; ".join(warnings), values)
         if not pairs:
             return HealthReport(OK, f"no input pairs in {window}", values)
         if unwatched >= pairs:

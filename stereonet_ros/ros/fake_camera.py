@@ -18,11 +18,11 @@ import time
 import numpy as np
 import rclpy
 import rclpy.duration
-from rclpy.event_handler import PublisherEventCallbacks
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
 from stereonet_ros.ros.client import camera_info_message
+from stereonet_ros.ros.qos import MatchedWriters
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,25 +45,11 @@ def main(argv: list[str] | None = None) -> int:
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=reliability)
     rclpy.init()
     node = rclpy.create_node("fake_stereo_driver")
-    # Readers matched by each writer, from DDS's own matched events: the graph shows a subscription
-    # before this writer has matched it, and a sample written before the match is never delivered
-    # (volatile durability), reliable or not. Waiting on the graph plus a fixed 2 s lost the first
-    # two left images once under heavy load (two training runs beside the suite).
-    matched: dict[str, int] = {}
-
-    def on_matched(name: str):
-        def record(info) -> None:
-            matched[name] = info.current_count
-        return record
-
-    publishers = {name: node.create_publisher(kind, name, qos,
-                                              event_callbacks=PublisherEventCallbacks(matched=on_matched(name)))
+    writers = MatchedWriters()
+    publishers = {name: node.create_publisher(kind, name, qos, event_callbacks=writers.events(name))
                   for name, kind in (("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo),
                                      ("left/image_rect", Image), ("right/image_rect", Image))}
-    deadline = time.monotonic() + args.wait_subscribers
-    while not all(matched.get(name, 0) for name in publishers) and time.monotonic() < deadline:
-        rclpy.spin_once(node, timeout_sec=0.05)
-    if not all(matched.get(name, 0) for name in publishers):
+    if not writers.wait(node, args.wait_subscribers):
         print(f"stereonet_fake_camera: no subscriber matched on every input topic after {args.wait_subscribers:g} s",
               file=sys.stderr, flush=True)
         return 1

@@ -11,10 +11,12 @@ samples sent back to back are then lost in transport.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any
 
-from rclpy.event_handler import SubscriptionEventCallbacks
+import rclpy
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 RELIABILITY_NAMES = {ReliabilityPolicy.RELIABLE: "reliable", ReliabilityPolicy.BEST_EFFORT: "best_effort"}
@@ -95,3 +97,35 @@ class InputSubscription:
         self.subscription = self.node.create_subscription(self.msg_type, self.topic, self.callback, qos,
                                                           event_callbacks=events)
         self.reliability = reliability
+
+
+class MatchedWriters:
+    """Readers matched by each of a process's writers, from DDS's own matched events, for a
+    publisher that must not send before its subscribers can receive: the graph shows a
+    subscription before the writer has matched it, and a volatile writer never delivers what it
+    wrote before the match, reliable or not (graph count plus a fixed 2 s once lost the first two
+    of 30 left images under heavy load).
+
+    Pass ``events(name)`` as a publisher's event_callbacks; ``wait(node, timeout)`` spins the node
+    until every named writer has matched at least one reader.
+    """
+
+    def __init__(self) -> None:
+        self.counts: dict[str, int] = {}
+
+    def events(self, name: str) -> PublisherEventCallbacks:
+        self.counts.setdefault(name, 0)
+
+        def record(info) -> None:
+            self.counts[name] = info.current_count
+        return PublisherEventCallbacks(matched=record)
+
+    def all_matched(self) -> bool:
+        return all(self.counts.values())
+
+    def wait(self, node, timeout: float) -> bool:
+        """Whether every writer matched within ``timeout`` s (the node is spun to receive the events)."""
+        deadline = time.monotonic() + timeout
+        while not self.all_matched() and time.monotonic() < deadline:
+            rclpy.spin_once(node, timeout_sec=0.05)
+        return self.all_matched()

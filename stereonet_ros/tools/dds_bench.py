@@ -40,11 +40,11 @@ PUBLISHER = textwrap.dedent("""
     width, height, count, rate = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
     qos = QoSProfile(depth=10) if sys.argv[5] == "reliable" else qos_profile_sensor_data
     rclpy.init(); node = Node("dds_bench_pub")
-    pub = node.create_publisher(Image, "dds_bench_image", qos)
-    deadline = time.time() + 20
-    while pub.get_subscription_count() == 0 and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.5)  # discovery of the data endpoints completes after the match
+    from stereonet_ros.ros.qos import MatchedWriters
+    writers = MatchedWriters()
+    pub = node.create_publisher(Image, "dds_bench_image", qos, event_callbacks=writers.events("image"))
+    writers.wait(node, 20.0)
+    time.sleep(0.5)  # the reader matches this writer at about the same time
     msg = Image(height=height, width=width, encoding="32FC1", step=width * 4)
     msg.data = array.array("B", bytes(height * width * 4))
     for _ in range(count):
