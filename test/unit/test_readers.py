@@ -2,6 +2,7 @@
 written here in each format."""
 
 import csv
+import re
 
 import cv2
 import numpy as np
@@ -180,9 +181,12 @@ def test_sequence_pairs_written_here(tmp_path):
 
 def test_shared_sequence_pairs(shared_train):
     files = list(readers.read_sequence_pairs(shared_train / "sequences"))
-    assert len(files) == 95  # sequences/README.md: 95 pairs
+    # The count follows the folder's own README heading ("... (126 pairs)"), so growing the data
+    # set does not break the reader's test; the sequence count is the table's folders (36 today).
+    heading = (shared_train / "sequences" / "README.md").read_text().splitlines()[0]
+    assert len(files) == int(re.search(r"\((\d+) pairs\)", heading).group(1))
     scenes = {readers.scene_of(f.name) for f in files}
-    assert len(scenes) == 9 and "sequences/euroc_kimera/V1_01_easy_micro" in scenes
+    assert len(scenes) == 36 and "sequences/euroc_kimera/V1_01_easy_micro" in scenes
     sample = files[0].load()
     assert sample.left.shape == sample.right.shape and np.isnan(sample.disparity).all()
 
