@@ -1,33 +1,17 @@
 """ament_python package: colcon builds it with setup.cfg's script_dir; pip installs it as a wheel."""
 
 import pathlib
+import runpy
 
 from setuptools import find_packages, setup
 
 PACKAGE = "stereonet_ros"
 HERE = pathlib.Path(__file__).resolve().parent
 
-# name = module:function. Every tool of the package; each is also reachable by `ros2 run`.
-CONSOLE_SCRIPTS = {
-    "stereonet_node": "stereonet_ros.ros.node:main",
-    "stereonet_demo": "stereonet_ros.tools.demo:main",
-    "stereonet_node_bench": "stereonet_ros.tools.node_bench:main",
-    "stereonet_replay": "stereonet_ros.bag.replay:main",
-    "stereonet_play": "stereonet_ros.ros.play:main",
-    "stereonet_make_sample_bag": "stereonet_ros.bag.sample_bag:main",
-    "stereonet_replay_bench": "stereonet_ros.tools.replay_bench:main",
-    "stereonet_train": "stereonet_ros.training.train:main",
-    "stereonet_eval": "stereonet_ros.training.evaluate:main",
-    "stereonet_ship_weights": "stereonet_ros.training.ship:main",
-    "stereonet_bench": "stereonet_ros.tools.bench:main",
-    "stereonet_export": "stereonet_ros.tools.export:main",
-    "stereonet_dds_bench": "stereonet_ros.tools.dds_bench:main",
-    "stereonet_fake_camera": "stereonet_ros.ros.fake_camera:main",
-    "stereonet_delivery_bench": "stereonet_ros.tools.delivery_bench:main",
-    "stereonet_adapt": "stereonet_ros.tools.adapt:main",
-    "stereonet_fleet": "stereonet_ros.fleet.fleet:main",
-    "stereonet_fleet_bench": "stereonet_ros.tools.fleet_bench:main",
-}
+# The command and extras tables live beside the code that runs them (one home); the file uses
+# only the standard library, so running it here imports nothing of the package.
+_TABLES = runpy.run_path(str(HERE / PACKAGE / "tools" / "commands.py"))
+CONSOLE_SCRIPTS = _TABLES["COMMANDS"]
 
 
 def ros2_run_launchers() -> list[str]:
@@ -68,18 +52,12 @@ setup(
     # Unpinned on purpose: requirements.txt pins the versions we test; a ROS user's apt-installed
     # rclpy and messages satisfy the "ros" extra's role without pip.
     install_requires=["numpy", "torch>=2.2", "opencv-python-headless", "pyyaml", "rosbags", "tqdm", "mcap"],
-    extras_require={
-        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-sensor-msgs", "ros-jazzy-stereo-msgs",
-                "ros-jazzy-std-msgs", "ros-jazzy-diagnostic-msgs", "ros-jazzy-ament-index-python"],
-        "train": ["scikit-image"],  # natural-image textures for the synthetic generator (bundled images)
-        "export": ["onnx", "onnxruntime"],
-        "fleet": ["ray>=2.40"],  # stereonet_fleet: many bags on a Ray cluster
-        "test": ["pytest", "pytest-timeout", "hypothesis", "ruff"],
-    },
+    extras_require={**{extra: list(requirements) for extra, requirements in _TABLES["EXTRAS"].items()},
+                    "test": ["pytest", "pytest-timeout", "hypothesis", "ruff"]},
     zip_safe=False,
     maintainer="stereonet_ros maintainers",
     maintainer_email="maintainers@stereonet-ros.invalid",
     description="StereoNet disparity and depth for ROS 2: node, rosbag replay, training and evaluation",
     license="Apache-2.0",
-    entry_points={"console_scripts": [f"{name} = {target}" for name, target in CONSOLE_SCRIPTS.items()]},
+    entry_points={"console_scripts": [f"{name} = {PACKAGE}.tools.commands:{name}" for name in CONSOLE_SCRIPTS]},
 )

@@ -13,7 +13,6 @@ import dataclasses
 from collections.abc import Iterable
 
 import numpy as np
-from scipy.optimize import isotonic_regression
 
 from stereonet_ros.core.confidence import ConfidenceCalibration, calibration_score
 from stereonet_ros.core.loss import valid_ground_truth
@@ -83,6 +82,9 @@ def fit(pixels: ConfidencePixels, *, error_px: float = 2.0, bins: int = 48,
     weights = np.bincount(merged, counts)
     centres = np.bincount(merged, centres * counts) / weights
     rates = np.bincount(merged, rates * counts) / weights
+    # Here, not at the top: scipy is the 'train' extra, and evaluating needs no fit.
+    from scipy.optimize import isotonic_regression  # noqa: PLC0415
+
     fitted = isotonic_regression(rates, weights=weights, increasing=True).x
     if centres.size == 1:  # one distinct score: a flat map
         centres, fitted = np.array([centres[0], centres[0] + 1.0]), np.repeat(fitted, 2)

@@ -13,19 +13,11 @@ import xml.etree.ElementTree as ElementTree
 
 import pytest
 
+from stereonet_ros.tools.commands import COMMANDS
+
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
-def console_scripts() -> list[str]:
-    """Every console script setup.py declares (read from it, so a new tool is covered)."""
-    import ast
-    tree = ast.parse((REPO / "setup.py").read_text())
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Assign) and getattr(node.targets[0], "id", "") == "CONSOLE_SCRIPTS":
-            return list(ast.literal_eval(node.value))
-    raise AssertionError("CONSOLE_SCRIPTS not found in setup.py")
-
-
-EXECUTABLES = console_scripts()
+EXECUTABLES = list(COMMANDS)  # every console script setup.py declares (it reads this table)
 
 
 @pytest.fixture(scope="module")
