@@ -16,7 +16,8 @@
     qos_reliability: auto   # input QoS: auto (what the publishers offer, as rosbag2 records) | reliable | best_effort
     qos_depth: 5            # input and output QoS history depth
     publish_disparity: true # stereo_msgs/DisparityImage on 'disparity' (changeable at run time)
-    publish_depth: true     # 'depth/image' (32FC1 metres) and 'depth/camera_info' (run time)
+    publish_depth: true     # 'depth/image' (in depth_encoding) and 'depth/camera_info' (run time)
+    depth_encoding: 32FC1   # 32FC1 metres, NaN invalid (REP 118), or 16UC1 millimetres, 0 invalid or beyond 65.535 m (run time)
     publish_confidence: true  # 'confidence' (32FC1, 0..1) (run time)
     min_depth: 0.0          # metres; nearer depth becomes NaN; 0 = no limit (run time)
     max_depth: 0.0          # metres; farther depth becomes NaN; 0 = no limit (run time)

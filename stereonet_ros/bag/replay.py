@@ -54,7 +54,7 @@ from stereonet_ros.bag.io import (
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.frame import FrameSkipped, PreparedFrame, StereoPipeline, batchable
-from stereonet_ros.pipeline.messages import float_image_fields, image_fields
+from stereonet_ros.pipeline.messages import depth_image_fields, float_image_fields, image_fields
 from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
 from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier
 from stereonet_ros.pipeline.sync import StereoSynchronizer
@@ -428,8 +428,8 @@ def _write_outputs(writer, outputs, factory: MessageFactory, pipeline: StereoPip
     if params["publish_disparity"]:
         writer.write(outputs["disparity"], stamp, factory.serialize(factory.disparity(header, result.disparity)))
     if params["publish_depth"] and result.depth is not None:
-        writer.write(outputs["depth/image"], stamp, factory.serialize(factory.image(header,
-                                                                                      float_image_fields(result.depth))))
+        depth = depth_image_fields(result.depth, params["depth_encoding"])
+        writer.write(outputs["depth/image"], stamp, factory.serialize(factory.image(header, depth)))
         info = frame.left_info
         if prepared.rectified_infos is not None:  # rectified here: the depth is in P's frame, undistorted
             rectified = prepared.rectified_infos[0]

@@ -87,6 +87,18 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     return "bf16" if native_bf16_cpu() else "fp32"
 
 
+def precision_reason(requested: str, chosen: str, device: torch.device) -> str:
+    """Why the predictor runs in ``chosen``, in words for a log line or a status field."""
+    if requested != "auto":
+        return f"{chosen}, as set"
+    if device.type == "cuda":
+        return "fp16: auto on CUDA"
+    if chosen == "bf16":
+        return "bf16: auto, this CPU computes bf16 natively (AVX512-BF16 or AMX)"
+    return ("fp32: auto, this CPU has no native bf16 (no AVX512-BF16 or AMX), where bf16 would be emulated and "
+            "slower than fp32")
+
+
 def image_to_tensor(image: np.ndarray, *, color_order: str = "rgb") -> torch.Tensor:
     """One image as a (3, H, W) float32 tensor normalised to [-1, 1] (section 3.4 of the paper).
 
@@ -143,7 +155,8 @@ class StereoPredictor:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         self.device = resolve_device(device)
-        precision = resolve_precision(precision, self.device)
+        requested, precision = precision, resolve_precision(precision, self.device)
+        self.precision_reason = precision_reason(requested, precision, self.device)
         if precision == "fp16" and self.device.type != "cuda":
             raise ValueError("precision 'fp16' needs a CUDA device; on the CPU use 'bf16' or 'fp32'")
         self.precision = precision

@@ -21,6 +21,7 @@ import threading
 import time
 from collections.abc import Callable
 
+from stereonet_ros.core.predictor import StereoPredictor, native_bf16_cpu
 from stereonet_ros.pipeline.resources import fastdds_profile
 
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/DiagnosticStatus levels
@@ -149,3 +150,53 @@ def _loss_message(losing: list[str], lost: dict[str, int], arrived: dict[str, in
             "back are lost in transport when delivered best effort: have the camera driver publish reliable (with "
             "qos_reliability auto this node then subscribes reliable), or start the driver with the shipped Fast DDS "
             f"profile, FASTRTPS_DEFAULT_PROFILES_FILE={profile}")
+
+
+FIRST_FRAMES = 5  # the median of the first frames' inference: one compilation does not skew it
+SLOW_CPU_ADVICE = ("what helps on this CPU: input_scale 0.75 or 0.5 (the network sees 56 % or 25 % of the pixels), "
+                   "the K=4 single variant (k: 4, refinement_levels: 1), or a CUDA GPU (device: auto uses it); "
+                   "README 'Speed' has the figures for CPUs without native bf16")
+BF16_UNUSED_ADVICE = "this CPU computes bf16 natively: precision auto (bf16) runs several times faster than fp32"
+
+
+class SpeedNote:
+    """What the node says about its precision and speed, as information (level OK, never a
+    standing WARN): why it runs in its precision, the median inference time of its first
+    FIRST_FRAMES frames, and what would make it faster where the CPU is the reason it is slow.
+
+    precision: the predictor's; reason: its precision_reason; on_cpu: the device is a CPU;
+    native_bf16: the CPU computes bf16 natively."""
+
+    def __init__(self, *, precision: str, reason: str, on_cpu: bool, native_bf16: bool) -> None:
+        self.precision, self.reason = precision, reason
+        self.advice = ""
+        if on_cpu and precision == "fp32":
+            self.advice = BF16_UNUSED_ADVICE if native_bf16 else SLOW_CPU_ADVICE
+        self._first: list[float] = []
+        self.first_frames_ms: float | None = None
+
+    @classmethod
+    def of(cls, predictor: StereoPredictor) -> SpeedNote:
+        return cls(precision=predictor.precision, reason=predictor.precision_reason,
+                   on_cpu=predictor.device.type == "cpu", native_bf16=native_bf16_cpu())
+
+    def start_message(self) -> str:
+        return f"precision {self.reason}" + (f"; {self.advice}" if self.advice else "")
+
+    def record(self, inference_s: float) -> str | None:
+        """One frame's inference time (s). Returns the log line once, when the first frames are in."""
+        if self.first_frames_ms is not None:
+            return None
+        self._first.append(inference_s)
+        if len(self._first) < FIRST_FRAMES:
+            return None
+        self.first_frames_ms = statistics.median(self._first) * 1e3
+        return (f"first {FIRST_FRAMES} frames: inference median {self.first_frames_ms:.0f} ms "
+                f"({1e3 / self.first_frames_ms:.2f} frames/s at most) in {self.reason}"
+                + (f"; {self.advice}" if self.advice else ""))
+
+    def values(self) -> dict[str, str]:
+        """Key-values for /diagnostics and ~/status."""
+        first = f"{self.first_frames_ms:.0f}" if self.first_frames_ms is not None else "-"
+        return {"precision why": self.reason, f"first {FIRST_FRAMES} frames inference median ms": first,
+                **({"what helps": self.advice} if self.advice else {})}

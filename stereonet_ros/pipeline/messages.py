@@ -131,6 +131,27 @@ def float_image_fields(array: np.ndarray) -> ImageFields:
                        is_bigendian=int(HOST_IS_BIGENDIAN), step=data.shape[1] * 4, data=data.tobytes())
 
 
+DEPTH_ENCODINGS = ("32FC1", "16UC1")
+MAX_16UC1_DEPTH_MM = np.iinfo(np.uint16).max  # 65.535 m
+
+
+def depth_image_fields(depth: np.ndarray, encoding: str = "32FC1") -> ImageFields:
+    """(H, W) float depth in metres, NaN where invalid -> Image fields in ``encoding``: 32FC1
+    metres as given (REP 118), or 16UC1 millimetres (rounded), where 0 marks invalid pixels and
+    depths that do not fit (beyond 65.535 m), as OpenNI-style drivers and their consumers expect."""
+    if encoding == "32FC1":
+        return float_image_fields(depth)
+    if encoding != "16UC1":
+        raise ValueError(f"depth encoding must be one of {DEPTH_ENCODINGS}, got {encoding!r}")
+    if depth.ndim != 2:
+        raise ValueError(f"expected a (H, W) array, got shape {depth.shape}")
+    millimetres = np.rint(np.asarray(depth, dtype=np.float64) * 1000.0)
+    fits = np.isfinite(millimetres) & (millimetres > 0) & (millimetres <= MAX_16UC1_DEPTH_MM)
+    data = np.where(fits, millimetres, 0).astype(np.uint16)
+    return ImageFields(height=data.shape[0], width=data.shape[1], encoding="16UC1",
+                       is_bigendian=int(HOST_IS_BIGENDIAN), step=data.shape[1] * 2, data=data.tobytes())
+
+
 def image_fields(array: np.ndarray, color_order: str) -> ImageFields:
     """A decoded image ((H, W) uint8/uint16 grey, or (H, W, 3) uint8 in ``color_order``) -> Image
     fields: mono8, mono16, rgb8 or bgr8, rows unpadded, host byte order."""

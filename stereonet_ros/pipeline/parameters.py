@@ -11,6 +11,7 @@ import yaml
 
 from stereonet_ros.core.checkpoint import load_checkpoint, resolve_weights
 from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.pipeline.messages import DEPTH_ENCODINGS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,7 +94,10 @@ PARAMETERS = (
                   runtime_changeable=True),
     ParameterSpec("publish_disparity", True, "publish stereo_msgs/DisparityImage on 'disparity'",
                   runtime_changeable=True),
-    ParameterSpec("publish_depth", True, "publish 'depth/image' (32FC1 metres) and 'depth/camera_info'",
+    ParameterSpec("publish_depth", True, "publish 'depth/image' (in depth_encoding) and 'depth/camera_info'",
+                  runtime_changeable=True),
+    ParameterSpec("depth_encoding", "32FC1", "'depth/image' encoding: 32FC1 = metres, NaN where invalid (REP 118); "
+                  "16UC1 = millimetres, 0 where invalid or beyond 65.535 m", choices=DEPTH_ENCODINGS,
                   runtime_changeable=True),
     ParameterSpec("publish_confidence", True, "publish 'confidence' (32FC1, 0..1)", runtime_changeable=True),
     ParameterSpec("publish_points", False, "publish 'points2' (sensor_msgs/PointCloud2: organised x, y, z, rgb in "

@@ -25,12 +25,21 @@ from stereonet_ros.ros.client import camera_info_message
 from stereonet_ros.ros.qos import MatchedWriters
 
 
+def add_stream_options(parser: argparse.ArgumentParser, *, sizes: str | None = None) -> None:
+    """The stream's shape: image size, pair count and rate (also the delivery bench's options,
+    which runs this camera; ``sizes``: its default comma-separated list, for --sizes)."""
+    if sizes is None:
+        parser.add_argument("--size", default="640x480", help="WxH of the rgb8 images")
+    else:
+        parser.add_argument("--sizes", default=sizes, help="comma-separated WxH of rgb8 images")
+    parser.add_argument("--count", type=int, default=30, help="pairs to send" + (" per run" if sizes else ""))
+    parser.add_argument("--rate", type=float, default=2.0, help="pairs per second")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_fake_camera", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--size", default="640x480", help="WxH of the rgb8 images")
-    parser.add_argument("--count", type=int, default=30, help="pairs to send")
-    parser.add_argument("--rate", type=float, default=2.0, help="pairs per second")
+    add_stream_options(parser)
     parser.add_argument("--reliability", choices=("reliable", "best_effort"), default="reliable")
     parser.add_argument("--wait-subscribers", type=float, default=20.0,
                         help="seconds to wait for a subscriber on every topic before sending")

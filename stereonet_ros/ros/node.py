@@ -40,10 +40,11 @@ from stereo_msgs.msg import DisparityImage
 
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
-from stereonet_ros.pipeline.health import HealthMonitor
+from stereonet_ros.pipeline.health import HealthMonitor, SpeedNote
 from stereonet_ros.pipeline.messages import (
     POINT_FIELDS,
     POINTFIELD_FLOAT32,
+    depth_image_fields,
     float_image_fields,
     image_fields,
     stamp_to_ns,
@@ -149,6 +150,8 @@ class StereoNetNode(Node):
         self._switching, self._reverting = threading.Lock(), False
         self._last_input = None  # (shape, dtype, colour order) of the last frame: a new model compiles for it
         self.get_logger().info(self.predictor.describe())
+        self.speed = SpeedNote.of(self.predictor)
+        self.get_logger().info(self.speed.start_message())
 
         slop_ns = int(self.params["slop"] * 1e9) if self.params["sync"] == "approximate" else 0
         self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=self.params["queue_size"])
@@ -304,6 +307,8 @@ class StereoNetNode(Node):
                 predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
             self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
             self.get_logger().info(f"switched model: {predictor.describe()}")
+            self.speed = SpeedNote.of(predictor)
+            self.get_logger().info(self.speed.start_message())
         except Exception as error:  # anything that stops the build leaves the old model in place
             self._error("model_switch", f"model switch to k={candidate['k']}, refinement_levels="
                         f"{candidate['refinement_levels']}, weights={candidate['weights']!r} failed, keeping "
@@ -429,6 +434,9 @@ class StereoNetNode(Node):
         self.health.published(_stamp_age_s(self, header.stamp))
         self.stats.record(decode=decode_s, inference=inference_s, frame=time.perf_counter() - started,
                           pipeline=time.monotonic() - queued_at, latency=_stamp_age_s(self, header.stamp))
+        first_frames = self.speed.record(inference_s)
+        if first_frames:
+            self.get_logger().info(first_frames)
 
     def _warn_if_not_rectified(self) -> None:
         """Once: the images called rectified do not look rectified (pipeline/rectify.py's check)."""
@@ -479,7 +487,8 @@ class StereoNetNode(Node):
         if wanted["disparity"]:
             self.pub_disparity.publish(_disparity_msg(header, outputs.disparity))
         if wanted["depth"]:
-            self.pub_depth.publish(_image_msg(header, outputs.depth))
+            self.pub_depth.publish(_image_from_fields(header, depth_image_fields(outputs.depth,
+                                                                                 self.params["depth_encoding"])))
             info = _copy_camera_info(frame.left_info)
             if prepared.rectified_infos is not None:  # rectified here: the depth is in P's frame, undistorted
                 rectified = prepared.rectified_infos[0]
@@ -513,13 +522,14 @@ class StereoNetNode(Node):
                 "missing": dict(self.missing),
                 "input_qos": self.input_qos(),
                 "variant": self.predictor.config.variant_name, "device": str(self.predictor.device),
-                "precision": self.predictor.precision}
+                "precision": self.predictor.precision, "precision_reason": self.speed.reason,
+                "speed_advice": self.speed.advice, "first_frames_inference_ms": self.speed.first_frames_ms}
 
     def _publish_diagnostics(self) -> None:
         qos = {side: self.inputs[side].describe() for side in ("left", "right")}
         report = self.health.report({"variant": self.predictor.config.variant_name,
                                      "device": str(self.predictor.device), "precision": self.predictor.precision,
-                                     "frames published": str(self.stats.frames),
+                                     **self.speed.values(), "frames published": str(self.stats.frames),
                                      "unmatched images": str(self.sync.unmatched_images),
                                      **{f"input QoS {side}": text for side, text in qos.items()}}, input_qos=qos)
         status = DiagnosticStatus(level=bytes([report.level]), message=report.message,

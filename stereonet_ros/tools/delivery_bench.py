@@ -21,6 +21,7 @@ import time
 
 from stereonet_ros.pipeline.resources import default_params_file, fastdds_profile
 from stereonet_ros.ros.client import NodeClient
+from stereonet_ros.ros.fake_camera import add_stream_options
 from stereonet_ros.tools.node_process import start_node, stop_node
 
 # (publisher reliability, the shipped Fast DDS profile in the publisher's process, node qos_reliability).
@@ -84,9 +85,7 @@ def running_node(*, qos: str, log: pathlib.Path, startup_timeout: float = 120.0)
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_delivery_bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", default="384x288,640x480,1280x720", help="comma-separated WxH of rgb8 images")
-    parser.add_argument("--count", type=int, default=30, help="pairs per run")
-    parser.add_argument("--rate", type=float, default=2.0, help="pairs per second")
+    add_stream_options(parser, sizes="384x288,640x480,1280x720")
     return parser
 
 

@@ -32,21 +32,6 @@ LOCAL_ONLY = {"RAY_USAGE_STATS_ENABLED": "0", "PYTHONPATH": str(REPO)}  # worker
 
 
 @pytest.fixture(scope="module")
-def pairs(tmp_path_factory):
-    import cv2
-    folder = tmp_path_factory.mktemp("pairs")
-    rng = np.random.default_rng(1)
-    result = []
-    for index in range(3):
-        left = cv2.GaussianBlur(rng.integers(0, 256, (64, 96), dtype=np.uint8), (3, 3), 0)
-        paths = [folder / f"p{index}_left.png", folder / f"p{index}_right.png"]
-        cv2.imwrite(str(paths[0]), left)
-        cv2.imwrite(str(paths[1]), np.roll(left, -4 - index, axis=1))
-        result.append((f"p{index}", *paths))
-    return result
-
-
-@pytest.fixture(scope="module")
 def params_file(tmp_path_factory):
     path = tmp_path_factory.mktemp("params") / "exact.yaml"
     path.write_text(EXACT_YAML)

@@ -33,20 +33,6 @@ def weights(tmp_path_factory):
     return write_constant_checkpoint(tmp_path_factory.mktemp("w") / "const.pt", levels=3)  # the YAML default variant
 
 
-@pytest.fixture(scope="module")
-def pairs(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("pairs")
-    rng = np.random.default_rng(0)
-    result = []
-    for index in range(3):
-        left = rng.integers(0, 256, (64, 96), dtype=np.uint8)
-        paths = [folder / f"p{index}_left.png", folder / f"p{index}_right.png"]
-        cv2.imwrite(str(paths[0]), left)
-        cv2.imwrite(str(paths[1]), np.roll(left, -5, axis=1))
-        result.append((f"p{index}", *paths))
-    return result
-
-
 def make_bag(path, pairs, **kwargs):
     kwargs.setdefault("frames", 5)
     write_bag(path, pairs, CALIBRATION, **kwargs)
@@ -117,6 +103,22 @@ def test_replay_writes_the_cloud_and_masks_by_confidence_when_the_yaml_asks(tmp_
     assert (np.frombuffer(disparity.image.data.tobytes(), np.float32) == disparity.min_disparity - 1).all()
     confidence = np.frombuffer(bag["/stereo/confidence"][0][1].data.tobytes(), np.float32)
     assert (confidence > 0).all()
+
+
+def test_replay_writes_depth_in_millimetres_when_the_yaml_asks(tmp_path, pairs, weights):
+    metres_out, millimetres_out, params = tmp_path / "m", tmp_path / "mm", tmp_path / "p.yaml"
+    bag = make_bag(tmp_path / "in", pairs, frames=2)
+    assert run_replay(bag, metres_out, "--weights", weights) == 0
+    params.write_text(f"/**:\n  ros__parameters:\n    depth_encoding: 16UC1\n    weights: {weights}\n")
+    assert run_replay(bag, millimetres_out, "--params-file", params) == 0
+    metres, millimetres = read_bag(metres_out)["/stereo/depth/image"], read_bag(millimetres_out)["/stereo/depth/image"]
+    assert len(millimetres) == len(metres) == 2
+    for (_, in_metres, _), (_, in_millimetres, _) in zip(metres, millimetres):
+        assert (in_millimetres.encoding, in_millimetres.step) == ("16UC1", in_millimetres.width * 2)
+        values = np.frombuffer(in_metres.data.tobytes(), np.float32).astype(np.float64) * 1000
+        expected = np.where(np.isfinite(values) & (values <= 65535), np.rint(np.nan_to_num(values)), 0)
+        np.testing.assert_array_equal(np.frombuffer(in_millimetres.data.tobytes(), np.uint16), expected)
+        assert expected.any()
 
 
 def test_an_independent_mcap_reader_decodes_our_output(tmp_path, pairs, weights):

@@ -40,6 +40,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from stereonet_ros.core.checkpoint import save_checkpoint
 from stereonet_ros.core.model import build_stereonet
 from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.pipeline.health import FIRST_FRAMES
 from stereonet_ros.ros.node import StereoNetNode
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -280,6 +281,26 @@ def test_diagnostics_report_ok_warn_and_error_with_an_actionable_message(rig_fac
         release.set()
 
 
+def test_a_cpu_without_native_bf16_says_why_it_runs_fp32_and_what_helps(rig_factory, monkeypatch):
+    """precision auto on a CPU without native bf16 (made so here, whatever this CPU is): fp32, and
+    ~/status and /diagnostics say why, the first frames' median time and what helps, at level OK."""
+    for module in ("stereonet_ros.core.predictor", "stereonet_ros.pipeline.health"):
+        monkeypatch.setattr(f"{module}.native_bf16_cpu", lambda: False)
+    rig = rig_factory(precision="auto", status_period=1.0)
+    status = rig.node.status()
+    assert status["precision"] == "fp32" and "no native bf16" in status["precision_reason"]
+    assert "input_scale" in status["speed_advice"] and status["first_frames_inference_ms"] is None
+    diagnostics = Diagnostics(rig.peer)
+    for index in range(FIRST_FRAMES):
+        rig.send(95_000_000_000 + index * 10_000_000)
+        assert rig.out.wait_for(index + 1, "disparity")
+    assert rig.node.status()["first_frames_inference_ms"] > 0
+    ok = diagnostics.send_until(0, "frames/s published", lambda i: rig.send(96_000_000_000 + i * 10_000_000))
+    values = {kv.key: kv.value for kv in ok.values}
+    assert "no native bf16" in values["precision why"] and "k: 4, refinement_levels: 1" in values["what helps"]
+    assert float(values[f"first {FIRST_FRAMES} frames inference median ms"]) > 0
+
+
 def test_a_new_image_size_mid_stream_is_served_without_a_restart(rig_factory):
     rig = rig_factory()
     rig.send(97_000_000_000)
@@ -502,6 +523,27 @@ def test_runtime_parameter_policy(rig_factory):
     rig.send(51_000_000_000)
     assert rig.out.wait_for(2, "depth/image")
     assert np.isnan(np.frombuffer(rig.out.messages["depth/image"][1].data, dtype=np.float32)).all()
+
+
+def test_depth_in_millimetres_when_asked_at_run_time(rig_factory):
+    """depth_encoding 16UC1: the same depth, rounded to millimetres, 0 where invalid."""
+    rig = rig_factory()
+    rig.send(52_000_000_000)
+    assert rig.out.wait_for(1, "depth/image")
+    metres = np.frombuffer(rig.out.messages["depth/image"][0].data, dtype=np.float32).reshape(64, 96)
+    assert rig.node.set_parameters([Parameter("depth_encoding", value="16UC1")])[0].successful
+    rig.send(53_000_000_000)
+    assert rig.out.wait_for(2, "depth/image")
+    msg = rig.out.messages["depth/image"][1]
+    assert (msg.encoding, msg.step, stamp_ns(msg)) == ("16UC1", 96 * 2, 53_000_000_000)
+    millimetres = np.frombuffer(msg.data, dtype=np.uint16).reshape(64, 96)
+    np.testing.assert_array_equal(millimetres, np.rint(metres * 1000).astype(np.uint16))
+    assert rig.node.set_parameters([Parameter("max_depth", value=1.0)])[0].successful  # every pixel beyond it
+    rig.send(54_000_000_000)
+    assert rig.out.wait_for(3, "depth/image")
+    assert not np.frombuffer(rig.out.messages["depth/image"][2].data, dtype=np.uint16).any()
+    refused = rig.node.set_parameters([Parameter("depth_encoding", value="16UC2")])[0]
+    assert not refused.successful and "32FC1" in refused.reason
 
 
 def test_load_keeps_newest_and_counts_drops(rig_factory):

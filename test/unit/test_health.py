@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from stereonet_ros.pipeline.health import ERROR, OK, WARN, HealthMonitor
+from stereonet_ros.pipeline.health import ERROR, FIRST_FRAMES, OK, WARN, HealthMonitor, SpeedNote
 
 
 class Clock:
@@ -103,3 +103,17 @@ def test_frames_missing_on_both_sides_show_in_stamp_gaps():
         clock.now += 0.3
     report = health.report()
     assert report.level == WARN and "left: 4 of 14" in report.message and "right: 4 of 14" in report.message
+
+
+def test_speed_note_explains_the_precision_and_reports_the_first_frames_once():
+    slow = SpeedNote(precision="fp32", reason="fp32: auto, this CPU has no native bf16", on_cpu=True, native_bf16=False)
+    assert "input_scale" in slow.start_message() and "K=4 single" in slow.advice
+    lines = [slow.record(seconds) for seconds in (30.0, 0.9, 1.1, 1.0, 1.2, 0.5)]
+    assert lines[:FIRST_FRAMES - 1] == [None] * (FIRST_FRAMES - 1) and lines[FIRST_FRAMES] is None
+    assert "inference median 1100 ms" in lines[FIRST_FRAMES - 1]  # the compiling first frame does not count
+    assert slow.values()[f"first {FIRST_FRAMES} frames inference median ms"] == "1100"
+    unused = SpeedNote(precision="fp32", reason="fp32, as set", on_cpu=True, native_bf16=True)
+    assert "natively" in unused.advice
+    for fine in (SpeedNote(precision="bf16", reason="bf16: auto", on_cpu=True, native_bf16=True),
+                 SpeedNote(precision="fp32", reason="fp32, as set", on_cpu=False, native_bf16=False)):
+        assert fine.advice == "" and "what helps" not in fine.values()

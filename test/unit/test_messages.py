@@ -14,6 +14,7 @@ from stereonet_ros.pipeline.messages import (
     INPUT_ENCODINGS,
     ImageConversionError,
     decode_image,
+    depth_image_fields,
     disparity_fields,
     float_image_fields,
     image_to_numpy,
@@ -86,6 +87,17 @@ def test_float_image_fields():
     fields = float_image_fields(np.array([[1.5, np.nan]], np.float32))
     assert (fields.height, fields.width, fields.encoding, fields.step) == (1, 2, "32FC1", 8)
     assert np.frombuffer(fields.data, np.float32)[0] == 1.5
+
+
+def test_depth_in_millimetres_marks_invalid_and_too_far_with_zero():
+    metres = np.array([[np.nan, 0.0004, 1.2346, 65.535], [65.5356, -1.0, np.inf, 0.0]], np.float32)
+    fields = depth_image_fields(metres, "16UC1")
+    assert (fields.height, fields.width, fields.encoding, fields.step) == (2, 4, "16UC1", 8)
+    np.testing.assert_array_equal(np.frombuffer(fields.data, np.uint16).reshape(2, 4),
+                                  [[0, 0, 1235, 65535], [0, 0, 0, 0]])
+    assert depth_image_fields(metres, "32FC1") == float_image_fields(metres)
+    with pytest.raises(ValueError, match="one of"):
+        depth_image_fields(metres, "16UC2")
 
 
 def info(side, *, fx=500.0, cx=320.0, cy=240.0, baseline=0.1, width=640, height=480, d=(0.0,) * 5, rectified=True):
