@@ -24,8 +24,10 @@ from sensor_msgs.msg import Image
 
 from stereonet_ros.bag.io import IMAGE_TYPES, INFO_TYPE, BagError, bag_reader
 from stereonet_ros.pipeline.messages import ImageConversionError, decode_image
+from stereonet_ros.ros.qos import MatchedWriters
 
 LINGER_S = 0.5  # after the last best-effort sample, before the publishers go
+READER_MARGIN_S = 1.0  # best effort: for the readers to match the writers after the writers matched them
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--keep-compressed", action="store_true", help="publish CompressedImage as recorded")
     parser.add_argument("--max-messages", type=int, default=0, help="stop after this many messages (0 = all)")
     parser.add_argument("--wait-for-subscribers", type=float, default=10.0, metavar="SECONDS",
-                        help="wait up to this long for a subscriber on every topic before starting")
+                        help="wait up to this long for a subscriber matched on every topic before starting "
+                             "(then plays anyway, saying which topics have none)")
     return parser
 
 
@@ -79,11 +82,9 @@ def _play(args, reader, remaps: dict[str, str]) -> int:
     try:
         decompress = {c.id: c.msgtype == "sensor_msgs/msg/CompressedImage" and not args.keep_compressed
                       for c in connections}
-        publishers, classes = _publishers(node, args, connections, decompress, remaps)
-        # Every topic, infos included: a pair whose CameraInfo found no subscriber yet would be lost.
-        deadline = time.monotonic() + args.wait_for_subscribers
-        while time.monotonic() < deadline and not all(p.get_subscription_count() for p in publishers.values()):
-            time.sleep(0.05)
+        writers = MatchedWriters()
+        publishers, classes = _publishers(node, args, connections, decompress, remaps, writers)
+        _wait_for_readers(node, writers, publishers, args)
         played = 0
         try:
             while True:
@@ -102,7 +103,30 @@ def _play(args, reader, remaps: dict[str, str]) -> int:
     return 0
 
 
-def _publishers(node, args, connections, decompress: dict, remaps: dict[str, str]) -> tuple[dict, dict]:
+def _wait_for_readers(node, writers: MatchedWriters, publishers: dict, args) -> bool:
+    """Wait until every topic, infos included, has a reader that DDS matched with its writer (a
+    volatile writer never delivers what it wrote before the match). The reader's own match of
+    this writer has no event here: best effort gets a margin for it, reliable repairs what that
+    side missed. Returns False on a timeout, having said which topics have no matched reader and
+    where the graph shows subscribers that do not match (their QoS), then playing goes on:
+    subscribers may come later, as with ros2 bag play."""
+    if writers.wait(node, args.wait_for_subscribers):
+        if not args.reliable:
+            time.sleep(READER_MARGIN_S)
+        return True
+    unmatched = [publisher.topic_name for name, publisher in publishers.items() if not writers.counts[name]]
+    seen = [topic for topic in unmatched if node.count_subscribers(topic)]
+    offered = "reliable" if args.reliable else "best effort"
+    print(f"stereonet_play: warning: no subscriber matched {', '.join(unmatched)} within "
+          f"{args.wait_for_subscribers:g} s" + (f"; {', '.join(seen)} has subscribers whose QoS does not match "
+                                                f"({offered} offered here: do they ask for reliable? then play "
+                                                "with --reliable)" if seen else "") + "; playing anyway",
+          file=sys.stderr)
+    return False
+
+
+def _publishers(node, args, connections, decompress: dict, remaps: dict[str, str],
+                writers: MatchedWriters) -> tuple[dict, dict]:
     """One publisher per played connection (compressed images decoded to Image unless kept)."""
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=args.qos_depth,
                      reliability=ReliabilityPolicy.RELIABLE if args.reliable else ReliabilityPolicy.BEST_EFFORT)
@@ -114,7 +138,8 @@ def _publishers(node, args, connections, decompress: dict, remaps: dict[str, str
         topic = remaps.get(topic, topic)
         classes[connection.id] = _message_class(connection.msgtype)
         kind = Image if decompress[connection.id] else classes[connection.id]
-        publishers[connection.id] = node.create_publisher(kind, topic, qos)
+        publishers[connection.id] = node.create_publisher(kind, topic, qos,
+                                                          event_callbacks=writers.events(connection.id))
         print(f"stereonet_play: {connection.topic} -> {topic} ({kind.__name__})", file=sys.stderr)
     return publishers, classes
 

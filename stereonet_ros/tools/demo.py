@@ -168,14 +168,22 @@ def _ros_environment() -> None:
         os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(fastdds_profile()))
 
 
+def play_command(bag: pathlib.Path, *options: str) -> list[str]:
+    """stereonet_play as the demo runs it: reliable, so that every pair arrives. Best effort lost
+    the first left image of a run in 4 of 6 runs with Fast DDS defaults (0 of 6 with the shipped
+    profile), and the first demo run on a fresh clone once got 5 of 6 pairs; reliable repairs
+    what transport drops, and the player waits until every pair is acknowledged."""
+    return [sys.executable, "-m", "stereonet_ros.ros.play", str(bag), "--reliable", "--wait-for-subscribers", "60",
+            *options]
+
+
 def _warm_up(client, node: subprocess.Popen, bag: pathlib.Path, model_ms: float) -> float:
     """Offer the first pair until the node answers, so it compiles and allocates before the real
-    run. Best-effort delivery right after discovery can lose a pair, hence the repeats (the node
-    keeps only the newest while busy). Returns the seconds it took."""
+    run (the node keeps only the newest pair while busy, so a pair can still be dropped there:
+    hence the repeats). Returns the seconds it took."""
     started = time.monotonic()
     while not client.unrecorded and time.monotonic() - started < 600 and node.poll() is None:
-        subprocess.run([sys.executable, "-m", "stereonet_ros.ros.play", str(bag), "--max-messages", "4",
-                        "--wait-for-subscribers", "60"], capture_output=True, text=True, timeout=600)
+        subprocess.run(play_command(bag, "--max-messages", "4"), capture_output=True, text=True, timeout=600)
         client.wait_until(lambda: client.unrecorded > 0, timeout=5.0)
     time.sleep(1.0 + 3 * model_ms / 1000)  # let any other warm-up offer finish before recording
     client.recording.set()
@@ -183,8 +191,7 @@ def _warm_up(client, node: subprocess.Popen, bag: pathlib.Path, model_ms: float)
 
 
 def _play(client, bag: pathlib.Path, rate: float, frames: int, model_ms: float) -> None:
-    played = subprocess.run([sys.executable, "-m", "stereonet_ros.ros.play", str(bag), "--rate", f"{rate:.4f}",
-                             "--wait-for-subscribers", "60"], capture_output=True, text=True, timeout=600)
+    played = subprocess.run(play_command(bag, "--rate", f"{rate:.4f}"), capture_output=True, text=True, timeout=600)
     if played.returncode != 0:
         print(played.stderr, file=sys.stderr)
     # The node publishes each frame's depth just after its disparity: wait for both, or the last
@@ -203,6 +210,12 @@ def _report_live(live: list, arrivals: list, depth_count: int, statuses: list[st
     print(f"[live] {len(live)} of {frames} pairs gave a DisparityImage ({depth_count} depth images); "
           f"{((len(arrivals) - 1) / span) if span else 0:.2f} frames/s at the playback rate; node latency "
           f"(pair complete -> published) median {pipeline_ms:.0f} ms; recorded {live_bag}; PNGs in {output}")
+    if len(live) < frames and statuses:  # say where the missing pairs went: transport, pairing or the model
+        last = json.loads(statuses[-1])
+        print(f"[live] MISSING {frames - len(live)} pair(s); the node's counters (warm-up included): received "
+              f"{last.get('received')}, missing in transport {last.get('missing')}, without a partner "
+              f"{last.get('unmatched')}, dropped while the model was busy {last.get('dropped_stale')}, errors "
+              f"{last.get('errors') or 'none'}", file=sys.stderr)
 
 
 def _last_status_value(statuses: list[str], key: str) -> float:
