@@ -6,7 +6,9 @@ after warm-up: median latency and spread (p10-p90) over repeats, peak memory (pr
 water mark on CPU, max allocated on CUDA), and the ratio to StereoSGBM on the same frame, timed in
 the same process so a noisy machine cannot fake the comparison. --breakdown times each stage
 (features, cost volume, filtering, soft argmin, each refinement level), like the paper's
-figure 8. Table on stdout, --json for a file.
+figure 8. --input-scales also times the predictor's input_scale (the network on the frame
+resized by that factor, outputs brought back to the frame's size: resizing included). Table on
+stdout, --json for a file.
 
 GPU (under five minutes, needs only torch and this package):
     stereonet_bench --device cuda --sizes 1280x720,960x540 --json gpu_bench.json
@@ -15,6 +17,7 @@ GPU (under five minutes, needs only torch and this package):
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import pathlib
 import statistics
@@ -59,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-disparity", type=int, default=192)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--input-scales", default="1", help="comma list of input_scale values to time, e.g. 1,0.75,0.5")
     parser.add_argument("--breakdown", action="store_true", help="per-stage times for each variant (fast path)")
     parser.add_argument("--no-sgbm", action="store_true")
     parser.add_argument("--json", type=pathlib.Path)
@@ -151,6 +155,7 @@ def main(argv: list[str] | None = None) -> int:
     options = [o for o in args.options.split(",") if o] or default_options(device)
     sizes = [tuple(int(v) for v in size.split("x")) for size in args.sizes.split(",")]
     variants = [v for v in args.variants.split(",") if v]
+    scales = [float(v) for v in args.input_scales.split(",") if v]
     sample = load_sample_pair()
     rows, breakdowns = [], {}
     device_name = f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""
@@ -166,15 +171,15 @@ def main(argv: list[str] | None = None) -> int:
             k, levels = parse_variant(variant)
             torch.manual_seed(0)
             model = build_stereonet(k=k, refinement_levels=levels, max_disparity=args.max_disparity)
-            for option in options:
-                row, predictor = _bench_option(args, model, variant, option, device, left, right)
+            for option, scale in itertools.product(options, scales):
+                row, predictor = _bench_option(args, model, variant, option, device, left, right, input_scale=scale)
                 if row is None:
                     continue
                 row["ratio_to_sgbm"] = row["median_ms"] / sgbm_ms["sgbm"] if sgbm_ms else None
                 rows.append(row)
                 _print_row(row)
                 last_eager = option == options[-1].replace("+compile", "")
-                if args.breakdown and last_eager and (variant, width) not in breakdowns:
+                if args.breakdown and last_eager and scale == 1.0 and (variant, width) not in breakdowns:
                     breakdowns[(variant, width)] = _breakdown(predictor, left, right, option, args.repeats)
     if args.json:
         args.json.write_text(json.dumps({"device": str(device), "torch": torch.__version__, "rows": rows,
@@ -198,9 +203,9 @@ def _bench_classical(args, left: np.ndarray, right: np.ndarray, rows: list) -> d
 
 
 def _bench_option(args, model, variant: str, option: str, device: torch.device, left: np.ndarray,
-                  right: np.ndarray) -> tuple[dict | None, StereoPredictor | None]:
-    """One row: the variant with one option (precision, fast path or reference, compiled or not);
-    (None, None) where this machine cannot run the option."""
+                  right: np.ndarray, *, input_scale: float = 1.0) -> tuple[dict | None, StereoPredictor | None]:
+    """One row: the variant with one option (precision, fast path or reference, compiled or not)
+    at one input_scale; (None, None) where this machine cannot run the option."""
     precision = option.replace("reference-", "").replace("+compile", "")
     if (precision == "fp16" and device.type != "cuda") or (precision == "bf16" and device.type == "cuda"
                                                             and not torch.cuda.is_bf16_supported()):
@@ -214,15 +219,16 @@ def _bench_option(args, model, variant: str, option: str, device: torch.device, 
         predictor = StereoPredictor(model, device=str(device), precision=precision,
                                     optimize=not option.startswith("reference"),
                                     compile_model=option.endswith("+compile"))
-        summary = _summary(_time(lambda: predictor.predict(left, right), repeats=args.repeats,
+        summary = _summary(_time(lambda: predictor.predict_batch([left], [right], input_scale=input_scale),
+                                 repeats=args.repeats,
                                  warmup=args.warmup + (2 if option.endswith("+compile") else 0), sync=sync))
     except Exception as error:  # an option this machine cannot run: report, go on
         height, width = left.shape
         print(f"  {variant} {option} at {width}x{height} failed: {type(error).__name__}: {error}", file=sys.stderr)
         return None, None
     height, width = left.shape
-    return {"variant": variant, "size": f"{width}x{height}", "option": option, **summary,
-            "peak_memory_mb": _peak_memory_mb(device)}, predictor
+    return {"variant": variant, "size": f"{width}x{height}", "option": option, "input_scale": input_scale,
+            **summary, "peak_memory_mb": _peak_memory_mb(device)}, predictor
 
 
 def _breakdown(predictor: StereoPredictor, left: np.ndarray, right: np.ndarray, option: str, repeats: int) -> dict:
@@ -236,7 +242,8 @@ def _breakdown(predictor: StereoPredictor, left: np.ndarray, right: np.ndarray, 
 
 def _print_row(row: dict) -> None:
     ratio = f"{row['ratio_to_sgbm']:5.2f}x SGBM" if row.get("ratio_to_sgbm") else ""
-    print(f"{row['variant']:10} {row['size']:>9} {row['option']:16} median {row['median_ms']:8.1f} ms "
+    option = row["option"] + (f" @{row['input_scale']:g}" if row.get("input_scale", 1.0) != 1.0 else "")
+    print(f"{row['variant']:10} {row['size']:>9} {option:16} median {row['median_ms']:8.1f} ms "
           f"(p10 {row['p10_ms']:7.1f}, p90 {row['p90_ms']:7.1f})  peak {row['peak_memory_mb']:7.0f} MB  {ratio}",
           flush=True)
 

@@ -63,14 +63,16 @@ def deliver(observer: NodeClient, node: subprocess.Popen, *, size: str, count: i
 
 
 @contextlib.contextmanager
-def running_node(*, qos: str, log: pathlib.Path, startup_timeout: float = 120.0):
-    """stereonet_node with the shipped YAML, ``qos_reliability`` = qos, status every second; yields
-    (observer, process) once its first status has arrived."""
+def running_node(*, qos: str, log: pathlib.Path, startup_timeout: float = 120.0, outputs: tuple[str, ...] = (),
+                 params: tuple[str, ...] = ()):
+    """stereonet_node with the shipped YAML, ``qos_reliability`` = qos, status every second, and
+    ``params`` ("name:=value") on top; yields (observer, process) once its first status has
+    arrived. The observer subscribes to ``outputs`` (none: the node computes nothing)."""
     with open(log, "w") as output:
         process = start_node(["--params-file", str(default_params_file()), "-p", f"qos_reliability:={qos}",
-                              "-p", "status_period:=1.0"], env=fastdds_env(profile=False), stdout=output,
-                             stderr=subprocess.STDOUT)
-    observer = NodeClient("stereonet_delivery_observer", outputs=(), status_topic="/stereonet_node/status",
+                              "-p", "status_period:=1.0", *[item for p in params for item in ("-p", p)]],
+                             env=fastdds_env(profile=False), stdout=output, stderr=subprocess.STDOUT)
+    observer = NodeClient("stereonet_delivery_observer", outputs=outputs, status_topic="/stereonet_node/status",
                           diagnostics=True)
     try:
         if not observer.wait_until(lambda: observer.latest_status() is not None, timeout=startup_timeout,

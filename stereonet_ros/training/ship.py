@@ -1,4 +1,4 @@
-"""`stereonet_ship_weights`: turn a training run's model.pt into the package's default weights for
+"""`stereonet_ship_weights`: turn a training run's best.pt (or model.pt) into the package's default weights for
 its variant, with the figures measured on the spot, so a shipped file always says how good it is.
 
 It evaluates the run's checkpoint (fp32 reference) on the development scenes (``--data-root``,
@@ -55,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     target.add_argument("--calibrate", type=pathlib.Path, metavar="FILE",
                         help="only fit and measure the confidence calibration of this checkpoint, and rewrite it")
     parser.add_argument("--stage", help="what this run was, for the training history (with --run)")
+    parser.add_argument("--checkpoint", choices=("best", "latest"), default="best",
+                        help="with --run: best.pt (the best validation; default, model.pt where the run has none) "
+                             "or model.pt (the latest weights)")
     parser.add_argument("--calibration-data", metavar="READER:FOLDER", default=None,
                         help="labelled pairs to fit the confidence calibration on (a reader of data/readers.py; "
                              "default pairs_csv:../shared/data/train)")
@@ -176,7 +179,9 @@ def append_curve(curve: pathlib.Path, steps: int, hours: float, metrics: dict) -
 def ship(args) -> pathlib.Path:
     if not args.stage:
         raise ValueError("--run needs --stage (what the run was, for the training history)")
-    run_model = with_calibration(load_checkpoint(args.run / "model.pt"), args.run / "model_calibrated.pt", args)
+    source = run_checkpoint(args.run, args.checkpoint)
+    print(f"stereonet_ship_weights: shipping {source}", file=sys.stderr)
+    run_model = with_calibration(load_checkpoint(source), source.with_name(source.stem + "_calibrated.pt"), args)
     checkpoint = load_checkpoint(run_model)
     config = checkpoint.config
     target = args.output or shipped_weights_path(k=config.k, refinement_levels=config.refinement_levels)
@@ -204,6 +209,13 @@ def ship(args) -> pathlib.Path:
         append_curve(target.with_name(target.stem + "_curve.csv"), stage["steps"], run_wall_hours(args.run / "log.csv"),
                      metrics)
     return target
+
+
+def run_checkpoint(run: pathlib.Path, which: str) -> pathlib.Path:
+    """The run's file to ship: ``best`` = best.pt, the best validated weights (model.pt where the
+    run has none: runs from before the trainer kept it), ``latest`` = model.pt."""
+    best = run / "best.pt"
+    return best if which == "best" and best.is_file() else run / "model.pt"
 
 
 def earlier_stages(options: dict | None, target: pathlib.Path) -> list[dict]:

@@ -16,7 +16,9 @@ Start another variant from a trained one (shared layers copied, the rest fresh):
                 stereonet_train --out runs/k4_single --k 4 --refinement-levels 1 --init-from runs/k3_multi/model.pt
 
 Outputs in --out: train_state.pt (everything needed to resume), model.pt (a stereonet_ros
-checkpoint for the node, replay and evaluator), log.csv (step, loss, lr, validation EPE), and
+checkpoint for the node, replay and evaluator: the latest weights), best.pt (the weights of the
+best validation so far, its step and figures in the metadata's best_validation; kept across
+--resume), log.csv (step, loss, lr, validation EPE), and
 TensorBoard events when tensorboard is installed.
 """
 
@@ -26,6 +28,7 @@ import argparse
 import contextlib
 import csv
 import dataclasses
+import math
 import os
 import pathlib
 import pickle
@@ -512,6 +515,7 @@ class Trainer:
         self.dtype = autocast_dtype(args, runtime.device)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.dtype == torch.float16)
         self.step = 0
+        self.best: dict | None = None  # {"epe_px", "step", "level_epe_px"} of best.pt, the best validation so far
         self.crop_generator = torch.Generator().manual_seed(args.seed * 1000 + runtime.rank)
         if args.resume:
             self._resume(args.resume)
@@ -556,6 +560,7 @@ class Trainer:
         self._change_schedule(state.get("args", {}))
         self.scaler.load_state_dict(state["scaler"])
         self.step = int(state["step"])
+        self.best = state.get("best")  # a resumed run's best.pt is replaced only by a better validation
         torch.set_rng_state(state["torch_rng"])
         crops = state["crop_rng"]
         self.crop_generator.set_state(crops[self.runtime.rank] if self.runtime.rank < len(crops) else crops[0])
@@ -659,6 +664,7 @@ class Trainer:
         if step % args.validate_every == 0 or step == args.steps or out_of_time:
             level_epes = validate(self.output_model, self.validation, self.runtime.device, self.dtype,
                                   self.config.max_disparity)
+            self._keep_if_best(level_epes)
         lr = self.scheduler.get_last_lr()[0]
         if step % args.log_every == 0 or level_epes is not None:
             self.log.write(step, sum(losses) / len(losses), lr, level_epes[-1] if level_epes else None, elapsed,
@@ -671,6 +677,22 @@ class Trainer:
                           if level_epes else "")
             print(f"step {step}/{args.steps} loss {loss:.3f} lr {lr:.2e}{validation}{rate} {elapsed / 60:.1f} min",
                   flush=True)
+
+    def _keep_if_best(self, level_epes: list[float]) -> None:
+        """best.pt: the weights of the best validation so far (finest level's EPE; a non-finite one
+        never counts), written atomically at once, so a run that later gets worse loses nothing."""
+        epe = level_epes[-1]
+        if not math.isfinite(epe) or (self.best is not None and epe >= self.best["epe_px"]):
+            return
+        self.best = {"epe_px": float(epe), "step": self.step, "level_epe_px": [float(e) for e in level_epes]}
+        save_checkpoint(self.args.out / "best.pt", self.output_model, metadata={
+            **self._checkpoint_metadata(), "best_validation": dict(self.best)})
+
+    def _checkpoint_metadata(self) -> dict:
+        args = self.args
+        data = args.data if args.data != "synthetic" else f"stereonet_ros synthetic generator {args.synthetic_size}"
+        return {"data": data, "iterations": self.step, "training_command": "stereonet_train " + " ".join(sys.argv[1:]),
+                "last_validation_epe_px": self.log.last_epe, "trainer_version": __version__}
 
     def checkpoint(self) -> None:
         """train_state.pt (everything to resume exactly) and model.pt (a checkpoint for the node),
@@ -689,13 +711,12 @@ class Trainer:
                  "crop_rng": crop_states, "args": _plain_args(args)}
         if self.average is not None:
             state["average"] = self.average.state_dict()
+        if self.best is not None:
+            state["best"] = self.best
         temporary = args.out / "train_state.pt.tmp"
         torch.save(state, temporary)
         os.replace(temporary, args.out / "train_state.pt")
-        data = args.data if args.data != "synthetic" else f"stereonet_ros synthetic generator {args.synthetic_size}"
-        save_checkpoint(args.out / "model.pt", self.output_model, metadata={
-            "data": data, "iterations": self.step, "training_command": "stereonet_train " + " ".join(sys.argv[1:]),
-            "last_validation_epe_px": self.log.last_epe, "trainer_version": __version__})
+        save_checkpoint(args.out / "model.pt", self.output_model, metadata=self._checkpoint_metadata())
 
 
 def _moving_average(model: StereoNet, decay: float) -> torch.optim.swa_utils.AveragedModel:

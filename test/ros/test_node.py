@@ -282,7 +282,7 @@ def test_diagnostics_report_ok_warn_and_error_with_an_actionable_message(rig_fac
 
 
 def test_a_cpu_without_native_bf16_says_why_it_runs_fp32_and_what_helps(rig_factory, monkeypatch):
-    """precision auto on a CPU without native bf16 (made so here, whatever this CPU is): fp32, and
+    """Precision auto on a CPU without native bf16 (made so here, whatever this CPU is): fp32, and
     ~/status and /diagnostics say why, the first frames' median time and what helps, at level OK."""
     for module in ("stereonet_ros.core.predictor", "stereonet_ros.pipeline.health"):
         monkeypatch.setattr(f"{module}.native_bf16_cpu", lambda: False)

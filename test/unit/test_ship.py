@@ -103,3 +103,12 @@ def test_readme_confidence_tables_are_the_shipped_files_figures():
     metrics = load_checkpoint(shipped_weights_path(k=3, refinement_levels=3)).metadata["metrics"]
     for name, table in ship.readme_tables(metrics).items():
         assert f"<!-- {name} -->\n{table}\n<!-- /{name} -->" in readme, f"README's '{name}' is not the shipped file's"
+
+
+def test_a_run_ships_its_best_validated_weights_unless_asked_for_the_latest(tmp_path):
+    from stereonet_ros.training.ship import run_checkpoint
+    (tmp_path / "model.pt").write_bytes(b"latest")
+    assert run_checkpoint(tmp_path, "best") == tmp_path / "model.pt"  # a run from before best.pt was kept
+    (tmp_path / "best.pt").write_bytes(b"best")
+    assert run_checkpoint(tmp_path, "best") == tmp_path / "best.pt"
+    assert run_checkpoint(tmp_path, "latest") == tmp_path / "model.pt"

@@ -287,3 +287,23 @@ def test_moving_average_is_what_model_pt_holds(tmp_path):
     assert torch.equal(shipped[name], state["average"]["module." + name])
     assert not torch.equal(shipped[name], state["model"][name])  # the average lags the raw weights
     assert int(state["average"]["n_averaged"]) == 5
+
+
+def test_best_validated_weights_are_kept_beside_the_latest_and_survive_a_resume(tmp_path):
+    """best.pt holds the weights of the lowest validation EPE in log.csv (its step and figures in
+    the metadata), whichever half of a resumed run it came from; model.pt the latest."""
+    out = tmp_path / "run"
+    common = ["--out", str(out), "--data", "folder", "--data-root", str(one_pair_folder(tmp_path)),
+              "--validate-every", "5", "--checkpoint-every", "10", "--log-every", "5", "--precision", "fp32",
+              "--lr", "3e-3", *TINY]
+    assert train.main([*common, "--steps", "20"]) == 0
+    assert train.main([*common, "--steps", "40", "--resume", str(out / "train_state.pt")]) == 0
+    validated = [(float(row["val_epe_px"]), int(row["step"])) for row in log_rows(out) if row["val_epe_px"]]
+    assert [step for _, step in validated] == [5, 10, 15, 20, 25, 30, 35, 40]
+    best_epe, best_step = min(validated)
+    best = load_checkpoint(out / "best.pt", expected={"k": 3, "refinement_levels": 1})
+    assert best.metadata["best_validation"]["step"] == best_step == best.metadata["iterations"]
+    assert best.metadata["best_validation"]["epe_px"] == pytest.approx(best_epe, abs=1e-4)
+    assert load_checkpoint(out / "model.pt").metadata["iterations"] == 40
+    latest, kept = load_checkpoint(out / "model.pt").state_dict, best.state_dict
+    assert (best_step == 40) == all(torch.equal(latest[key], kept[key]) for key in latest)
