@@ -41,7 +41,8 @@ def fastdds_env(*, profile: bool) -> dict[str, str]:
 def deliver(observer: NodeClient, node: subprocess.Popen, *, size: str, count: int, rate: float,
             reliability: str, profile: bool) -> dict:
     """Runs the fake camera once against the node; returns the changes of the node's counters
-    (received, unmatched: per side), its input QoS and the diagnostics (level, message) meanwhile."""
+    (received, unmatched, missing: per side), its input QoS and the diagnostics (level, message)
+    meanwhile."""
     before = observer.latest_status()
     started = time.monotonic()
     camera = subprocess.run([sys.executable, "-m", "stereonet_ros.ros.fake_camera", "--size", size, "--count",
@@ -59,7 +60,8 @@ def deliver(observer: NodeClient, node: subprocess.Popen, *, size: str, count: i
     with observer.lock:
         diagnostics = [(level, message) for at, level, message in observer.diagnostics if at >= started]
     return {key: {side: after[key][side] - before[key][side] for side in ("left", "right")}
-            for key in ("received", "unmatched")} | {"input_qos": after["input_qos"], "diagnostics": diagnostics}
+            for key in ("received", "unmatched", "missing")} | {"input_qos": after["input_qos"],
+                                                                "diagnostics": diagnostics}
 
 
 @contextlib.contextmanager
