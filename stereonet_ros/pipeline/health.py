@@ -168,7 +168,7 @@ class SpeedNote:
     native_bf16: the CPU computes bf16 natively."""
 
     def __init__(self, *, precision: str, reason: str, on_cpu: bool, native_bf16: bool) -> None:
-        self.precision, self.reason = precision, reason
+        self.reason = reason
         self.advice = ""
         if on_cpu and precision == "fp32":
             self.advice = BF16_UNUSED_ADVICE if native_bf16 else SLOW_CPU_ADVICE

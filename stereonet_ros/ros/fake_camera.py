@@ -22,7 +22,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
 from stereonet_ros.ros.client import camera_info_message
-from stereonet_ros.ros.qos import MatchedWriters
+from stereonet_ros.ros.qos import READER_MATCH_MARGIN_S, MatchedWriters
 
 
 def add_stream_options(parser: argparse.ArgumentParser, *, sizes: str | None = None) -> None:
@@ -62,9 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stereonet_fake_camera: no subscriber matched on every input topic after {args.wait_subscribers:g} s",
               file=sys.stderr, flush=True)
         return 1
-    # The reader matches this writer at about the same time; until it has, a reliable sample is
-    # repaired by the protocol but a best-effort one is dropped: a margin for that side.
-    time.sleep(1.0)
+    time.sleep(READER_MATCH_MARGIN_S)
     rng = np.random.default_rng(0)
     views = {side: rng.integers(0, 256, height * width * 3, dtype=np.uint8).tobytes() for side in ("left", "right")}
     start_ns = time.time_ns()

@@ -24,10 +24,9 @@ from sensor_msgs.msg import Image
 
 from stereonet_ros.bag.io import IMAGE_TYPES, INFO_TYPE, BagError, bag_reader
 from stereonet_ros.pipeline.messages import ImageConversionError, decode_image
-from stereonet_ros.ros.qos import MatchedWriters
+from stereonet_ros.ros.qos import READER_MATCH_MARGIN_S, MatchedWriters
 
 LINGER_S = 0.5  # after the last best-effort sample, before the publishers go
-READER_MARGIN_S = 1.0  # best effort: for the readers to match the writers after the writers matched them
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,7 +111,7 @@ def _wait_for_readers(node, writers: MatchedWriters, publishers: dict, args) -> 
     subscribers may come later, as with ros2 bag play."""
     if writers.wait(node, args.wait_for_subscribers):
         if not args.reliable:
-            time.sleep(READER_MARGIN_S)
+            time.sleep(READER_MATCH_MARGIN_S)
         return True
     unmatched = [publisher.topic_name for name, publisher in publishers.items() if not writers.counts[name]]
     seen = [topic for topic in unmatched if node.count_subscribers(topic)]

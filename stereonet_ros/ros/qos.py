@@ -99,6 +99,12 @@ class InputSubscription:
         self.reliability = reliability
 
 
+# After the writers matched: the readers match the writers at about the same time, with no event
+# on this side; until they have, a reliable sample is repaired by the protocol but a best-effort
+# one is dropped. The fake camera and the bag player wait this long for that side.
+READER_MATCH_MARGIN_S = 1.0
+
+
 class MatchedWriters:
     """Readers matched by each of a process's writers, from DDS's own matched events, for a
     publisher that must not send before its subscribers can receive: the graph shows a

@@ -32,8 +32,6 @@ import traceback
 import torch
 
 from stereonet_ros.core.checkpoint import resolve_weights
-from stereonet_ros.pipeline.resources import default_params_file
-from stereonet_ros.tools.node_process import start_node, stop_node
 
 VARIANTS = "k3_single,k3_multi,k4_single,k4_multi"
 # name -> (GPU form, CPU short form)
@@ -60,25 +58,17 @@ def model_only(form: dict, device: str, folder: pathlib.Path) -> dict:
 def node_end_to_end(form: dict, folder: pathlib.Path) -> dict:
     """Frames/s a subscriber receives and the node's latencies, the fake camera sending ``count``
     pairs at ``rate`` after a warm-up run (the node compiles for the size on its first frame)."""
-    from stereonet_ros.ros.client import NodeClient  # here: the other steps run without rclpy
+    from stereonet_ros.tools.delivery_bench import running_node  # here: the other steps run without rclpy
 
-    log = folder / "node.log"
-    with open(log, "w") as output:
-        node = start_node(["--params-file", str(default_params_file()), "-p", "status_period:=1.0",
-                           *[item for p in form["params"] for item in ("-p", p)]], stdout=output,
-                          stderr=subprocess.STDOUT)
-    observer = NodeClient("gpu_check_observer", outputs=("disparity",), status_topic="/stereonet_node/status")
-    try:
-        if not observer.wait_until(lambda: observer.latest_status() is not None, timeout=180,
-                                   alive=lambda: node.poll() is None):
-            raise RuntimeError(f"stereonet_node sent no status: {log.read_text()[-1500:]}")
+    with running_node(qos="auto", log=folder / "node.log", startup_timeout=180, outputs=("disparity",),
+                      params=tuple(form["params"])) as (observer, node):
         # Warm-up, not recorded: until a disparity comes back (the compilation for this size).
         deadline = time.monotonic() + 240
         while not observer.unrecorded and time.monotonic() < deadline and node.poll() is None:
             _camera(form["size"], count=2, rate=2.0)
             observer.wait_until(lambda: observer.unrecorded > 0, timeout=30)
         if not observer.unrecorded:
-            raise RuntimeError(f"no disparity during the warm-up: {log.read_text()[-1500:]}")
+            raise RuntimeError(f"no disparity during the warm-up: {(folder / 'node.log').read_text()[-1500:]}")
         time.sleep(2.0)  # a warm-up frame still in the model must not be counted
         observer.recording.set()
         started = time.monotonic()
@@ -87,9 +77,6 @@ def node_end_to_end(form: dict, folder: pathlib.Path) -> dict:
         seconds = time.monotonic() - started
         arrivals = observer.arrivals()
         status = observer.latest_status() or {}
-    finally:
-        observer.close()
-        stop_node(node)
     span = (arrivals[-1][1] - arrivals[0][1]) / 1e9 if len(arrivals) > 1 else 0.0
     latencies = sorted((at - stamp) / 1e6 for stamp, at in arrivals)
     return {"size": form["size"], "sent": form["count"], "rate_hz": form["rate"], "received": len(arrivals),
