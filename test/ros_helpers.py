@@ -10,12 +10,15 @@ import numpy as np
 import torch
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from stereonet_ros.core.checkpoint import save_checkpoint
 from stereonet_ros.core.model import build_stereonet
 from stereonet_ros.ros.client import camera_info_message
+from stereonet_ros.ros.node import StereoNetNode
 
 FX, BASELINE, CX_LEFT, CX_RIGHT, CY = 400.0, 0.12, 50.0, 46.0, 30.0
 CONSTANT_K, CONSTANT_LEVELS, CONSTANT_D, CONSTANT_CHANNELS = 3, 1, 63, 8
@@ -128,3 +131,40 @@ def wait_until(predicate, timeout=10.0):
 
 def stamp_ns(msg):
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+
+
+class Rig:
+    """A StereoNet node plus a test node that publishes inputs and collects outputs."""
+
+    def __init__(self, context, checkpoint, **params):
+        overrides = {"k": 3, "refinement_levels": 1, "max_disparity": CONSTANT_D, "weights": str(checkpoint),
+                     "device": "cpu", "qos_reliability": "reliable", "qos_depth": 10, "compile": False, **params}
+        self.node = StereoNetNode(context=context,
+                                  parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
+        self.peer = Node("test_peer", context=context)
+        qos = RELIABLE
+        compressed = overrides.get("image_transport") == "compressed"
+        image = (CompressedImage, "/compressed") if compressed else (Image, "")
+        self.pubs = {name: replaceable_publisher(self.peer, kind, name + suffix, qos) for name, kind, suffix in
+                     (("left/image_rect", *image), ("right/image_rect", *image),
+                      ("left/camera_info", CameraInfo, ""), ("right/camera_info", CameraInfo, ""))}
+        self.out = Collector(self.peer)
+        self.spinner = Spinner(self.node, self.peer, context=context)
+        assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in self.pubs.values())
+                          and self.node.pub_disparity.get_subscription_count() > 0), "discovery failed"
+
+    def send(self, stamp, *, right_stamp=None, info=True, left=None, right=None, infos=None, **image_kwargs):
+        right_stamp = stamp if right_stamp is None else right_stamp
+        if info:
+            left_info, right_info = infos or (make_info(stamp, side="left"), make_info(right_stamp, side="right"))
+            self.pubs["left/camera_info"].publish(left_info)
+            self.pubs["right/camera_info"].publish(right_info)
+        self.pubs["left/image_rect"].publish(left or make_image(stamp, seed=1, **image_kwargs))
+        self.pubs["right/image_rect"].publish(right or make_image(right_stamp, seed=2, frame_id="right_optical",
+                                                                  **image_kwargs))
+
+    def close(self):
+        self.spinner.stop()
+        self.node.stop()
+        self.node.destroy_node()
+        self.peer.destroy_node()

@@ -137,6 +137,16 @@ def image_to_tensor(image: np.ndarray, *, color_order: str = "rgb") -> torch.Ten
     return tensor.permute(2, 0, 1)
 
 
+def scaled_views(images: Sequence[np.ndarray], input_scale: float) -> list[np.ndarray]:
+    """Images as the network sees them at ``input_scale`` (area averaging to round(W x scale) x
+    round(H x scale) px); unchanged at 1."""
+    if input_scale >= 1.0:
+        return list(images)
+    height, width = images[0].shape[:2]
+    size = (max(1, round(width * input_scale)), max(1, round(height * input_scale)))
+    return [cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in images]
+
+
 class StereoPredictor:
     """Runs a StereoNet on rectified image pairs.
 
@@ -256,11 +266,11 @@ class StereoPredictor:
         if not 0.0 < input_scale < 1.0:
             raise ValueError(f"input_scale must be in (0, 1], got {input_scale}")
         height, width = lefts[0].shape[:2]
-        size = (max(1, round(width * input_scale)), max(1, round(height * input_scale)))
+        small = scaled_views([*lefts, *rights], input_scale)
+        size = small[0].shape[1], small[0].shape[0]
         if min(size) < self.minimum_size:
             raise ValueError(f"input_scale {input_scale:g} makes {width}x{height} images {size[0]}x{size[1]}, smaller "
                              f"than the network's {self.minimum_size} pixels")
-        small = [cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in (*lefts, *rights)]
         predictions = self.predict_batch(small[:len(lefts)], small[len(lefts):], color_order=color_order)
         ratio = np.float32(width / size[0])
         return [Prediction(disparity=cv2.resize(p.disparity, (width, height), interpolation=cv2.INTER_LINEAR) * ratio,

@@ -48,12 +48,10 @@ import tqdm
 
 from stereonet_ros.bag import replay
 from stereonet_ros.core.checkpoint import CheckpointError, resolve_weights
-from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
+from stereonet_ros.pipeline.parameters import NODE_ONLY_PARAMETERS, load_params_file, predictor_from_params
 
 BAG_DATA_SUFFIXES = (".mcap", ".db3")
 RECORD_SUFFIX = ".fleet.json"
-# Parameters of the live node only: changing them does not change a replay's output, so not a reason to redo a bag.
-NODE_ONLY_PARAMETERS = ("qos_reliability", "qos_depth", "status_period")
 RAY_MISSING = ("stereonet_fleet needs Ray: pip install 'stereonet_ros[fleet]' (or pip install 'ray>=2.40'), "
                "on every node of the cluster")
 
@@ -166,6 +164,7 @@ def run_settings(params: dict) -> dict:
     """What, besides its input, decides a bag's output: the parameters that the replay uses and the
     checkpoint's digest (so new weights under the same name, a package upgrade's, redo the bags)."""
     weights = resolve_weights(params["weights"], k=params["k"], refinement_levels=params["refinement_levels"])
+    # The live node's parameters do not change a replay's output: not a reason to redo a bag.
     return {"params": {name: value for name, value in params.items() if name not in NODE_ONLY_PARAMETERS},
             "weights_sha256": hashlib.sha256(weights.read_bytes()).hexdigest()}
 

@@ -3,7 +3,8 @@ person can act on, judged over a sliding window of recent events. ROS-free: the 
 events and turns the report into a DiagnosticArray.
 
 Levels (window = the node's status_period):
-* ERROR: pairs arrived and every one of them failed (bad images, inference errors...).
+* ERROR: pairs arrived and every one of them failed (bad images, inference errors...), or a
+  standing fault was raised (error(): adapt asked for with an adapt_output it cannot write).
 * WARN: pairs arrived but nothing was published; more than LOSS_WARN_FRACTION of one side's images
   were lost on the way (told from gaps in its stamps, or from the other side's images left without
   a partner), naming the side, the input QoS and the fix; or more than half of the pairs were
@@ -48,6 +49,7 @@ class HealthMonitor:
         self.failures: collections.Counter = collections.Counter()
         self.last_failure = ""
         self.conditions: dict[str, str] = {}
+        self.faults: dict[str, str] = {}
 
     def record(self, event: str) -> None:
         """One of: pair (a complete pair reached the worker's mailbox), dropped (a waiting pair was
@@ -75,9 +77,20 @@ class HealthMonitor:
 
     def warn(self, condition: str, message: str) -> None:
         """A standing condition (e.g. input that does not look rectified): WARN with this message
-        for as long as nothing worse is wrong."""
+        for as long as nothing worse is wrong, until clear(condition)."""
         with self.lock:
             self.conditions[condition] = message
+
+    def error(self, condition: str, message: str) -> None:
+        """A standing fault the user must act on (e.g. adapt asked for with an unwritable
+        adapt_output): ERROR with this message until clear(condition)."""
+        with self.lock:
+            self.faults[condition] = message
+
+    def clear(self, condition: str) -> None:
+        with self.lock:
+            self.conditions.pop(condition, None)
+            self.faults.pop(condition, None)
 
     def failed(self, kind: str, message: str) -> None:
         with self.lock:
@@ -107,8 +120,12 @@ class HealthMonitor:
         arrived = {side: recent.get(f"received:{side}", 0) for side in SIDES}
         values.update({f"{side} images lost": str(lost[side]) for side in SIDES})
         window = f"the last {self.window_s:g} s"
+        with self.lock:
+            faults = list(self.faults.values())
         if pairs and failed >= pairs and not published:
-            return HealthReport(ERROR, f"every input pair in {window} failed; last: {last_failure}", values)
+            faults.insert(0, f"every input pair in {window} failed; last: {last_failure}")
+        if faults:
+            return HealthReport(ERROR, "; ".join(faults), values)
         # Every cause at once: one warning must not hide another (lost images went unreported while
         # the node also warned that nothing was published).
         warnings = []

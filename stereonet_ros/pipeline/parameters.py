@@ -5,11 +5,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import pathlib
+import tempfile
 from typing import Any
 
 import yaml
 
 from stereonet_ros.core.checkpoint import load_checkpoint, resolve_weights
+from stereonet_ros.core.model import StereoNetConfig
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.messages import DEPTH_ENCODINGS
 
@@ -25,6 +28,7 @@ class ParameterSpec:
     integer_range: tuple[int, int] | None = None
     float_range: tuple[float, float] | None = None
     runtime_changeable: bool = False
+    node_only: bool = False  # the live node's alone: the replay and the fleet read and ignore it
 
     @property
     def constraints(self) -> str:
@@ -79,11 +83,11 @@ PARAMETERS = (
     ParameterSpec("queue_size", 5, "unpaired images kept per side", integer_range=(1, 100)),
     ParameterSpec("qos_reliability", "auto", "input QoS reliability: auto = what the publishers offer (reliable "
                   "when all of them offer it, else best_effort; re-decided when they change), or fixed",
-                  choices=("auto", "best_effort", "reliable")),
+                  choices=("auto", "best_effort", "reliable"), node_only=True),
     ParameterSpec("image_transport", "raw", "input transport, as image_transport names it: raw (sensor_msgs/Image "
                   "on left/image_rect, right/image_rect) or compressed (CompressedImage, jpeg or png, on "
                   "left/image_rect/compressed, right/image_rect/compressed)", choices=("raw", "compressed")),
-    ParameterSpec("qos_depth", 5, "input and output QoS history depth", integer_range=(1, 100)),
+    ParameterSpec("qos_depth", 5, "input and output QoS history depth", integer_range=(1, 100), node_only=True),
     ParameterSpec("rectify", False, "the inputs are raw (left/image_raw, right/image_raw with their calibrated "
                   "camera_info): undistort and rectify them before the network (maps built once per calibration); "
                   "outputs are in the rectified left frame"),
@@ -111,11 +115,35 @@ PARAMETERS = (
     ParameterSpec("max_depth", 0.0, "depth beyond this (m) becomes NaN; 0 = no limit", float_range=(0.0, 1000.0),
                   runtime_changeable=True),
     ParameterSpec("status_period", 5.0, "seconds between status summaries (log + '~/status')",
-                  float_range=(0.1, 3600.0)),
+                  float_range=(0.1, 3600.0), node_only=True),
+    ParameterSpec("inference_threads", 0, "CPU threads of the network's inference (0 = torch's default, one per "
+                  "core); on a small CPU with adapt, leave the worker a core (e.g. 1 and adapt_threads 1 on 2 cores)",
+                  integer_range=(0, 256), node_only=True),
+    ParameterSpec("adapt", False, "adapt the network to this camera while serving (no ground truth: SGBM's confident "
+                  "pixels teach it, in a separate low-priority process); better weights are switched in and written "
+                  "to adapt_output", runtime_changeable=True, node_only=True),
+    ParameterSpec("adapt_output", "", "this camera's adapted weights: read at start (served when weights is empty and "
+                  "the file holds this variant), written at every switch; empty = "
+                  "$ROS_HOME/stereonet_ros/<node's full name>_<variant>.pt (ROS_HOME: ~/.ros when unset)",
+                  node_only=True),
+    ParameterSpec("adapt_frames", 24, "frames the adaptation keeps, spread over time and views (one in four held back "
+                  "to judge it)", integer_range=(4, 256), node_only=True),
+    ParameterSpec("adapt_threads", 1, "CPU threads of the adaptation worker (it runs at a lower priority than "
+                  "inference)", integer_range=(1, 64), node_only=True),
+    ParameterSpec("adapt_precision", "auto", "the adaptation worker's training precision: auto = bf16 on CPUs with "
+                  "native bf16 and on CUDA with bf16, else fp32 (independent of precision)",
+                  choices=("auto", "fp32", "bf16"), node_only=True),
+    ParameterSpec("adapt_evaluate_every", 50, "adaptation steps between evaluations on the held-back frames (each may "
+                  "hand better weights back)", integer_range=(1, 100000), node_only=True),
+    ParameterSpec("adapt_switch_period", 60.0, "least seconds between two switches to adapted weights (each switch "
+                  "rebuilds, and recompiles, the network)", float_range=(1.0, 86400.0), node_only=True),
 )
 SPECS = {spec.name: spec for spec in PARAMETERS}
 # Changing one of these at run time builds a new predictor (off the callback) and swaps it in.
 MODEL_PARAMETERS = ("k", "refinement_levels", "max_disparity", "weights", "precision", "compile")
+# Changing one of these at run time stops online adaptation (its file and its weights are per variant).
+STOPS_ADAPTATION = ("k", "refinement_levels", "weights", "precision")
+NODE_ONLY_PARAMETERS = tuple(spec.name for spec in PARAMETERS if spec.node_only)
 
 
 def check_consistency(values: dict[str, Any]) -> None:
@@ -180,3 +208,36 @@ def predictor_from_params(params: dict[str, Any]) -> StereoPredictor:
     return StereoPredictor.from_weights(params["weights"], k=params["k"], refinement_levels=params["refinement_levels"],
                                         max_disparity=params["max_disparity"], device=params["device"],
                                         precision=params["precision"], compile_model=params["compile"])
+
+
+def default_adapt_output(node_name: str, variant: str, *, environ: dict[str, str] | None = None) -> pathlib.Path:
+    """Where a node keeps its adapted weights when ``adapt_output`` is empty:
+    $ROS_HOME/stereonet_ros/<full name, '/' as '_'>_<variant>.pt, ROS_HOME defaulting to ~/.ros
+    (as ROS 2 places its logs)."""
+    environ = os.environ if environ is None else environ
+    home = pathlib.Path(environ.get("ROS_HOME") or pathlib.Path.home() / ".ros").expanduser()
+    return home / "stereonet_ros" / f"{node_name.strip('/').replace('/', '_')}_{variant}.pt"
+
+
+def adapt_output_path(values: dict[str, Any], node_name: str) -> pathlib.Path:
+    """The file of ``adapt_output`` for these parameters (the default one is per variant)."""
+    if values["adapt_output"]:
+        return pathlib.Path(values["adapt_output"]).expanduser()
+    variant = StereoNetConfig(k=values["k"], refinement_levels=values["refinement_levels"]).variant_name
+    return default_adapt_output(node_name, variant)
+
+
+def unwritable_reason(path: pathlib.Path) -> str:
+    """Why a checkpoint cannot be written (atomically) at ``path``, or "" when it can: its folder
+    is made if missing, and a file is created and removed there."""
+    if path.is_dir():
+        return f"{path} is a folder"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=f".{path.name}.", suffix=".probe"):
+            pass
+    except OSError as error:
+        return f"cannot write {path}: {error.strerror or error}"
+    if path.exists() and not os.access(path, os.W_OK):
+        return f"cannot write {path}: the file is read-only"
+    return ""

@@ -6,12 +6,17 @@ own process, and prints how many pairs it sent. Run it as its own process beside
 what arrives (the delivery bench and tests do):
 
     stereonet_fake_camera --size 640x480 --count 30 --rate 2 --reliability reliable
+    stereonet_fake_camera --frames ../shared/data/adapt/drivingstereo --count 2400 --rate 2
+
+Without --frames it sends one pair of random pixels over and over; with it, the real pairs of a
+folder (one folder per frame holding left.* and right.*), in order, looped, at their own size.
 """
 
 from __future__ import annotations
 
 import argparse
 import array
+import pathlib
 import sys
 import time
 
@@ -21,6 +26,7 @@ import rclpy.duration
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 
+from stereonet_ros.data.readers import read_frame_folders
 from stereonet_ros.ros.client import camera_info_message
 from stereonet_ros.ros.qos import READER_MATCH_MARGIN_S, MatchedWriters
 
@@ -41,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_stream_options(parser)
     parser.add_argument("--reliability", choices=("reliable", "best_effort"), default="reliable")
+    parser.add_argument("--frames", type=pathlib.Path,
+                        help="send these real pairs, looped (one folder per frame with left.* and right.*)")
+    parser.add_argument("--fx", type=float, default=500.0, help="focal length in px of the CameraInfo sent")
+    parser.add_argument("--baseline", type=float, default=0.1, help="baseline in m of the CameraInfo sent")
     parser.add_argument("--wait-subscribers", type=float, default=20.0,
                         help="seconds to wait for a subscriber on every topic before sending")
     return parser
@@ -48,7 +58,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    width, height = (int(v) for v in args.size.split("x"))
+    if args.frames is not None:
+        pairs = [(sample.left, sample.right) for sample in (found.load() for found in read_frame_folders(args.frames))]
+        if not pairs:
+            print(f"stereonet_fake_camera: no pairs under {args.frames}", file=sys.stderr)
+            return 2
+    else:
+        width, height = (int(v) for v in args.size.split("x"))
+        rng = np.random.default_rng(0)
+        pairs = [tuple(rng.integers(0, 256, (height, width, 3), dtype=np.uint8) for _ in ("left", "right"))]
     reliability = ReliabilityPolicy.RELIABLE if args.reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     # A driver's usual QoS: keep last, a short history.
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=reliability)
@@ -63,17 +81,19 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr, flush=True)
         return 1
     time.sleep(READER_MATCH_MARGIN_S)
-    rng = np.random.default_rng(0)
-    views = {side: rng.integers(0, 256, height * width * 3, dtype=np.uint8).tobytes() for side in ("left", "right")}
+    views = [{side: (image.shape, image.tobytes()) for side, image in zip(("left", "right"), pair)} for pair in pairs]
     start_ns = time.time_ns()
     for index in range(args.count):
         stamp = start_ns + int(index * 1e9 / args.rate)
+        frame = views[index % len(views)]
+        height, width = frame["left"][0][:2]
         for side, cx in (("left", width / 2), ("right", width / 2 - 4)):
             publishers[f"{side}/camera_info"].publish(camera_info_message(
-                stamp, "left_optical", width=width, height=height, fx=500.0, cx=cx, cy=height / 2,
-                tx=0.0 if side == "left" else -500.0 * 0.1))
+                stamp, "left_optical", width=width, height=height, fx=args.fx, cx=cx, cy=height / 2,
+                tx=0.0 if side == "left" else -args.fx * args.baseline))
         for side in ("left", "right"):
-            msg = Image(height=height, width=width, encoding="rgb8", step=width * 3, data=array.array("B", views[side]))
+            msg = Image(height=height, width=width, encoding="rgb8", step=width * 3,
+                        data=array.array("B", frame[side][1]))
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             msg.header.frame_id = "left_optical"
             publishers[f"{side}/image_rect"].publish(msg)

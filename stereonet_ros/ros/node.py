@@ -14,7 +14,9 @@ from __future__ import annotations
 import argparse
 import array
 import contextlib
+import dataclasses
 import json
+import math
 import os
 import statistics
 import sys
@@ -25,6 +27,7 @@ from typing import Any
 
 import numpy as np
 import rclpy
+import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterValueException
@@ -38,7 +41,9 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, Poi
 from std_msgs.msg import String
 from stereo_msgs.msg import DisparityImage
 
-from stereonet_ros.core.checkpoint import CheckpointError
+from stereonet_ros.core.checkpoint import CheckpointError, save_checkpoint
+from stereonet_ros.core.model import StereoNet
+from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.health import HealthMonitor, SpeedNote
 from stereonet_ros.pipeline.messages import (
@@ -53,19 +58,25 @@ from stereonet_ros.pipeline.parameters import (
     MODEL_PARAMETERS,
     PARAMETERS,
     SPECS,
+    STOPS_ADAPTATION,
+    adapt_output_path,
     check_consistency,
     check_model_parameters,
     predictor_from_params,
+    unwritable_reason,
 )
 from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier
 from stereonet_ros.pipeline.resources import fastdds_profile
 from stereonet_ros.pipeline.sync import SequenceGaps, StampGaps, StereoSynchronizer
 from stereonet_ros.ros.qos import InputSubscription
+from stereonet_ros.training.online import AdaptationSupervisor, HandedBack, WorkerSettings
 
 ERROR_THROTTLE_S = 2.0
 INFO_WAIT_S = 0.1
 DIAGNOSTICS_PERIOD_S = 1.0  # diagnostic_updater's default rate
 QOS_REFRESH_S = 0.5  # qos_reliability auto: how often the input topics' publishers are looked at
+ADAPT_POLL_S = 0.5  # how often the adaptation worker's news are read
+ADAPT_OFFER_PERIOD_S = 0.5  # at most two frames a second are considered for the adaptation's reservoir
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,9 +156,12 @@ class StereoNetNode(Node):
             self.params = self._declare_parameters()
         except (InvalidParameterValueException, ValueError) as error:
             raise StartupError(str(error)) from error
+        if self.params["inference_threads"]:
+            torch.set_num_threads(self.params["inference_threads"])
         self.predictor = self._load_predictor()
         self.pipeline = StereoPipeline(self.predictor)
-        self._switching, self._reverting = threading.Lock(), False
+        self._switching = threading.Lock()
+        self._own_change = threading.local()  # .active: this thread sets values the node decided itself
         self._last_input = None  # (shape, dtype, colour order) of the last frame: a new model compiles for it
         self.get_logger().info(self.predictor.describe())
         self.speed = SpeedNote.of(self.predictor)
@@ -170,18 +184,37 @@ class StereoNetNode(Node):
         self.stats = _Stats()
         self.health = HealthMonitor(window_s=self.params["status_period"])
         self._create_interfaces()
-        self._pending_switch = None
+        self._pending_switch, self._pending_adapt = None, ""
+        self.adaptation: AdaptationSupervisor | None = None
+        self.adapt_output = adapt_output_path(self.params, self.get_fully_qualified_name())
+        self._adapt_pending, self._adapt_generation, self._adapt_started_from = None, 0, ""
+        self._adapt_switched_at, self._adapt_switches, self._adapt_last_switch = -math.inf, 0, None
+        self._adapt_error, self._last_offer = "", -math.inf
+        if self.params["adapt"]:
+            self._adapt_at_start()
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self._worker = threading.Thread(target=self._work, name="stereonet_inference", daemon=True)
         self._worker.start()
         self.create_timer(self.params["status_period"], self._report_status)
         self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
+        self.create_timer(ADAPT_POLL_S, self._poll_adaptation)
         # A pair waiting for its own CameraInfo gets at most ~INFO_WAIT_S before the latched one is used.
         self.create_timer(INFO_WAIT_S, self._flush_waiting_pair)
         self.get_logger().info(f"ready: waiting for {self._image_topics['left']} and {self._image_topics['right']}")
 
     # ---- set-up -------------------------------------------------------------------------------
+    def _adapt_at_start(self) -> None:
+        """adapt: true at start: on, or off with an ERROR (diagnostics, log) naming the reason."""
+        reason = unwritable_reason(self.adapt_output)
+        if not reason:
+            self._start_adaptation()
+            return
+        self._adapt_error = f"adapt refused at start: {reason} (adapt_output); adaptation stays off"
+        self.get_logger().error(self._adapt_error)
+        self.health.error("adaptation_output", self._adapt_error)
+        self._set_own_parameters({"adapt": False})
+
     def _declare_parameters(self) -> dict[str, Any]:
         values = {}
         for spec in PARAMETERS:
@@ -200,11 +233,36 @@ class StereoNetNode(Node):
 
     def _load_predictor(self):
         p = self.params
+        self.weights_source = "weights" if p["weights"] else "shipped"
+        self.adapt_output_refused = ""
+        if not p["weights"]:
+            adapted = self._adapted_predictor()
+            if adapted is not None:
+                return adapted
         try:
             return predictor_from_params(p)
         except (CheckpointError, ValueError) as error:
             raise StartupError(f"{error} (parameters: k={p['k']}, refinement_levels={p['refinement_levels']}, "
                                f"weights={p['weights']!r})") from error
+
+    def _adapted_predictor(self):
+        """The predictor of adapt_output when that file exists and holds the variant asked for;
+        None otherwise (a refused file is logged with the reason; the shipped weights serve)."""
+        path = adapt_output_path(self.params, self.get_fully_qualified_name())
+        if not path.is_file():
+            return None
+        try:
+            predictor = predictor_from_params({**self.params, "weights": str(path)})
+        except (CheckpointError, ValueError) as error:
+            self.adapt_output_refused = f"adapt_output {path} refused: {error}; serving the shipped weights"
+            self.get_logger().error(self.adapt_output_refused)
+            return None
+        self.weights_source = "adapt_output"
+        adaptation = predictor.metadata.get("adaptation") or {}
+        after = (adaptation.get("after") or {}).get("teacher_epe_px")
+        self.get_logger().info(f"starting from this camera's adapted weights, adapt_output {path}"
+                               + (f" (held-back EPE vs teacher {after:.2f} px)" if isinstance(after, float) else ""))
+        return predictor
 
     def _create_interfaces(self) -> None:
         reliability = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT,
@@ -254,7 +312,7 @@ class StereoNetNode(Node):
     def _on_set_parameters(self, parameters):
         """Checks synchronously what is cheap to check and refuses with the reason; a model change
         that passes is built off the callback while the old model keeps serving (_switch_model)."""
-        if self._reverting:  # putting back the values of a model switch that failed
+        if getattr(self._own_change, "active", False):  # values the node sets itself (a revert, adapt off)
             return SetParametersResult(successful=True)
         changed = {}
         for parameter in parameters:
@@ -281,8 +339,14 @@ class StereoNetNode(Node):
                 check_model_parameters(candidate)
         except (ValueError, CheckpointError) as error:
             return SetParametersResult(successful=False, reason=str(error))
+        adapt_change = self._adapt_change(changed, candidate)
+        if adapt_change.startswith("refused: "):
+            return SetParametersResult(successful=False, reason=adapt_change.removeprefix("refused: "))
         previous = {name: self.params[name] for name in changed}
         self.params.update(changed)
+        self._pending_adapt = adapt_change
+        if self.adaptation is not None and "input_scale" in changed:
+            self.adaptation.input_scale = changed["input_scale"]
         if model_change:
             self._switching.acquire()
             # Started once rclpy has stored the new values (post-set callback): a switch that fails
@@ -290,7 +354,32 @@ class StereoNetNode(Node):
             self._pending_switch = (previous, dict(candidate))
         return SetParametersResult(successful=True)
 
+    def _adapt_change(self, changed: dict[str, Any], candidate: dict[str, Any]) -> str:
+        """What a parameter change does to online adaptation: "" nothing, "start", "stop: <why>",
+        or "refused: <why>" (adapt asked for where adapt_output cannot be written)."""
+        stopping = [name for name in STOPS_ADAPTATION if name in changed and changed[name] != self.params[name]]
+        was_on, wanted = self.params["adapt"], candidate["adapt"]
+        if was_on and not wanted:
+            return "stop: adapt set to false"
+        if was_on and stopping:
+            return f"stop: {', '.join(stopping)} changed (adapted weights belong to a variant and its weights)"
+        if wanted and not was_on:
+            if any(candidate[name] != self.params[name] for name in MODEL_PARAMETERS):
+                return "refused: set adapt on its own, once the model change is done"
+            reason = unwritable_reason(adapt_output_path(candidate, self.get_fully_qualified_name()))
+            return f"refused: adapt cannot be switched on: {reason} (adapt_output)" if reason else "start"
+        return ""
+
     def _after_set_parameters(self, parameters) -> None:
+        adapt_change, self._pending_adapt = self._pending_adapt, ""
+        if adapt_change == "start":
+            self._start_adaptation()
+        elif adapt_change.startswith("stop: "):
+            why = adapt_change.removeprefix("stop: ")
+            self._stop_adaptation(why)
+            if self.params["adapt"]:  # stopped by another change: the parameter says so too
+                threading.Thread(target=self._set_own_parameters, args=({"adapt": False},), daemon=True,
+                                 name="stereonet_adapt_off").start()
         pending, self._pending_switch = self._pending_switch, None
         if pending is not None:
             threading.Thread(target=self._switch_model, args=pending, daemon=True,
@@ -301,11 +390,16 @@ class StereoNetNode(Node):
         serves; swap it in between two frames. If building fails, the old model stays and the
         parameters go back to their old values."""
         try:
-            predictor = predictor_from_params(candidate)
+            keep_adapted = (self.weights_source in ("adapt_output", "adapted online") and not candidate["weights"]
+                            and not {"k", "refinement_levels", "weights"} & set(previous))
+            predictor = predictor_from_params({**candidate, "weights": self.predictor.metadata["path"]}
+                                              if keep_adapted else candidate)
             if self._last_input is not None:
                 shape, dtype, order = self._last_input
                 predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
             self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
+            if not keep_adapted:
+                self.weights_source = "weights" if candidate["weights"] else "shipped"
             self.get_logger().info(f"switched model: {predictor.describe()}")
             self.speed = SpeedNote.of(predictor)
             self.get_logger().info(self.speed.start_message())
@@ -313,14 +407,149 @@ class StereoNetNode(Node):
             self._error("model_switch", f"model switch to k={candidate['k']}, refinement_levels="
                         f"{candidate['refinement_levels']}, weights={candidate['weights']!r} failed, keeping "
                         f"{self.predictor.config.variant_name}: {type(error).__name__}: {error}")
-            self._reverting = True
-            try:
-                self.params.update(previous)
-                self.set_parameters([Parameter(name, value=value) for name, value in previous.items()])
-            finally:
-                self._reverting = False
+            self._set_own_parameters(previous)
         finally:
             self._switching.release()
+
+    def _set_own_parameters(self, values: dict[str, Any]) -> None:
+        """Set parameters to values the node chose (not checked again, no switch started)."""
+        self.params.update(values)
+        self._own_change.active = True
+        try:
+            self.set_parameters([Parameter(name, value=value) for name, value in values.items()])
+        finally:
+            self._own_change.active = False
+
+    # ---- online adaptation (training/online.py does the work) ------------------------------------
+    def _start_adaptation(self) -> None:
+        p = self.params
+        self.adapt_output = adapt_output_path(p, self.get_fully_qualified_name())
+        self._adapt_started_from = self.predictor.metadata.get("path", "")
+
+        def worker_settings() -> WorkerSettings:  # a restarted worker starts from what is served then
+            served = self.predictor
+            return WorkerSettings(weights=served.metadata["path"], max_disparity=served.config.max_disparity,
+                                  device=str(served.device), precision=p["adapt_precision"],
+                                  threads=p["adapt_threads"], evaluate_every=p["adapt_evaluate_every"])
+        self.adaptation = AdaptationSupervisor(worker_settings, capacity=p["adapt_frames"],
+                                               input_scale=p["input_scale"])
+        self.adaptation.start()
+        self.health.clear("adaptation")
+        self.health.clear("adaptation_output")
+        self._adapt_error = ""
+        self.get_logger().info(f"adaptation on: collecting up to {p['adapt_frames']} frames, worker pid "
+                               f"{self.adaptation.pid} ({p['adapt_threads']} thread(s), precision "
+                               f"{p['adapt_precision']}); adapted weights go to {self.adapt_output}")
+
+    def _stop_adaptation(self, why: str) -> None:
+        """Stop the worker (off the caller's thread: it may take a step's time) and drop what it
+        offered; the weights being served stay."""
+        supervisor, self.adaptation = self.adaptation, None
+        self._adapt_pending, self._adapt_generation = None, self._adapt_generation + 1
+        self.health.clear("adaptation")
+        if supervisor is not None:
+            threading.Thread(target=supervisor.stop, daemon=True, name="stereonet_adapt_stop").start()
+            self.get_logger().info(f"adaptation off ({why}); serving {self.predictor.metadata.get('path')}")
+
+    def _poll_adaptation(self) -> None:
+        """Executor timer: the worker's news; a switch to better weights when one is due."""
+        supervisor = self.adaptation
+        if supervisor is None:
+            return
+        handed, died = supervisor.poll()
+        if died:
+            self.get_logger().warning(f"{died}; serving on with the last good weights")
+            self.health.warn("adaptation", f"{died}; serving on with the last good weights")
+        elif supervisor.running and supervisor.status()["state"] == "adapting":
+            self.health.clear("adaptation")
+        if handed:
+            self._adapt_pending = handed[-1]  # each is better than the one before on the held-back frames
+        due = time.monotonic() - self._adapt_switched_at >= self.params["adapt_switch_period"]
+        if self._adapt_pending is not None and due and self._switching.acquire(blocking=False):
+            pending, self._adapt_pending = self._adapt_pending, None
+            threading.Thread(target=self._switch_to_adapted, args=(pending, self._adapt_generation), daemon=True,
+                             name="stereonet_adapt_switch").start()
+
+    def _switch_to_adapted(self, handed: HandedBack, generation: int) -> None:
+        """Build a predictor with the worker's weights (compiled for the camera's size) while the
+        old one serves, write them to adapt_output (atomically), then swap them in between frames.
+        Holds self._switching (acquired by the caller)."""
+        try:
+            p, served = self.params, self.predictor
+            model = StereoNet(dataclasses.replace(served.config, max_disparity=p["max_disparity"]))
+            model.load_state_dict({name: torch.from_numpy(array) for name, array in handed.state.items()})
+            metadata = self._adapted_metadata(handed.report)
+            predictor = StereoPredictor(model.eval(), device=p["device"], precision=p["precision"],
+                                        compile_model=p["compile"],
+                                        metadata={**metadata, "path": str(self.adapt_output)})
+            if self._last_input is not None:
+                shape, dtype, order = self._last_input
+                predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
+            if generation != self._adapt_generation:  # adaptation was stopped meanwhile: serve what was asked
+                return
+            save_checkpoint(self.adapt_output, model, metadata=metadata)
+            self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
+            self.speed = SpeedNote.of(predictor)
+            self.weights_source = "adapted online"
+            self._adapt_switched_at, self._adapt_switches = time.monotonic(), self._adapt_switches + 1
+            self._adapt_last_switch = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                                       "step": handed.report["steps"],
+                                       "held_back_before": handed.report["held_back_before"]["teacher_epe_px"],
+                                       "held_back_after": handed.report["held_back_after"]["teacher_epe_px"]}
+            self.get_logger().info(
+                f"switched to adapted weights (step {handed.report['steps']}): held-back EPE vs teacher "
+                f"{self._adapt_last_switch['held_back_before']:.3f} -> {self._adapt_last_switch['held_back_after']:.3f}"
+                f" px on {handed.report['frames_held_back']} frame(s); wrote {self.adapt_output}")
+        except Exception as error:  # the old weights keep serving
+            self._error("adaptation_switch", f"switch to adapted weights failed, keeping "
+                        f"{self.predictor.metadata.get('path')}: {type(error).__name__}: {error}")
+        finally:
+            self._switching.release()
+
+    def _adapted_metadata(self, report: dict[str, Any]) -> dict[str, Any]:
+        """The served checkpoint's metadata with an ``adaptation`` block like stereonet_adapt's."""
+        served = {key: value for key, value in self.predictor.metadata.items()
+                  if key not in ("metrics", "package_version", "path", "adaptation")}
+        started = (self.predictor.metadata.get("adaptation") or {}).get("started_from") or self._adapt_started_from
+        node = self.get_fully_qualified_name()
+        data = str(served.get("data", "")).split("; adapted online")[0]
+        return {**served, "data": f"{data}; adapted online by {node} (no ground truth)".lstrip("; "),
+                "adaptation": {
+                    "online": True, "node": node, "started_from": started, "steps": report["steps"],
+                    "frames_adapted_on": report["frames_adapted_on"], "frames_held_back": report["frames_held_back"],
+                    "minutes": report["minutes"], "device": report["device"], "precision": report["precision"],
+                    "skipped_steps": report["skipped_steps"], "restores": report["restores"],
+                    "before": report["held_back_before"], "after": report["held_back_after"],
+                    "start_teacher_epe_px": report["start_teacher_epe_px"],
+                    "teacher": "OpenCV SGBM's confident pixels (uniqueness 15, left-right check 1 px)",
+                    "switched_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}}
+
+    def adaptation_status(self) -> dict[str, Any]:
+        """``~/status``'s adaptation block: state (off, collecting, adapting, failed), frames kept,
+        worker figures (held-back EPE vs the teacher at the start, served, now), switches."""
+        supervisor = self.adaptation
+        status = {"state": "off", **(supervisor.status() if supervisor is not None else {})}
+        if status["state"] == "stopped":
+            status["state"] = "off"
+        status.update({"enabled": self.params["adapt"], "output": str(adapt_output_path(
+            self.params, self.get_fully_qualified_name())), "switches": self._adapt_switches,
+            "last_switch": self._adapt_last_switch, "error": self._adapt_error})
+        return status
+
+    def _adaptation_summary(self, status: dict[str, Any]) -> str:
+        state = status["state"]
+        if state == "off":
+            return f"off ({status['error']})" if status["error"] else "off"
+        if state == "failed":
+            return f"failed: {status['failure']}"
+        if state == "collecting":
+            return (f"collecting: {status['frames']} frames kept of {status['capacity']} ({status['held_back']} held "
+                    f"back; {status['needed']} needed to start)")
+        last = status["last_switch"]
+        return (f"adapting: {status.get('steps', 0)} steps on {status['frames']} frames, held-back EPE vs teacher "
+                f"{_px(status.get('start_teacher_epe_px'))} at the start, {_px(status.get('teacher_epe_px'))} now, "
+                f"{_px(status.get('served_teacher_epe_px'))} served; {status['switches']} switch(es)"
+                + (f", last {last['time']}" if last else ""))
 
     # ---- executor thread: pairing only ---------------------------------------------------------
     def _image_callback(self, side: str):
@@ -403,6 +632,7 @@ class StereoNetNode(Node):
             self._error(skipped.kind, f"{', '.join(topics)}: {skipped}", frame_failed=True)
             return
         self._warn_if_not_rectified()
+        self._offer_to_adaptation(prepared)
         # Disparity is still published without usable calibration; the status says why depth is not.
         self.stats.depth_missing = prepared.calibration_error or ""
         if prepared.calibration_error:
@@ -437,6 +667,19 @@ class StereoNetNode(Node):
         first_frames = self.speed.record(inference_s)
         if first_frames:
             self.get_logger().info(first_frames)
+
+    def _offer_to_adaptation(self, prepared) -> None:
+        """While adapting, at most one frame per ADAPT_OFFER_PERIOD_S is considered for the
+        reservoir (a thumbnail; the frame is copied only when kept)."""
+        supervisor = self.adaptation
+        now = time.monotonic()
+        if supervisor is None or now - self._last_offer < ADAPT_OFFER_PERIOD_S:
+            return
+        self._last_offer = now
+        try:
+            supervisor.offer(prepared.left, prepared.right, color_order=prepared.color_order)
+        except Exception as error:  # adaptation must never cost a frame
+            self._error("adaptation", f"a frame could not be kept for adaptation: {type(error).__name__}: {error}")
 
     def _warn_if_not_rectified(self) -> None:
         """Once: the images called rectified do not look rectified (pipeline/rectify.py's check)."""
@@ -523,13 +766,17 @@ class StereoNetNode(Node):
                 "input_qos": self.input_qos(),
                 "variant": self.predictor.config.variant_name, "device": str(self.predictor.device),
                 "precision": self.predictor.precision, "precision_reason": self.speed.reason,
-                "speed_advice": self.speed.advice, "first_frames_inference_ms": self.speed.first_frames_ms}
+                "speed_advice": self.speed.advice, "first_frames_inference_ms": self.speed.first_frames_ms,
+                "weights": self.predictor.metadata.get("path", ""), "weights_source": self.weights_source,
+                "adapt_output_refused": self.adapt_output_refused, "adaptation": self.adaptation_status()}
 
     def _publish_diagnostics(self) -> None:
         qos = {side: self.inputs[side].describe() for side in ("left", "right")}
         report = self.health.report({"variant": self.predictor.config.variant_name,
                                      "device": str(self.predictor.device), "precision": self.predictor.precision,
                                      **self.speed.values(), "frames published": str(self.stats.frames),
+                                     "weights": f"{self.predictor.metadata.get('path', '')} ({self.weights_source})",
+                                     "adaptation": self._adaptation_summary(self.adaptation_status()),
                                      "unmatched images": str(self.sync.unmatched_images),
                                      **{f"input QoS {side}": text for side, text in qos.items()}}, input_qos=qos)
         status = DiagnosticStatus(level=bytes([report.level]), message=report.message,
@@ -557,6 +804,9 @@ class StereoNetNode(Node):
             self._running = False
             self._mailbox_lock.notify_all()
         self._worker.join(timeout=10.0)
+        supervisor, self.adaptation = self.adaptation, None
+        if supervisor is not None:
+            supervisor.stop()
 
 
 # What each timer measures (node status keys are <name>_ms_median):
@@ -613,6 +863,10 @@ class _Stats:
                 "errors": dict(self.errors),
                 "last_errors": dict(self.last_errors),
             }
+
+
+def _px(value) -> str:
+    return f"{value:.2f} px" if isinstance(value, float) else "-"
 
 
 def _stamp_age_s(node, stamp) -> float:

@@ -26,7 +26,6 @@ import argparse
 import pathlib
 import sys
 
-import numpy as np
 import torch
 import tqdm
 
@@ -38,7 +37,13 @@ from stereonet_ros.data.readers import read_frame_folders, read_sequence_pairs
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
 from stereonet_ros.pipeline.rectify import Rectifier
-from stereonet_ros.training.adapt import Adaptation, AdaptationError, AdaptationSettings, image_pairs_from_samples
+from stereonet_ros.training.adapt import (
+    Adaptation,
+    AdaptationError,
+    AdaptationSettings,
+    image_pairs_from_samples,
+    rgb_view,
+)
 
 
 class AdaptError(Exception):
@@ -197,7 +202,7 @@ def _bag_pairs(path: pathlib.Path, params: dict, predictor, *, limit: int,
                     except FrameSkipped as skipped:
                         summary.note(summary.skipped, skipped.kind, str(skipped))
                         continue
-                    pairs.append((f"stamp_{frame.stamp_ns}", *(_rgb(view, prepared.color_order)
+                    pairs.append((f"stamp_{frame.stamp_ns}", *(rgb_view(view, prepared.color_order)
                                                                  for view in (prepared.left, prepared.right))))
             except Exception as error:
                 raise AdaptError(1, f"reading {path} failed after {len(pairs)} pairs (corrupt or truncated bag?): "
@@ -215,12 +220,6 @@ def _bag_pairs(path: pathlib.Path, params: dict, predictor, *, limit: int,
         raise AdaptError(2, f"{path}: {len(pairs)} usable stereo pairs found on {stereo.left_image} and "
                             f"{stereo.right_image}; adaptation needs at least 4")
     return pairs, damage
-
-
-def _rgb(image: np.ndarray, color_order: str) -> np.ndarray:
-    if image.ndim == 2:
-        return np.repeat(image[..., None], 3, axis=2)
-    return np.ascontiguousarray(image[..., ::-1]) if color_order == "bgr" else image
 
 
 def _run(adaptation: Adaptation, *, resume: bool, progress: bool):

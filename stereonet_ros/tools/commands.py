@@ -35,6 +35,7 @@ COMMANDS = {
     "stereonet_fake_camera": "stereonet_ros.ros.fake_camera:main",
     "stereonet_delivery_bench": "stereonet_ros.tools.delivery_bench:main",
     "stereonet_adapt": "stereonet_ros.tools.adapt:main",
+    "stereonet_online_adapt_bench": "stereonet_ros.tools.online_adapt_bench:main",
     "stereonet_fleet": "stereonet_ros.fleet.fleet:main",
     "stereonet_fleet_bench": "stereonet_ros.tools.fleet_bench:main",
 }
@@ -59,6 +60,7 @@ NEEDS = {
     "stereonet_play": ("ros",),
     "stereonet_fake_camera": ("ros",),
     "stereonet_delivery_bench": ("ros",),
+    "stereonet_online_adapt_bench": ("ros",),
 }
 
 EXIT_MISSING_EXTRA = 2

@@ -99,12 +99,26 @@ def frames_fingerprint(pairs: list[tuple[str, np.ndarray, np.ndarray]]) -> str:
 
 class Adaptation:
     """One adaptation run of ``model`` on ``pairs`` ((name, left, right) with (H, W, 3) RGB uint8
-    views), resumable from ``state_path`` (written at every evaluation, atomically)."""
+    views), resumable from ``state_path`` (written at every evaluation, atomically).
 
-    def __init__(self, model: StereoNet, pairs: list[tuple[str, np.ndarray, np.ndarray]], settings: AdaptationSettings,
-                 *, cache: TeacherCache | None = None, state_path: pathlib.Path | None = None,
-                 device: torch.device = torch.device("cpu")) -> None:
+    ``pairs`` None: no frames yet; the online worker (training/online.py) gives them, and changes
+    them, with use_frames(), keeping the model and the optimiser's state."""
+
+    def __init__(self, model: StereoNet, pairs: list[tuple[str, np.ndarray, np.ndarray]] | None,
+                 settings: AdaptationSettings, *, cache: TeacherCache | None = None,
+                 state_path: pathlib.Path | None = None, device: torch.device = torch.device("cpu")) -> None:
         self.model, self.settings, self.device, self.state_path = model.to(device), settings, device, state_path
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=settings.lr)
+        self.dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[
+            resolve_precision(settings.precision, device)]
+        self.crop_generator = torch.Generator().manual_seed(settings.seed)
+        self.step, self.elapsed_s, self.history = 0, 0.0, []
+        self.skipped_steps, self.restores = 0, 0  # non-finite steps skipped; returns to the best weights
+        self.best_state, self.best_figure, self.best_step, self.before = None, float("inf"), 0, None
+        self.training_indices, self.held_indices, self.names, self.fingerprint = [], [], [], ""
+        self.held, self.samples, self.crop = [], None, ""
+        if pairs is None:
+            return
         self.training_indices, self.held_indices = split_frames(len(pairs), every=settings.hold_out_every)
         self.names = [name for name, _, _ in pairs]
         self.fingerprint = frames_fingerprint(pairs)
@@ -113,19 +127,17 @@ class Adaptation:
                                                                         disparity=np.zeros(left.shape[:2], np.float32)))
                                      for name, left, right in pairs], self.cache)
         labelled = BenchmarkDataset(files, cache=True)
-        self.held = [labelled[index] for index in self.held_indices]
-        crop = self._crop(pairs[0][1].shape[:2])
+        self.use_frames(BenchmarkDataset([files[index] for index in self.training_indices], cache=True),
+                        [labelled[index] for index in self.held_indices], size=pairs[0][1].shape[:2])
+
+    def use_frames(self, training: torch.utils.data.Dataset, held: list[dict], *, size: tuple[int, int]) -> None:
+        """Adapt from now on with ``training`` (samples whose disparity is the teacher's labels) and
+        measure on ``held`` (such samples as dicts of tensors); frames of ``size`` (H, W) px."""
+        crop = self._crop(size)
         self.crop = f"{crop[0]}x{crop[1]}"
-        training = BenchmarkDataset([files[index] for index in self.training_indices], cache=True)
-        self.samples = MixedStereo(real=training, synthetic=None, real_fraction=1.0, seed=settings.seed,
-                                   scale_range=settings.scale_range, min_size=crop)
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=settings.lr)
-        self.dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[
-            resolve_precision(settings.precision, device)]
-        self.crop_generator = torch.Generator().manual_seed(settings.seed)
-        self.step, self.elapsed_s, self.history = 0, 0.0, []
-        self.skipped_steps, self.restores = 0, 0  # non-finite steps skipped; returns to the best weights
-        self.best_state, self.best_figure, self.best_step, self.before = None, float("inf"), 0, None
+        self.held = held
+        self.samples = MixedStereo(real=training, synthetic=None, real_fraction=1.0, seed=self.settings.seed,
+                                   scale_range=self.settings.scale_range, min_size=crop)
 
     def _crop(self, size: tuple[int, int]) -> tuple[int, int]:
         factor = self.model.config.downsample_factor
@@ -266,9 +278,13 @@ class Adaptation:
         self.skipped_steps, self.restores = int(state.get("skipped_steps", 0)), int(state.get("restores", 0))
 
 
+def rgb_view(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
+    """A decoded view as the adaptation takes it: (H, W, 3) RGB (grey repeated, BGR reordered)."""
+    if image.ndim == 2:
+        return np.repeat(image[..., None], 3, axis=2)
+    return np.ascontiguousarray(image[..., ::-1]) if color_order == "bgr" else image
+
+
 def image_pairs_from_samples(samples: list[StereoSample]) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """(name, left, right) of samples, views as (H, W, 3) RGB uint8 (grey is repeated)."""
-    def rgb(image: np.ndarray) -> np.ndarray:
-        return np.repeat(image[..., None], 3, axis=2) if image.ndim == 2 else image
-    return [(sample.name, rgb(sample.left), rgb(sample.right)) for sample in samples]
-
+    return [(sample.name, rgb_view(sample.left), rgb_view(sample.right)) for sample in samples]

@@ -27,6 +27,7 @@ from ros_helpers import (
     FX,
     RELIABLE,
     Collector,
+    Rig,
     Spinner,
     make_image,
     make_info,
@@ -41,7 +42,6 @@ from stereonet_ros.core.checkpoint import save_checkpoint
 from stereonet_ros.core.model import build_stereonet
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.health import FIRST_FRAMES
-from stereonet_ros.ros.node import StereoNetNode
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
@@ -49,43 +49,6 @@ REPO = pathlib.Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     return write_constant_checkpoint(tmp_path_factory.mktemp("weights") / "constant_k3_single.pt")
-
-
-class Rig:
-    """A StereoNet node plus a test node that publishes inputs and collects outputs."""
-
-    def __init__(self, context, checkpoint, **params):
-        overrides = {"k": 3, "refinement_levels": 1, "max_disparity": CONSTANT_D, "weights": str(checkpoint),
-                     "device": "cpu", "qos_reliability": "reliable", "qos_depth": 10, "compile": False, **params}
-        self.node = StereoNetNode(context=context,
-                                  parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
-        self.peer = Node("test_peer", context=context)
-        qos = RELIABLE
-        compressed = overrides.get("image_transport") == "compressed"
-        image = (CompressedImage, "/compressed") if compressed else (Image, "")
-        self.pubs = {name: replaceable_publisher(self.peer, kind, name + suffix, qos) for name, kind, suffix in
-                     (("left/image_rect", *image), ("right/image_rect", *image),
-                      ("left/camera_info", CameraInfo, ""), ("right/camera_info", CameraInfo, ""))}
-        self.out = Collector(self.peer)
-        self.spinner = Spinner(self.node, self.peer, context=context)
-        assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in self.pubs.values())
-                          and self.node.pub_disparity.get_subscription_count() > 0), "discovery failed"
-
-    def send(self, stamp, *, right_stamp=None, info=True, left=None, right=None, infos=None, **image_kwargs):
-        right_stamp = stamp if right_stamp is None else right_stamp
-        if info:
-            left_info, right_info = infos or (make_info(stamp, side="left"), make_info(right_stamp, side="right"))
-            self.pubs["left/camera_info"].publish(left_info)
-            self.pubs["right/camera_info"].publish(right_info)
-        self.pubs["left/image_rect"].publish(left or make_image(stamp, seed=1, **image_kwargs))
-        self.pubs["right/image_rect"].publish(right or make_image(right_stamp, seed=2, frame_id="right_optical",
-                                                                  **image_kwargs))
-
-    def close(self):
-        self.spinner.stop()
-        self.node.stop()
-        self.node.destroy_node()
-        self.peer.destroy_node()
 
 
 @pytest.fixture

@@ -1,0 +1,128 @@
+"""`stereonet_online_adapt_bench`: the node adapting to a camera while it serves, measured.
+
+    stereonet_online_adapt_bench --frames ../shared/data/adapt/drivingstereo --out runs/online
+        [--rate 2] [--minutes 10,20] [--baseline-minutes 3] [--inference-threads 1] [--adapt-threads 1]
+
+`stereonet_node` runs as its own process with the shipped YAML (the shipped default weights) and
+`stereonet_fake_camera` loops the folder's real pairs into it at --rate, first with `adapt: false`
+for --baseline-minutes, then with `adapt: true` (adapt_output OUT/adapted.pt) up to the last of
+--minutes; at each of --minutes the served adapted file is copied to OUT/adapted_<m>min.pt. A
+subscriber takes the disparity, so the node computes every frame it can. Prints a markdown table
+from the node's own ~/status: frames published per second (over its last 100 frames), inference and
+stamp-to-publish medians (last 100 frames),
+and the adaptation's steps, switches and held-back figures. No ground truth is read here: judge
+the copies afterwards with `stereonet_eval --weights OUT/adapted_<m>min.pt --data frames
+--data-root FRAMES --baseline sgbm --reference --precision fp32` (the command is printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+import time
+
+from stereonet_ros.tools.delivery_bench import fastdds_env, running_node
+
+SNAPSHOT_PERIOD_S = 60.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stereonet_online_adapt_bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=pathlib.Path, required=True,
+                        help="one folder per frame with left.* and right.* (looped into the node)")
+    parser.add_argument("--out", type=pathlib.Path, required=True, help="folder for the adapted copies and the log")
+    parser.add_argument("--rate", type=float, default=2.0, help="pairs per second")
+    parser.add_argument("--minutes", default="10,20", help="comma-separated minutes of adaptation to keep a copy at")
+    parser.add_argument("--baseline-minutes", type=float, default=3.0, help="minutes with adapt off first (0: none)")
+    parser.add_argument("--inference-threads", type=int, default=1, help="the node's inference_threads")
+    parser.add_argument("--adapt-threads", type=int, default=1, help="the node's adapt_threads")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    args.out.mkdir(parents=True, exist_ok=True)
+    marks = sorted(float(value) for value in args.minutes.split(","))
+    common = (f"inference_threads:={args.inference_threads}", f"adapt_threads:={args.adapt_threads}")
+    rows = []
+    if args.baseline_minutes > 0:
+        rows += run_phase(args, minutes=args.baseline_minutes, marks=[args.baseline_minutes], adapt=False,
+                          params=(*common, "adapt:=false"))
+    output = args.out / "adapted.pt"
+    output.unlink(missing_ok=True)
+    rows += run_phase(args, minutes=marks[-1], marks=marks, adapt=True,
+                      params=(*common, "adapt:=true", f"adapt_output:={output}"))
+    (args.out / "rows.json").write_text(json.dumps(rows, indent=1))
+    print("\n| adapt | minutes | published / s | inference median ms | stamp-to-publish median ms | dropped | "
+          "adaptation | steps | switches | held-back EPE vs teacher: start / served px |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for row in rows:
+        print(f"| {row['adapt']} | {row['minutes']:g} | {row['published_per_s']:.2f} | {row['inference_ms']:.0f} | "
+              f"{row['latency_ms']:.0f} | {row['dropped']} | {row['state']} | {row['steps']} | {row['switches']} | "
+              f"{_px(row['start_epe'])} / {_px(row['served_epe'])} |")
+    for mark in marks:
+        print(f"stereonet_eval --weights {args.out / f'adapted_{mark:g}min.pt'} --data frames --data-root "
+              f"{args.frames} --baseline sgbm --reference --precision fp32")
+    return 0
+
+
+def run_phase(args, *, minutes: float, marks: list[float], adapt: bool, params: tuple[str, ...]) -> list[dict]:
+    """One node run with the camera looping the frames for ``minutes``; a row at each mark."""
+    rows, log = [], args.out / f"node_adapt_{str(adapt).lower()}.log"
+    with running_node(qos="reliable", log=log, outputs=("disparity",), params=params) as (observer, node):
+        observer.recording.set()
+        count = int(minutes * 60 * args.rate) + 1
+        camera = subprocess.Popen([sys.executable, "-m", "stereonet_ros.ros.fake_camera", "--frames", str(args.frames),
+                                   "--count", str(count), "--rate", str(args.rate), "--reliability", "reliable"],
+                                  env=fastdds_env(profile=True), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                  text=True)
+        started = time.monotonic()
+        try:
+            for mark in marks:
+                while time.monotonic() - started < mark * 60:
+                    if node.poll() is not None or camera.poll() not in (None, 0):
+                        raise RuntimeError(f"a process ended early: node {node.poll()}, camera {camera.poll()}")
+                    time.sleep(min(SNAPSHOT_PERIOD_S, max(0.1, started + mark * 60 - time.monotonic())))
+                    _print_progress(observer.latest_status(), time.monotonic() - started)
+                status = observer.latest_status() or {}
+                if adapt and (args.out / "adapted.pt").is_file():
+                    shutil.copy2(args.out / "adapted.pt", args.out / f"adapted_{mark:g}min.pt")
+                adaptation = status.get("adaptation", {})
+                rows.append({"adapt": "on" if adapt else "off", "minutes": mark,
+                             "published_per_s": status.get("fps", 0.0),  # the node's, over its last 100 frames
+                             "inference_ms": status.get("inference_ms_median", 0.0),
+                             "latency_ms": status.get("latency_ms_median", 0.0),
+                             "dropped": status.get("dropped_stale", 0), "state": adaptation.get("state", "off"),
+                             "steps": adaptation.get("steps", 0), "switches": adaptation.get("switches", 0),
+                             "start_epe": adaptation.get("start_teacher_epe_px"),
+                             "served_epe": adaptation.get("served_teacher_epe_px"), "status": status})
+        finally:
+            camera.kill()
+            camera.wait()
+    return rows
+
+
+def _print_progress(status: dict | None, elapsed_s: float) -> None:
+    if not status:
+        return
+    adaptation = status.get("adaptation", {})
+    print(f"[{elapsed_s / 60:5.1f} min] {status['frames']} frames, {status['fps']:.2f} fps, inference "
+          f"{status['inference_ms_median']:.0f} ms, adaptation {adaptation.get('state')}: steps "
+          f"{adaptation.get('steps', 0)}, switches {adaptation.get('switches', 0)}, held-back EPE vs teacher start "
+          f"{_px(adaptation.get('start_teacher_epe_px'))}, served {_px(adaptation.get('served_teacher_epe_px'))}, "
+          f"now {_px(adaptation.get('teacher_epe_px'))}", flush=True)
+
+
+def _px(value) -> str:
+    return f"{value:.2f}" if isinstance(value, float) else "-"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

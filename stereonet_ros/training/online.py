@@ -1,0 +1,429 @@
+"""Online adaptation inside the node (`adapt: true`): the camera's frames kept in a bounded
+reservoir, and a worker process that adapts on them with stereonet_adapt's loop (training/adapt.py).
+
+ROS-free. The node offers its frames to an ``AdaptationSupervisor``, which keeps the reservoir,
+runs the worker in a spawned process (never forked: the node's process has initialised rclpy and
+DDS threads) and returns what the worker hands back; the node switches to those weights with its
+run-time switch and writes them.
+
+- Frames: as the network sees them (rectified, at input_scale), RGB uint8. A view too alike a kept
+  one (thumbnails closer than MIN_VIEW_DIFFERENCE) is skipped, so a robot standing still keeps one
+  view, and no view is both trained on and held back. Once full, a new view replaces a random slot
+  with probability capacity / views seen (reservoir sampling: the kept views stay spread over the
+  whole run). Every ``hold_out_every``-th slot is held back, as stereonet_adapt holds back frames.
+- The worker: the teacher's labels (SGBM's confident pixels, one label map per kept frame, dropped
+  with it), Adaptation.train_step and evaluate, the non-finite guard. It never stops on patience.
+  At every evaluation it compares the weights it trains with the weights being served, both on the
+  current held-back frames; when they are better by MIN_GAIN or more, it hands them back and they
+  become the served ones. A non-finite evaluation sends the weights back to the served ones.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import functools
+import multiprocessing
+import os
+import queue
+import signal
+import statistics
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from stereonet_ros.core.checkpoint import load_checkpoint
+from stereonet_ros.core.predictor import native_bf16_cpu, resolve_device, scaled_views
+from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
+from stereonet_ros.data.teacher import TeacherSettings, teacher_labels
+from stereonet_ros.training.adapt import MIN_FRAMES, Adaptation, AdaptationSettings, rgb_view
+
+# Normalised 32x24 grey thumbnails, mean absolute difference (measured on the 12 DrivingStereo
+# frames of ../shared/data/adapt: 0.36-0.91 between distinct frames; 0.01 for sensor noise of
+# sigma 4 grey levels, 0.12 for the same view shifted by 8 px, 0.11 for a 20 % brighter one).
+THUMBNAIL_SIZE = (32, 24)
+MIN_VIEW_DIFFERENCE = 0.15
+MIN_GAIN = 0.02  # handed back only when at least 2 % better on the held-back frames than the served weights
+MIN_LABELLED_FRACTION = 0.02  # a frame the teacher labels less than this of is not kept (nothing to learn or measure)
+WORKER_NICE = 10  # on a CPU, inference comes first
+STATUS_PERIOD_S = 2.0
+MAX_RESTARTS = 3
+STOP_TIMEOUT_S = 10.0
+
+
+def training_precision(precision: str, device: torch.device) -> str:
+    """The worker's precision: ``auto`` = bf16 on CPUs with native bf16 and on CUDA devices that
+    have it, else fp32 (independent of the inference precision: fp16 autocast without a gradient
+    scaler underflows, and emulated bf16 is slower than fp32)."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    return "bf16" if native_bf16_cpu() else "fp32"
+
+
+def view_thumbnail(image: np.ndarray) -> np.ndarray:
+    """(24, 32) float32: the view in grey, area-averaged, zero mean and unit spread (so exposure
+    changes alone do not make a new view)."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    small = cv2.resize(grey.astype(np.float32), THUMBNAIL_SIZE, interpolation=cv2.INTER_AREA)
+    return (small - small.mean()) / (small.std() + 1e-6)
+
+
+def as_uint8(image: np.ndarray) -> np.ndarray:
+    """uint8 views for the teacher (SGBM) and the reservoir: uint16 keeps its high byte, float 0..1 is scaled."""
+    if image.dtype == np.uint8:
+        return image
+    if image.dtype == np.uint16:
+        return (image >> 8).astype(np.uint8)
+    return (np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+@dataclasses.dataclass
+class KeptFrame:
+    """A reservoir slot's frame: left, right (H, W, 3) RGB uint8 at the network's resolution."""
+
+    slot: int
+    held: bool
+    left: np.ndarray
+    right: np.ndarray
+    thumbnail: np.ndarray
+
+
+class FrameReservoir:
+    """At most ``capacity`` views of the camera, spread over time and over views (module docstring)."""
+
+    def __init__(self, capacity: int, *, hold_out_every: int = 4, seed: int = 0) -> None:
+        if capacity < MIN_FRAMES:
+            raise ValueError(f"the reservoir needs room for at least {MIN_FRAMES} frames, got {capacity}")
+        self.capacity, self.hold_out_every = capacity, hold_out_every
+        self.frames: dict[int, KeptFrame] = {}
+        self.offered = self.too_alike = self.views_seen = 0
+        self.rng = np.random.default_rng(seed)
+
+    def is_held(self, slot: int) -> bool:
+        return slot % self.hold_out_every == self.hold_out_every // 2
+
+    @property
+    def held_count(self) -> int:
+        return sum(frame.held for frame in self.frames.values())
+
+    def offer(self, left: np.ndarray, right: np.ndarray, *, color_order: str = "rgb",
+              input_scale: float = 1.0) -> KeptFrame | None:
+        """Consider one decoded pair ((H, W) or (H, W, 3), uint8/uint16/float); returns the kept
+        frame (and the slot it took) or None when it was skipped."""
+        self.offered += 1
+        thumbnail = view_thumbnail(as_uint8(left))
+        if any(float(np.abs(thumbnail - kept.thumbnail).mean()) < MIN_VIEW_DIFFERENCE for kept in self.frames.values()):
+            self.too_alike += 1
+            return None
+        self.views_seen += 1
+        if len(self.frames) < self.capacity:
+            slot = len(self.frames)
+        else:
+            slot = int(self.rng.integers(self.views_seen))
+            if slot >= self.capacity:
+                return None
+        left, right = (rgb_view(as_uint8(view), color_order) for view in scaled_views([left, right], input_scale))
+        kept = KeptFrame(slot=slot, held=self.is_held(slot), left=np.ascontiguousarray(left),
+                         right=np.ascontiguousarray(right), thumbnail=thumbnail)
+        self.frames[slot] = kept
+        return kept
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkerSettings:
+    """What the worker process needs (picklable). weights: the served checkpoint it starts from;
+    threads: torch CPU threads of the worker; precision: its training precision (auto, fp32, bf16);
+    evaluate_every: steps between held-back evaluations (each may hand weights back)."""
+
+    weights: str
+    max_disparity: int
+    device: str = "cpu"
+    precision: str = "auto"
+    threads: int = 1
+    nice: int = WORKER_NICE
+    evaluate_every: int = AdaptationSettings.evaluate_every
+    crop: tuple[int, int] = AdaptationSettings.crop
+    lr: float = AdaptationSettings.lr
+    seed: int = 0
+
+
+def worker_main(settings: WorkerSettings, inbox, outbox) -> None:
+    """The worker process's entry point: adapt until told to stop (or the node is gone)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C in the node's terminal is the node's to handle
+    try:
+        device = resolve_device(settings.device)
+        if device.type == "cpu":
+            os.nice(settings.nice)
+        torch.set_num_threads(settings.threads)
+        OnlineWorker(settings, inbox, outbox, device=device).run()
+    except BaseException as error:
+        outbox.put(("failed", f"{type(error).__name__}: {error}"))
+        raise SystemExit(1) from None
+
+
+class OnlineWorker:
+    """The worker's loop (module docstring); messages in: ("frame", slot, held, left, right),
+    ("stop",); out: ("status", dict), ("weights", {name: array}, report dict), ("failed", reason)."""
+
+    def __init__(self, settings: WorkerSettings, inbox, outbox, *, device: torch.device) -> None:
+        self.settings, self.inbox, self.outbox, self.device = settings, inbox, outbox, device
+        self.parent = os.getppid()
+        checkpoint = load_checkpoint(settings.weights)
+        model = checkpoint.build_model(max_disparity=settings.max_disparity)
+        self.precision = training_precision(settings.precision, device)
+        self.teacher = TeacherSettings(max_disparity=settings.max_disparity)
+        self.adaptation = Adaptation(model, None, AdaptationSettings(
+            crop=settings.crop, lr=settings.lr, evaluate_every=settings.evaluate_every, seed=settings.seed,
+            precision=self.precision, teacher=self.teacher), device=device)
+        self.served_state = _cpu_copy(model.state_dict())
+        self.start_state = self.served_state
+        self.frames: dict[int, tuple[bool, StereoSample]] = {}
+        self.frames_changed = False
+        self.unlabelled = 0  # frames skipped: the teacher kept too few of their pixels
+        self.figures: dict[str, dict | None] = {"start": None, "served": None, "now": None}
+        self.handed_back, self.started, self.step_seconds = 0, time.monotonic(), []
+        self._last_status = 0.0
+
+    def run(self) -> None:
+        while self._receive(block=not self._enough()):
+            if not self._enough():
+                self._status("waiting")
+                continue
+            if self.frames_changed and not self.adaptation.held:  # the first frames: later ones at evaluations
+                self._use_frames()
+            started = time.perf_counter()
+            self.adaptation.train_step()
+            self.step_seconds = (self.step_seconds + [time.perf_counter() - started])[-50:]
+            if self._evaluation_due():
+                if self.frames_changed:
+                    self._use_frames()
+                self._evaluate()
+            self._status("adapting")
+
+    def _enough(self) -> bool:
+        held = sum(is_held for is_held, _ in self.frames.values())
+        return held >= 1 and len(self.frames) - held >= MIN_FRAMES - 1
+
+    def _evaluation_due(self) -> bool:
+        return self.adaptation.step > 0 and self.adaptation.step % self.settings.evaluate_every == 0
+
+    def _receive(self, *, block: bool) -> bool:
+        """Take every waiting message (waiting up to 1 s for one when ``block``); False: stop."""
+        while True:
+            if os.getppid() != self.parent:  # the node is gone: nobody serves what this would learn
+                return False
+            try:
+                message = self.inbox.get(timeout=1.0) if block else self.inbox.get_nowait()
+            except queue.Empty:
+                return True
+            block = False
+            if message[0] == "stop":
+                return False
+            _, slot, held, left, right = message
+            labels = teacher_labels(left, right, self.teacher)
+            self.frames.pop(slot, None)
+            if np.isfinite(labels).mean() < MIN_LABELLED_FRACTION:
+                self.unlabelled += 1
+            else:
+                self.frames[slot] = (held, StereoSample(name=f"slot_{slot}", left=left, right=right, disparity=labels))
+            self.frames_changed = True
+
+    def _use_frames(self) -> None:
+        """Rebuild the training and held-back sets from the kept frames; measure the start and the
+        served weights on the new held-back frames (the comparison is always on the same frames)."""
+        def files(held: bool) -> list[SampleFile]:
+            return [SampleFile(sample.name, functools.partial(copy.copy, sample))
+                    for slot, (is_held, sample) in sorted(self.frames.items()) if is_held == held]
+        held_set = BenchmarkDataset(files(True))
+        size = next(iter(self.frames.values()))[1].left.shape[:2]
+        self.adaptation.use_frames(BenchmarkDataset(files(False), cache=True),
+                                   [held_set[index] for index in range(len(held_set))], size=size)
+        self.frames_changed = False
+        current = _cpu_copy(self.adaptation.model.state_dict())
+        for name, state in (("start", self.start_state), ("served", self.served_state)):
+            self.adaptation.model.load_state_dict(state)
+            self.figures[name] = self.adaptation.evaluate()
+        self.adaptation.model.load_state_dict(current)
+        if self.figures["now"] is None:
+            self.figures["now"] = self.figures["served"]
+
+    def _evaluate(self) -> None:
+        figures = self.adaptation.evaluate()
+        self.figures["now"] = figures
+        self.adaptation.history = (self.adaptation.history + [{"step": self.adaptation.step, **figures}])[-200:]
+        served = self.figures["served"]["teacher_epe_px"]
+        if not np.isfinite(figures["teacher_epe_px"]):  # diverged: back to the weights being served
+            self.adaptation.model.load_state_dict(self.served_state)
+            self.adaptation.optimizer = torch.optim.AdamW(self.adaptation.model.parameters(), lr=self.settings.lr)
+            self.adaptation.restores += 1
+        elif figures["teacher_epe_px"] <= (1.0 - MIN_GAIN) * served:
+            state = _cpu_copy(self.adaptation.model.state_dict())
+            self.handed_back += 1
+            report = {**self._report(), "held_back_before": self.figures["served"], "held_back_after": figures}
+            self.outbox.put(("weights", {name: tensor.numpy() for name, tensor in state.items()}, report))
+            self.served_state, self.figures["served"] = state, figures
+            self._last_status = 0.0  # say so at once
+
+    def _report(self) -> dict[str, Any]:
+        held = sum(is_held for is_held, _ in self.frames.values())
+        epe = {name: (figures or {}).get("teacher_epe_px") for name, figures in self.figures.items()}
+        return {"steps": self.adaptation.step, "frames_adapted_on": len(self.frames) - held, "frames_held_back": held,
+                "frames_unlabelled": self.unlabelled, "skipped_steps": self.adaptation.skipped_steps,
+                "restores": self.adaptation.restores, "handed_back": self.handed_back,
+                "minutes": round((time.monotonic() - self.started) / 60, 2), "device": str(self.device),
+                "precision": self.precision, "threads": self.settings.threads, "crop": self.adaptation.crop,
+                "step_ms_median": round(statistics.median(self.step_seconds) * 1e3, 1) if self.step_seconds else None,
+                "start_teacher_epe_px": epe["start"], "served_teacher_epe_px": epe["served"],
+                "teacher_epe_px": epe["now"]}
+
+    def _status(self, state: str) -> None:
+        now = time.monotonic()
+        if now - self._last_status >= STATUS_PERIOD_S:
+            self._last_status = now
+            self.outbox.put(("status", {"worker": state, **self._report()}))
+
+
+def _cpu_copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {name: tensor.detach().to("cpu", copy=True) for name, tensor in state.items()}
+
+
+@dataclasses.dataclass
+class HandedBack:
+    """Weights the worker found better than the served ones: state (name -> array), report (its figures)."""
+
+    state: dict[str, np.ndarray]
+    report: dict[str, Any]
+
+
+class AdaptationSupervisor:
+    """The node's side: the reservoir, the worker process and its restarts, and the state a status shows.
+
+    settings_for(): the WorkerSettings of a worker started now (the served weights' path changes
+    with every switch). poll() returns what the worker handed back since the last call; call it
+    from one thread. Nothing here blocks for long except stop() (up to STOP_TIMEOUT_S)."""
+
+    def __init__(self, settings_for: Callable[[], WorkerSettings], *, capacity: int, input_scale: float = 1.0,
+                 max_restarts: int = MAX_RESTARTS) -> None:
+        self.settings_for, self.max_restarts = settings_for, max_restarts
+        self.reservoir = FrameReservoir(capacity)
+        self.input_scale = input_scale
+        self.context = multiprocessing.get_context("spawn")
+        self.process = None
+        self.inbox = self.outbox = None
+        self.restarts, self.failure, self.worker_state = 0, "", {}
+        # offer() runs on the node's inference thread, poll() and status() on its executor thread
+        self.lock = threading.RLock()
+
+    # --- the worker process ---
+    def start(self) -> None:
+        with self.lock:
+            self._start()
+
+    def _start(self) -> None:
+        self.inbox, self.outbox = self.context.Queue(), self.context.Queue()
+        for handle in (self.inbox, self.outbox):
+            handle.cancel_join_thread()  # a dead worker must never make the node hang at exit
+        self.process = self.context.Process(target=worker_main, args=(self.settings_for(), self.inbox, self.outbox),
+                                            name="stereonet_adapt_worker", daemon=True)
+        self.process.start()
+        for frame in self.reservoir.frames.values():
+            self._send(frame)
+
+    def stop(self) -> None:
+        """Stop the worker (it is killed if it has not ended within STOP_TIMEOUT_S)."""
+        process, self.process = self.process, None
+        if process is None:
+            return
+        if process.is_alive():
+            self.inbox.put(("stop",))
+            process.join(STOP_TIMEOUT_S)
+            if process.is_alive():
+                process.kill()
+                process.join(STOP_TIMEOUT_S)
+
+    @property
+    def running(self) -> bool:
+        return self.process is not None
+
+    @property
+    def pid(self) -> int | None:
+        return self.process.pid if self.process is not None else None
+
+    def poll(self) -> tuple[list[HandedBack], str]:
+        """(weights handed back since the last call, oldest first; a message when the worker died
+        since the last call, else ""). A dead worker is restarted up to max_restarts times."""
+        with self.lock:
+            return self._poll()
+
+    def _poll(self) -> tuple[list[HandedBack], str]:
+        handed: list[HandedBack] = []
+        if self.process is None:
+            return handed, ""
+        while True:
+            try:
+                message = self.outbox.get_nowait()
+            except queue.Empty:
+                break
+            except Exception as error:  # a worker killed mid-message leaves a torn pickle
+                self.failure = f"unreadable message from the worker ({type(error).__name__}: {error})"
+                break
+            if message[0] == "status":
+                self.worker_state = message[1]
+            elif message[0] == "weights":
+                handed.append(HandedBack(state=message[1], report=message[2]))
+                self.worker_state = {**self.worker_state, **{key: value for key, value in message[2].items()
+                                                             if not key.startswith("held_back_")}}
+            elif message[0] == "failed":
+                self.failure = message[1]
+        if self.process.exitcode is None:
+            return handed, ""
+        code = self.process.exitcode
+        how = (f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit code {code}")
+        reason = f"the adaptation worker (pid {self.process.pid}) ended: {how}" + (
+            f" ({self.failure})" if self.failure else "")
+        self.process = None
+        if self.restarts < self.max_restarts:
+            self.restarts += 1
+            self.failure, self.worker_state = "", {}
+            self._start()
+            return handed, f"{reason}; restarted ({self.restarts} of {self.max_restarts})"
+        self.failure = reason
+        return handed, f"{reason}; not restarted ({self.max_restarts} restarts used): adaptation stopped"
+
+    # --- frames ---
+    def offer(self, left: np.ndarray, right: np.ndarray, *, color_order: str) -> bool:
+        """Consider a decoded pair for the reservoir; True when it was kept (and sent to the worker)."""
+        with self.lock:
+            kept = self.reservoir.offer(left, right, color_order=color_order, input_scale=self.input_scale)
+            if kept is not None and self.process is not None:
+                self._send(kept)
+            return kept is not None
+
+    def _send(self, frame: KeptFrame) -> None:
+        self.inbox.put(("frame", frame.slot, frame.held, frame.left, frame.right))
+
+    def status(self) -> dict[str, Any]:
+        """The state in words (collecting, adapting, failed) with the reservoir's and worker's figures."""
+        with self.lock:
+            return self._status()
+
+    def _status(self) -> dict[str, Any]:
+        worker = dict(self.worker_state)
+        frames = len(self.reservoir.frames)
+        if self.process is None:
+            state = "failed" if self.failure else "stopped"
+        elif worker.get("worker") == "adapting":
+            state = "adapting"
+        else:
+            state = "collecting"
+        return {"state": state, "frames": frames, "capacity": self.reservoir.capacity,
+                "held_back": self.reservoir.held_count, "needed": MIN_FRAMES, "offered": self.reservoir.offered,
+                "too_alike": self.reservoir.too_alike, "restarts": self.restarts, "failure": self.failure,
+                "worker_pid": self.pid, **{key: value for key, value in worker.items() if key != "worker"}}

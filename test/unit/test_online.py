@@ -1,0 +1,173 @@
+"""Online adaptation's ROS-free parts: the frame reservoir, the worker's loop (in this process, fed
+through plain queues), the worker precision, adapt_output's path and the writability check."""
+
+from __future__ import annotations
+
+import pathlib
+import queue
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from ros_helpers import CONSTANT_D, write_constant_checkpoint
+
+from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+from stereonet_ros.pipeline import parameters
+from stereonet_ros.pipeline.health import ERROR, OK, WARN, HealthMonitor
+from stereonet_ros.training import online
+from stereonet_ros.training.online import MIN_GAIN, FrameReservoir, OnlineWorker, WorkerSettings
+
+
+def noise(seed: int, shape=(48, 64, 3), dtype=np.uint8) -> np.ndarray:
+    """A view of its own: random pixels of one seed (thumbnails of two seeds differ by ~1.1)."""
+    info = np.iinfo(dtype)
+    return np.random.default_rng(seed).integers(0, info.max, shape, dtype=dtype, endpoint=True)
+
+
+def test_a_view_too_alike_a_kept_one_is_skipped_and_distinct_views_are_kept():
+    reservoir = FrameReservoir(8)
+    first = noise(0)
+    assert reservoir.offer(first, first) is not None
+    # the same view with sensor noise and a brighter exposure: one view, not kept twice
+    noisy = np.clip(first.astype(int) + np.random.default_rng(1).normal(0, 4, first.shape), 0, 255).astype(np.uint8)
+    assert reservoir.offer(noisy, noisy) is None
+    assert reservoir.offer((first * 0.8).astype(np.uint8), first) is None
+    assert reservoir.too_alike == 2 and len(reservoir.frames) == 1
+    assert reservoir.offer(noise(2), noise(3)) is not None and len(reservoir.frames) == 2
+
+
+def test_one_slot_in_four_is_held_back_and_a_view_is_never_in_both_roles():
+    reservoir = FrameReservoir(12)
+    kept = [reservoir.offer(noise(seed), noise(seed + 1000)) for seed in range(12)]
+    assert [frame.slot for frame in kept] == list(range(12))
+    assert [frame.slot for frame in kept if frame.held] == [2, 6, 10]
+    assert reservoir.held_count == 3
+    # a held-back view offered again is too alike itself: it cannot also enter a training slot
+    assert reservoir.offer(kept[2].left, kept[2].right) is None
+
+
+def test_the_reservoir_stays_bounded_and_spread_over_the_whole_run():
+    reservoir = FrameReservoir(8, seed=0)
+    arrivals = {}
+    for seed in range(200):
+        frame = reservoir.offer(noise(seed), noise(seed))
+        if frame is not None:
+            arrivals[frame.slot] = seed
+    assert len(reservoir.frames) == 8 and reservoir.views_seen == 200
+    kept = sorted(arrivals.values())
+    assert kept[-1] >= 100, f"only early views kept: {kept}"  # reservoir sampling: late views get in too
+    assert reservoir.held_count == 2
+
+
+def test_frames_are_kept_as_the_network_sees_them():
+    reservoir = FrameReservoir(4)
+    bgr = noise(5, (40, 60, 3))
+    frame = reservoir.offer(bgr, bgr, color_order="bgr", input_scale=0.5)
+    assert frame.left.shape == (20, 30, 3) and frame.left.dtype == np.uint8
+    small = reservoir.offer(noise(6, (40, 60), np.uint16), noise(7, (40, 60), np.uint16))
+    assert small.left.shape == (40, 60, 3) and small.left.dtype == np.uint8
+    np.testing.assert_array_equal(small.left[..., 0], small.left[..., 2])  # grey repeated
+    expected = cv2.resize(bgr, (30, 20), interpolation=cv2.INTER_AREA)[..., ::-1]
+    np.testing.assert_array_equal(frame.left, expected)  # BGR reordered to RGB after the same area resize
+
+
+def test_too_small_a_reservoir_is_refused():
+    with pytest.raises(ValueError, match="at least 4"):
+        FrameReservoir(3)
+
+
+def test_worker_precision_is_bf16_only_where_the_cpu_has_it(monkeypatch):
+    monkeypatch.setattr(online, "native_bf16_cpu", lambda: False)
+    assert online.training_precision("auto", torch.device("cpu")) == "fp32"
+    monkeypatch.setattr(online, "native_bf16_cpu", lambda: True)
+    assert online.training_precision("auto", torch.device("cpu")) == "bf16"
+    assert online.training_precision("fp32", torch.device("cpu")) == "fp32"
+
+
+def scene(seed: int):
+    pair = generate_pair(seed, SceneConfig(height=64, width=96, max_disparity=24))
+    return pair.left, pair.right
+
+
+def test_the_worker_waits_for_frames_then_hands_back_only_better_weights(tmp_path):
+    """The worker's loop in this process: with too few frames it waits (and says so); fed frames,
+    every weights it hands back beat the served ones by MIN_GAIN on the same held-back frames;
+    its labels are one per slot, so replacing slots keeps them bounded."""
+    checkpoint = write_constant_checkpoint(tmp_path / "constant.pt")
+    inbox, outbox = queue.Queue(), queue.Queue()
+    worker = OnlineWorker(WorkerSettings(weights=str(checkpoint), max_disparity=CONSTANT_D, evaluate_every=4),
+                          inbox, outbox, device=torch.device("cpu"))
+    thread = threading.Thread(target=worker.run, daemon=True)
+    thread.start()
+    left, right = scene(0)
+    inbox.put(("frame", 0, False, left, right))
+    status = _next(outbox, "status", timeout=30)
+    assert status["worker"] == "waiting" and status["frames_adapted_on"] == 1
+    for slot in range(1, 10):  # slots 0..4 only: later frames replace earlier ones
+        left, right = scene(slot)
+        inbox.put(("frame", slot % 5, slot % 5 == 2, left, right))
+    handed = [_next(outbox, "weights", timeout=120) for _ in range(2)]
+    inbox.put(("stop",))
+    thread.join(timeout=60)
+    assert not thread.is_alive()
+    for state, report in handed:
+        assert report["held_back_after"]["teacher_epe_px"] <= (1 - MIN_GAIN) * report["held_back_before"][
+            "teacher_epe_px"]
+        assert set(state) == set(worker.adaptation.model.state_dict())
+    assert len(worker.frames) <= 5 and sorted(worker.frames) == [0, 1, 2, 3, 4]
+
+
+def _next(outbox: queue.Queue, kind: str, *, timeout: float):
+    """The next message of ``kind`` (others are skipped): its payload."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            message = outbox.get(timeout=max(0.01, deadline - time.monotonic()))
+        except queue.Empty:
+            break
+        if message[0] == kind:
+            return message[1] if kind == "status" else message[1:]
+        assert message[0] != "failed", message
+    raise AssertionError(f"no {kind} message in {timeout} s")
+
+
+def test_default_adapt_output_is_per_node_and_variant_under_ros_home(tmp_path):
+    path = parameters.default_adapt_output("/robot/stereo/stereonet_node", "k3_multi",
+                                           environ={"ROS_HOME": str(tmp_path)})
+    assert path == tmp_path / "stereonet_ros" / "robot_stereo_stereonet_node_k3_multi.pt"
+    home = parameters.default_adapt_output("/stereonet_node", "k4_single", environ={})
+    assert home == pathlib.Path.home() / ".ros" / "stereonet_ros" / "stereonet_node_k4_single.pt"
+    values = {"adapt_output": "", "k": 4, "refinement_levels": 1}
+    assert parameters.adapt_output_path(values, "/stereonet_node").name == "stereonet_node_k4_single.pt"
+
+
+def test_unwritable_adapt_output_is_told_with_the_reason(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert "cannot write" in parameters.unwritable_reason(blocker / "adapted.pt")
+    assert "is a folder" in parameters.unwritable_reason(tmp_path)
+    fresh = tmp_path / "new" / "folder" / "adapted.pt"
+    assert parameters.unwritable_reason(fresh) == "" and fresh.parent.is_dir() and not fresh.exists()
+    assert list(fresh.parent.iterdir()) == [], "the probe left a file behind"
+
+
+def test_adapt_parameters_are_node_only():
+    node_only = {spec.name for spec in parameters.PARAMETERS if spec.node_only}
+    assert {"adapt", "adapt_output", "adapt_frames", "adapt_threads", "adapt_precision", "qos_depth"} <= node_only
+    assert parameters.NODE_ONLY_PARAMETERS == tuple(spec.name for spec in parameters.PARAMETERS if spec.node_only)
+
+
+def test_a_standing_fault_is_an_error_until_cleared():
+    health = HealthMonitor(window_s=1.0)
+    health.error("adaptation_output", "adapt refused at start: cannot write /x")
+    report = health.report()
+    assert report.level == ERROR and "adapt refused" in report.message
+    health.warn("adaptation", "worker ended")
+    assert health.report().level == ERROR
+    health.clear("adaptation_output")
+    assert health.report().level == WARN
+    health.clear("adaptation")
+    assert health.report().level == OK
