@@ -440,6 +440,11 @@ class StereoNetNode(Node):
         self.get_logger().info(f"adaptation on: collecting up to {p['adapt_frames']} frames, worker pid "
                                f"{self.adaptation.pid} ({p['adapt_threads']} thread(s), precision "
                                f"{p['adapt_precision']}); adapted weights go to {self.adapt_output}")
+        if self.predictor.device.type == "cpu" and not p["inference_threads"]:
+            self.get_logger().info(
+                f"inference uses every core (inference_threads: 0, {torch.get_num_threads()} threads); the worker runs "
+                "at a lower priority on what inference leaves: where the model is busier than the camera allows, "
+                "set inference_threads to leave it a core (e.g. inference_threads: 1, adapt_threads: 1 on 2 cores)")
 
     def _stop_adaptation(self, why: str) -> None:
         """Stop the worker (off the caller's thread: it may take a step's time) and drop what it
@@ -619,6 +624,8 @@ class StereoNetNode(Node):
             try:
                 self._process(frame, queued_at)
             except Exception as error:  # never let one frame kill the worker
+                if not self.context.ok():  # SIGINT/SIGTERM shut the context down mid-frame: a clean stop
+                    return
                 self._error(f"unexpected:{type(error).__name__}", f"frame {frame.stamp_ns} failed: {error!r}",
                             frame_failed=True)
 

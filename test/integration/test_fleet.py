@@ -231,6 +231,8 @@ def test_a_finished_record_is_honoured_only_for_the_same_input_and_settings(tmp_
     fleet._write_record(job, report, fleet.fingerprint(job, settings))
     assert fleet.finished_report(job, settings).resumed
     assert fleet.finished_report(job, fleet.run_settings({**params, "status_period": 1.0})) is not None  # node-only
+    adapting = {**params, "adapt": True, "adapt_output": "/elsewhere/adapted.pt", "adapt_threads": 2}
+    assert fleet.finished_report(job, fleet.run_settings(adapting)) is not None  # node-only too
     assert fleet.finished_report(job, fleet.run_settings({**params, "input_scale": 0.5})) is None
     assert fleet.finished_report(job, {**settings, "weights_sha256": "0" * 64}) is None
     data = next(job.input.glob("*.mcap"))

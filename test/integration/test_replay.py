@@ -109,8 +109,11 @@ def test_replay_writes_depth_in_millimetres_when_the_yaml_asks(tmp_path, pairs, 
     metres_out, millimetres_out, params = tmp_path / "m", tmp_path / "mm", tmp_path / "p.yaml"
     bag = make_bag(tmp_path / "in", pairs, frames=2)
     assert run_replay(bag, metres_out, "--weights", weights) == 0
-    params.write_text(f"/**:\n  ros__parameters:\n    depth_encoding: 16UC1\n    weights: {weights}\n")
+    # The node's online-adaptation parameters ride along: the replay reads and ignores them.
+    params.write_text(f"/**:\n  ros__parameters:\n    depth_encoding: 16UC1\n    weights: {weights}\n"
+                      f"    adapt: true\n    adapt_output: {tmp_path / 'never.pt'}\n    adapt_frames: 8\n")
     assert run_replay(bag, millimetres_out, "--params-file", params) == 0
+    assert not (tmp_path / "never.pt").exists()
     metres, millimetres = read_bag(metres_out)["/stereo/depth/image"], read_bag(millimetres_out)["/stereo/depth/image"]
     assert len(millimetres) == len(metres) == 2
     for (_, in_metres, _), (_, in_millimetres, _) in zip(metres, millimetres):

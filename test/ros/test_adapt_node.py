@@ -95,6 +95,10 @@ def test_adaptation_switches_to_better_weights_writes_them_and_a_restarted_node_
         assert block["online"] and block["node"] == "/stereonet_node" and block["started_from"] == str(checkpoint)
         assert block["after"]["teacher_epe_px"] <= (1 - MIN_GAIN) * block["before"]["teacher_epe_px"]
         assert "adapted online" in written.metadata["data"]
+        summary = lambda: [value.value for entry in watcher.diagnostics for value in entry.values  # noqa: E731
+                           if value.key == "adaptation"]
+        assert wait_until(lambda: any(text.startswith("adapting: ") and "switch(es), last" in text
+                                      for text in summary()), timeout=10), summary()[-3:]
 
         # adapt off: the worker stops, the adapted weights keep serving (and equal the file's)
         assert rig.node.set_parameters([Parameter("adapt", value=False)])[0].successful
