@@ -190,6 +190,7 @@ class StereoNetNode(Node):
         self._adapt_pending, self._adapt_generation, self._adapt_started_from = None, 0, ""
         self._adapt_switched_at, self._adapt_switches, self._adapt_last_switch = -math.inf, 0, None
         self._adapt_error, self._last_offer = "", -math.inf
+        self._adapt_lock, self._adapted_switching = threading.Lock(), False
         if self.params["adapt"]:
             self._adapt_at_start()
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -335,7 +336,8 @@ class StereoNetNode(Node):
             check_consistency(candidate)
             if model_change:
                 if self._switching.locked():
-                    raise ValueError("a model switch is still in progress; set the parameters again when it is done")
+                    what = "a switch to adapted weights" if self._adapted_switching else "a model switch"
+                    raise ValueError(f"{what} is still in progress; set the parameters again when it is done")
                 check_model_parameters(candidate)
         except (ValueError, CheckpointError) as error:
             return SetParametersResult(successful=False, reason=str(error))
@@ -366,20 +368,29 @@ class StereoNetNode(Node):
         if wanted and not was_on:
             if any(candidate[name] != self.params[name] for name in MODEL_PARAMETERS):
                 return "refused: set adapt on its own, once the model change is done"
+            if self._switching.locked() or self._pending_switch is not None:
+                return "refused: a model switch is in progress; set adapt again when it is done"
             reason = unwritable_reason(adapt_output_path(candidate, self.get_fully_qualified_name()))
             return f"refused: adapt cannot be switched on: {reason} (adapt_output)" if reason else "start"
         return ""
 
     def _after_set_parameters(self, parameters) -> None:
+        if getattr(self._own_change, "active", False):  # the node's own values: nothing was left pending by them
+            return
         adapt_change, self._pending_adapt = self._pending_adapt, ""
-        if adapt_change == "start":
-            self._start_adaptation()
-        elif adapt_change.startswith("stop: "):
-            why = adapt_change.removeprefix("stop: ")
-            self._stop_adaptation(why)
-            if self.params["adapt"]:  # stopped by another change: the parameter says so too
-                threading.Thread(target=self._set_own_parameters, args=({"adapt": False},), daemon=True,
-                                 name="stereonet_adapt_off").start()
+        try:
+            if adapt_change == "start":
+                self._start_adaptation()
+            elif adapt_change.startswith("stop: "):
+                self._stop_adaptation(adapt_change.removeprefix("stop: "))
+        except Exception as error:  # e.g. the worker process cannot be spawned: adapt stays off, said why
+            self._adapt_error = f"adaptation failed to start or stop: {type(error).__name__}: {error}"
+            self._error("adaptation", self._adapt_error)
+            self.adaptation = None
+        if adapt_change and self.params["adapt"] and self.adaptation is None:
+            # stopped by another change, or failed to start: the parameter says so too
+            threading.Thread(target=self._set_own_parameters, args=({"adapt": False},), daemon=True,
+                             name="stereonet_adapt_off").start()
         pending, self._pending_switch = self._pending_switch, None
         if pending is not None:
             threading.Thread(target=self._switch_model, args=pending, daemon=True,
@@ -449,8 +460,9 @@ class StereoNetNode(Node):
     def _stop_adaptation(self, why: str) -> None:
         """Stop the worker (off the caller's thread: it may take a step's time) and drop what it
         offered; the weights being served stay."""
-        supervisor, self.adaptation = self.adaptation, None
-        self._adapt_pending, self._adapt_generation = None, self._adapt_generation + 1
+        with self._adapt_lock:  # a switch in flight either lands before this or not at all
+            supervisor, self.adaptation = self.adaptation, None
+            self._adapt_pending, self._adapt_generation = None, self._adapt_generation + 1
         self.health.clear("adaptation")
         if supervisor is not None:
             threading.Thread(target=supervisor.stop, daemon=True, name="stereonet_adapt_stop").start()
@@ -463,17 +475,29 @@ class StereoNetNode(Node):
             return
         handed, died = supervisor.poll()
         if died:
+            # The new worker starts from the weights being served: what the dead one offered and was
+            # not switched in yet is judged against those, not against its own offer, so it goes.
+            self._drop_pending()
             self.get_logger().warning(f"{died}; serving on with the last good weights")
             self.health.warn("adaptation", f"{died}; serving on with the last good weights")
         elif supervisor.running and supervisor.status()["state"] == "adapting":
             self.health.clear("adaptation")
-        if handed:
-            self._adapt_pending = handed[-1]  # each is better than the one before on the held-back frames
+        if handed:  # each is better than the one before on the held-back frames: the newest wins
+            for superseded in handed[:-1]:
+                superseded.path.unlink(missing_ok=True)
+            self._drop_pending()
+            self._adapt_pending = handed[-1]
         due = time.monotonic() - self._adapt_switched_at >= self.params["adapt_switch_period"]
         if self._adapt_pending is not None and due and self._switching.acquire(blocking=False):
             pending, self._adapt_pending = self._adapt_pending, None
+            self._adapted_switching = True
             threading.Thread(target=self._switch_to_adapted, args=(pending, self._adapt_generation), daemon=True,
                              name="stereonet_adapt_switch").start()
+
+    def _drop_pending(self) -> None:
+        if self._adapt_pending is not None:
+            self._adapt_pending.path.unlink(missing_ok=True)
+        self._adapt_pending = None
 
     def _switch_to_adapted(self, handed: HandedBack, generation: int) -> None:
         """Build a predictor with the worker's weights (compiled for the camera's size) while the
@@ -482,7 +506,7 @@ class StereoNetNode(Node):
         try:
             p, served = self.params, self.predictor
             model = StereoNet(dataclasses.replace(served.config, max_disparity=p["max_disparity"]))
-            model.load_state_dict({name: torch.from_numpy(array) for name, array in handed.state.items()})
+            model.load_state_dict(handed.state())
             metadata = self._adapted_metadata(handed.report)
             predictor = StereoPredictor(model.eval(), device=p["device"], precision=p["precision"],
                                         compile_model=p["compile"],
@@ -490,10 +514,11 @@ class StereoNetNode(Node):
             if self._last_input is not None:
                 shape, dtype, order = self._last_input
                 predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
-            if generation != self._adapt_generation:  # adaptation was stopped meanwhile: serve what was asked
-                return
-            save_checkpoint(self.adapt_output, model, metadata=metadata)
-            self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
+            with self._adapt_lock:
+                if generation != self._adapt_generation:  # adaptation was stopped meanwhile: serve what was asked
+                    return
+                save_checkpoint(self.adapt_output, model, metadata=metadata)
+                self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
             self.speed = SpeedNote.of(predictor)
             self.weights_source = "adapted online"
             self._adapt_switched_at, self._adapt_switches = time.monotonic(), self._adapt_switches + 1
@@ -506,9 +531,12 @@ class StereoNetNode(Node):
                 f"{self._adapt_last_switch['held_back_before']:.3f} -> {self._adapt_last_switch['held_back_after']:.3f}"
                 f" px on {handed.report['frames_held_back']} frame(s); wrote {self.adapt_output}")
         except Exception as error:  # the old weights keep serving
-            self._error("adaptation_switch", f"switch to adapted weights failed, keeping "
-                        f"{self.predictor.metadata.get('path')}: {type(error).__name__}: {error}")
+            if generation == self._adapt_generation:  # else: stopped meanwhile, its files already gone
+                self._error("adaptation_switch", f"switch to adapted weights failed, keeping "
+                            f"{self.predictor.metadata.get('path')}: {type(error).__name__}: {error}")
         finally:
+            handed.path.unlink(missing_ok=True)
+            self._adapted_switching = False
             self._switching.release()
 
     def _adapted_metadata(self, report: dict[str, Any]) -> dict[str, Any]:
@@ -639,7 +667,6 @@ class StereoNetNode(Node):
             self._error(skipped.kind, f"{', '.join(topics)}: {skipped}", frame_failed=True)
             return
         self._warn_if_not_rectified()
-        self._offer_to_adaptation(prepared)
         # Disparity is still published without usable calibration; the status says why depth is not.
         self.stats.depth_missing = prepared.calibration_error or ""
         if prepared.calibration_error:
@@ -649,6 +676,7 @@ class StereoNetNode(Node):
         if not any(wanted.values()):
             self.stats.skipped_no_subscriber += 1
             self.health.record("unwatched")
+            self._offer_to_adaptation(prepared)
             return
         decode_s = time.perf_counter() - started
         self._note_input(prepared)
@@ -674,10 +702,11 @@ class StereoNetNode(Node):
         first_frames = self.speed.record(inference_s)
         if first_frames:
             self.get_logger().info(first_frames)
+        self._offer_to_adaptation(prepared)  # after publishing: the frame's latency is not the adaptation's
 
     def _offer_to_adaptation(self, prepared) -> None:
         """While adapting, at most one frame per ADAPT_OFFER_PERIOD_S is considered for the
-        reservoir (a thumbnail; the frame is copied only when kept)."""
+        reservoir (a thumbnail; the frame is resized and copied only when kept)."""
         supervisor = self.adaptation
         now = time.monotonic()
         if supervisor is None or now - self._last_offer < ADAPT_OFFER_PERIOD_S:

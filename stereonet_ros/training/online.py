@@ -20,14 +20,18 @@ run-time switch and writes them.
 
 from __future__ import annotations
 
+import collections
 import copy
 import dataclasses
 import functools
 import multiprocessing
 import os
+import pathlib
 import queue
+import shutil
 import signal
 import statistics
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -57,14 +61,12 @@ STOP_TIMEOUT_S = 10.0
 
 
 def training_precision(precision: str, device: torch.device) -> str:
-    """The worker's precision: ``auto`` = bf16 on CPUs with native bf16 and on CUDA devices that
-    have it, else fp32 (independent of the inference precision: fp16 autocast without a gradient
-    scaler underflows, and emulated bf16 is slower than fp32)."""
+    """The worker's precision: ``auto`` = bf16 on CPUs with native bf16, else fp32 (on CUDA too:
+    independent of the inference precision, since fp16 autocast without a gradient scaler
+    underflows; emulated bf16 is slower than fp32)."""
     if precision != "auto":
         return precision
-    if device.type == "cuda":
-        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-    return "bf16" if native_bf16_cpu() else "fp32"
+    return "bf16" if device.type == "cpu" and native_bf16_cpu() else "fp32"
 
 
 def view_thumbnail(image: np.ndarray) -> np.ndarray:
@@ -103,6 +105,8 @@ class FrameReservoir:
             raise ValueError(f"the reservoir needs room for at least {MIN_FRAMES} frames, got {capacity}")
         self.capacity, self.hold_out_every = capacity, hold_out_every
         self.frames: dict[int, KeptFrame] = {}
+        # thumbnails of views that left training slots: such a view may not come back held back
+        self.evicted_training: collections.deque = collections.deque(maxlen=4 * capacity)
         self.offered = self.too_alike = self.views_seen = 0
         self.rng = np.random.default_rng(seed)
 
@@ -129,9 +133,17 @@ class FrameReservoir:
             slot = int(self.rng.integers(self.views_seen))
             if slot >= self.capacity:
                 return None
-        left, right = (rgb_view(as_uint8(view), color_order) for view in scaled_views([left, right], input_scale))
-        kept = KeptFrame(slot=slot, held=self.is_held(slot), left=np.ascontiguousarray(left),
-                         right=np.ascontiguousarray(right), thumbnail=thumbnail)
+        if self.is_held(slot) and any(float(np.abs(thumbnail - old).mean()) < MIN_VIEW_DIFFERENCE
+                                      for old in self.evicted_training):
+            self.too_alike += 1  # trained on before: it would flatter the held-back figure
+            return None
+        replaced = self.frames.get(slot)
+        if replaced is not None and not replaced.held:
+            self.evicted_training.append(replaced.thumbnail)
+        # copies: the decoded views may be a message's buffer
+        left, right = (np.array(rgb_view(as_uint8(view), color_order), order="C", copy=True)
+                       for view in scaled_views([left, right], input_scale))
+        kept = KeptFrame(slot=slot, held=self.is_held(slot), left=left, right=right, thumbnail=thumbnail)
         self.frames[slot] = kept
         return kept
 
@@ -149,6 +161,7 @@ class WorkerSettings:
     threads: int = 1
     nice: int = WORKER_NICE
     evaluate_every: int = AdaptationSettings.evaluate_every
+    handoff_dir: str = ""  # where handed-back weights are written (the supervisor's folder)
     crop: tuple[int, int] = AdaptationSettings.crop
     lr: float = AdaptationSettings.lr
     seed: int = 0
@@ -157,11 +170,13 @@ class WorkerSettings:
 def worker_main(settings: WorkerSettings, inbox, outbox) -> None:
     """The worker process's entry point: adapt until told to stop (or the node is gone)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C in the node's terminal is the node's to handle
+    outbox.cancel_join_thread()  # never wait at exit for a node that no longer reads
     try:
         device = resolve_device(settings.device)
-        if device.type == "cpu":
-            os.nice(settings.nice)
+        os.nice(settings.nice)  # the teacher (SGBM) and the data run on the CPU whatever the device
         torch.set_num_threads(settings.threads)
+        torch.set_num_interop_threads(1)
+        cv2.setNumThreads(settings.threads)
         OnlineWorker(settings, inbox, outbox, device=device).run()
     except BaseException as error:
         outbox.put(("failed", f"{type(error).__name__}: {error}"))
@@ -170,7 +185,9 @@ def worker_main(settings: WorkerSettings, inbox, outbox) -> None:
 
 class OnlineWorker:
     """The worker's loop (module docstring); messages in: ("frame", slot, held, left, right),
-    ("stop",); out: ("status", dict), ("weights", {name: array}, report dict), ("failed", reason)."""
+    ("stop",); out: ("status", dict), ("weights", path, report dict), ("failed", reason). Weights
+    go through a file in ``settings.handoff_dir`` (written atomically): every message out stays far
+    below a pipe's atomic write, so a worker killed mid-message never leaves the node a torn one."""
 
     def __init__(self, settings: WorkerSettings, inbox, outbox, *, device: torch.device) -> None:
         self.settings, self.inbox, self.outbox, self.device = settings, inbox, outbox, device
@@ -267,7 +284,12 @@ class OnlineWorker:
             state = _cpu_copy(self.adaptation.model.state_dict())
             self.handed_back += 1
             report = {**self._report(), "held_back_before": self.figures["served"], "held_back_after": figures}
-            self.outbox.put(("weights", {name: tensor.numpy() for name, tensor in state.items()}, report))
+            folder = pathlib.Path(self.settings.handoff_dir or tempfile.gettempdir())
+            path = folder / f"handed_{os.getpid()}_{self.handed_back}.pt"
+            temporary = path.with_name(path.name + ".tmp")
+            torch.save(state, temporary)
+            os.replace(temporary, path)
+            self.outbox.put(("weights", str(path), report))
             self.served_state, self.figures["served"] = state, figures
             self._last_status = 0.0  # say so at once
 
@@ -296,10 +318,14 @@ def _cpu_copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 @dataclasses.dataclass
 class HandedBack:
-    """Weights the worker found better than the served ones: state (name -> array), report (its figures)."""
+    """Weights the worker found better than the served ones: path (a state dict, written
+    atomically, read with weights_only), report (its figures)."""
 
-    state: dict[str, np.ndarray]
+    path: pathlib.Path
     report: dict[str, Any]
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return torch.load(self.path, map_location="cpu", weights_only=True)
 
 
 class AdaptationSupervisor:
@@ -307,7 +333,9 @@ class AdaptationSupervisor:
 
     settings_for(): the WorkerSettings of a worker started now (the served weights' path changes
     with every switch). poll() returns what the worker handed back since the last call; call it
-    from one thread. Nothing here blocks for long except stop() (up to STOP_TIMEOUT_S)."""
+    from one thread. Nothing here blocks for long except stop() (up to STOP_TIMEOUT_S): the
+    worker's messages are small and whole (weights go through files in ``handoff_dir``, removed
+    by stop())."""
 
     def __init__(self, settings_for: Callable[[], WorkerSettings], *, capacity: int, input_scale: float = 1.0,
                  max_restarts: int = MAX_RESTARTS) -> None:
@@ -318,6 +346,7 @@ class AdaptationSupervisor:
         self.process = None
         self.inbox = self.outbox = None
         self.restarts, self.failure, self.worker_state = 0, "", {}
+        self.handoff_dir = pathlib.Path(tempfile.mkdtemp(prefix="stereonet_adapt_"))
         # offer() runs on the node's inference thread, poll() and status() on its executor thread
         self.lock = threading.RLock()
 
@@ -330,23 +359,32 @@ class AdaptationSupervisor:
         self.inbox, self.outbox = self.context.Queue(), self.context.Queue()
         for handle in (self.inbox, self.outbox):
             handle.cancel_join_thread()  # a dead worker must never make the node hang at exit
-        self.process = self.context.Process(target=worker_main, args=(self.settings_for(), self.inbox, self.outbox),
+        settings = dataclasses.replace(self.settings_for(), handoff_dir=str(self.handoff_dir))
+        self.process = self.context.Process(target=worker_main, args=(settings, self.inbox, self.outbox),
                                             name="stereonet_adapt_worker", daemon=True)
         self.process.start()
         for frame in self.reservoir.frames.values():
             self._send(frame)
 
     def stop(self) -> None:
-        """Stop the worker (it is killed if it has not ended within STOP_TIMEOUT_S)."""
-        process, self.process = self.process, None
-        if process is None:
-            return
-        if process.is_alive():
+        """Stop the worker (it is killed if it has not ended within STOP_TIMEOUT_S), close its
+        queues and remove the handed-back files."""
+        with self.lock:
+            process, self.process = self.process, None
+        if process is not None and process.is_alive():
             self.inbox.put(("stop",))
             process.join(STOP_TIMEOUT_S)
             if process.is_alive():
                 process.kill()
                 process.join(STOP_TIMEOUT_S)
+        self._close_queues()
+        shutil.rmtree(self.handoff_dir, ignore_errors=True)
+
+    def _close_queues(self) -> None:
+        for handle in (self.inbox, self.outbox):
+            if handle is not None:
+                handle.close()
+        self.inbox = self.outbox = None
 
     @property
     def running(self) -> bool:
@@ -377,7 +415,7 @@ class AdaptationSupervisor:
             if message[0] == "status":
                 self.worker_state = message[1]
             elif message[0] == "weights":
-                handed.append(HandedBack(state=message[1], report=message[2]))
+                handed.append(HandedBack(path=pathlib.Path(message[1]), report=message[2]))
                 self.worker_state = {**self.worker_state, **{key: value for key, value in message[2].items()
                                                              if not key.startswith("held_back_")}}
             elif message[0] == "failed":
@@ -389,6 +427,7 @@ class AdaptationSupervisor:
         reason = f"the adaptation worker (pid {self.process.pid}) ended: {how}" + (
             f" ({self.failure})" if self.failure else "")
         self.process = None
+        self._close_queues()
         if self.restarts < self.max_restarts:
             self.restarts += 1
             self.failure, self.worker_state = "", {}

@@ -62,6 +62,27 @@ def test_the_reservoir_stays_bounded_and_spread_over_the_whole_run():
     assert reservoir.held_count == 2
 
 
+class ChosenSlots:
+    """Stands in for the reservoir's generator: the replacement slots a test wants, in order."""
+
+    def __init__(self, *slots: int) -> None:
+        self.slots = list(slots)
+
+    def integers(self, high: int) -> int:
+        return self.slots.pop(0)
+
+
+def test_a_view_evicted_from_training_cannot_come_back_held_back():
+    reservoir = FrameReservoir(4)
+    for seed in range(4):
+        reservoir.offer(noise(seed), noise(seed))
+    reservoir.rng = ChosenSlots(0, 2, 2)
+    trained = reservoir.frames[0]
+    assert reservoir.offer(noise(10), noise(10)).slot == 0  # slot 0's view leaves training
+    assert reservoir.offer(trained.left, trained.right) is None  # and would come back into held-back slot 2
+    assert reservoir.frames[2].held and reservoir.offer(noise(11), noise(11)).slot == 2  # a new view may
+
+
 def test_frames_are_kept_as_the_network_sees_them():
     reservoir = FrameReservoir(4)
     bgr = noise(5, (40, 60, 3))
@@ -98,8 +119,8 @@ def test_the_worker_waits_for_frames_then_hands_back_only_better_weights(tmp_pat
     its labels are one per slot, so replacing slots keeps them bounded."""
     checkpoint = write_constant_checkpoint(tmp_path / "constant.pt")
     inbox, outbox = queue.Queue(), queue.Queue()
-    worker = OnlineWorker(WorkerSettings(weights=str(checkpoint), max_disparity=CONSTANT_D, evaluate_every=4),
-                          inbox, outbox, device=torch.device("cpu"))
+    worker = OnlineWorker(WorkerSettings(weights=str(checkpoint), max_disparity=CONSTANT_D, evaluate_every=4,
+                                         handoff_dir=str(tmp_path)), inbox, outbox, device=torch.device("cpu"))
     thread = threading.Thread(target=worker.run, daemon=True)
     thread.start()
     left, right = scene(0)
@@ -113,10 +134,11 @@ def test_the_worker_waits_for_frames_then_hands_back_only_better_weights(tmp_pat
     inbox.put(("stop",))
     thread.join(timeout=60)
     assert not thread.is_alive()
-    for state, report in handed:
+    for path, report in handed:
         assert report["held_back_after"]["teacher_epe_px"] <= (1 - MIN_GAIN) * report["held_back_before"][
             "teacher_epe_px"]
-        assert set(state) == set(worker.adaptation.model.state_dict())
+        state = torch.load(path, weights_only=True)  # weights go through a file: the messages stay small
+        assert pathlib.Path(path).parent == tmp_path and set(state) == set(worker.adaptation.model.state_dict())
     assert len(worker.frames) <= 5 and sorted(worker.frames) == [0, 1, 2, 3, 4]
 
 
