@@ -840,7 +840,9 @@ class StereoNetNode(Node):
             self._running = False
             self._mailbox_lock.notify_all()
         self._worker.join(timeout=10.0)
-        supervisor, self.adaptation = self.adaptation, None
+        with self._adapt_lock:  # a switch still in flight lands before this or not at all
+            supervisor, self.adaptation = self.adaptation, None
+            self._adapt_generation += 1
         if supervisor is not None:
             supervisor.stop()
 
