@@ -131,7 +131,7 @@ PARAMETERS = (
     ParameterSpec("adapt_threads", 1, "CPU threads of the adaptation worker (it runs at a lower priority than "
                   "inference)", integer_range=(1, 64), node_only=True),
     ParameterSpec("adapt_precision", "auto", "the adaptation worker's training precision: auto = bf16 on CPUs with "
-                  "native bf16 and on CUDA with bf16, else fp32 (independent of precision)",
+                  "native bf16, else fp32 (independent of precision)",
                   choices=("auto", "fp32", "bf16"), node_only=True),
     ParameterSpec("adapt_evaluate_every", 50, "adaptation steps between evaluations on the held-back frames (each may "
                   "hand better weights back)", integer_range=(1, 100000), node_only=True),

@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import array
 import contextlib
-import dataclasses
 import json
 import math
 import os
@@ -41,8 +40,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, Poi
 from std_msgs.msg import String
 from stereo_msgs.msg import DisparityImage
 
-from stereonet_ros.core.checkpoint import CheckpointError, save_checkpoint
-from stereonet_ros.core.model import StereoNet
+from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.health import HealthMonitor, SpeedNote
@@ -69,6 +67,7 @@ from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier
 from stereonet_ros.pipeline.resources import fastdds_profile
 from stereonet_ros.pipeline.sync import SequenceGaps, StampGaps, StereoSynchronizer
 from stereonet_ros.ros.qos import InputSubscription
+from stereonet_ros.training.adapt import TEACHER_DESCRIPTION
 from stereonet_ros.training.online import AdaptationSupervisor, HandedBack, WorkerSettings
 
 ERROR_THROTTLE_S = 2.0
@@ -405,9 +404,7 @@ class StereoNetNode(Node):
                             and not {"k", "refinement_levels", "weights"} & set(previous))
             predictor = predictor_from_params({**candidate, "weights": self.predictor.metadata["path"]}
                                               if keep_adapted else candidate)
-            if self._last_input is not None:
-                shape, dtype, order = self._last_input
-                predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
+            self._warm_up(predictor)
             self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
             if not keep_adapted:
                 self.weights_source = "weights" if candidate["weights"] else "shipped"
@@ -460,13 +457,19 @@ class StereoNetNode(Node):
     def _stop_adaptation(self, why: str) -> None:
         """Stop the worker (off the caller's thread: it may take a step's time) and drop what it
         offered; the weights being served stay."""
-        with self._adapt_lock:  # a switch in flight either lands before this or not at all
-            supervisor, self.adaptation = self.adaptation, None
-            self._adapt_pending, self._adapt_generation = None, self._adapt_generation + 1
+        supervisor = self._detach_adaptation()
+        self._drop_pending()
         self.health.clear("adaptation")
         if supervisor is not None:
             threading.Thread(target=supervisor.stop, daemon=True, name="stereonet_adapt_stop").start()
             self.get_logger().info(f"adaptation off ({why}); serving {self.predictor.metadata.get('path')}")
+
+    def _detach_adaptation(self) -> AdaptationSupervisor | None:
+        """Take the supervisor away; a switch in flight lands before this or not at all."""
+        with self._adapt_lock:
+            supervisor, self.adaptation = self.adaptation, None
+            self._adapt_generation += 1
+        return supervisor
 
     def _poll_adaptation(self) -> None:
         """Executor timer: the worker's news; a switch to better weights when one is due."""
@@ -504,16 +507,13 @@ class StereoNetNode(Node):
         old one serves, write them to adapt_output (atomically), then swap them in between frames.
         Holds self._switching (acquired by the caller)."""
         try:
-            p, served = self.params, self.predictor
-            model = StereoNet(dataclasses.replace(served.config, max_disparity=p["max_disparity"]))
-            model.load_state_dict(handed.state())
+            p, config = self.params, self.predictor.config
+            model = load_checkpoint(handed.path, expected={"k": config.k, "refinement_levels": config.refinement_levels}
+                                    ).build_model(max_disparity=p["max_disparity"])
             metadata = self._adapted_metadata(handed.report)
-            predictor = StereoPredictor(model.eval(), device=p["device"], precision=p["precision"],
-                                        compile_model=p["compile"],
+            predictor = StereoPredictor(model, device=p["device"], precision=p["precision"], compile_model=p["compile"],
                                         metadata={**metadata, "path": str(self.adapt_output)})
-            if self._last_input is not None:
-                shape, dtype, order = self._last_input
-                predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
+            self._warm_up(predictor)
             with self._adapt_lock:
                 if generation != self._adapt_generation:  # adaptation was stopped meanwhile: serve what was asked
                     return
@@ -522,7 +522,7 @@ class StereoNetNode(Node):
             self.speed = SpeedNote.of(predictor)
             self.weights_source = "adapted online"
             self._adapt_switched_at, self._adapt_switches = time.monotonic(), self._adapt_switches + 1
-            self._adapt_last_switch = {"time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            self._adapt_last_switch = {"time": metadata["adaptation"]["switched_at"],
                                        "step": handed.report["steps"],
                                        "held_back_before": handed.report["held_back_before"]["teacher_epe_px"],
                                        "held_back_after": handed.report["held_back_after"]["teacher_epe_px"]}
@@ -539,6 +539,12 @@ class StereoNetNode(Node):
             self._adapted_switching = False
             self._switching.release()
 
+    def _warm_up(self, predictor: StereoPredictor) -> None:
+        """Run (and so compile) a new predictor once at the camera's last size, before it serves."""
+        if self._last_input is not None:
+            shape, dtype, order = self._last_input
+            predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
+
     def _adapted_metadata(self, report: dict[str, Any]) -> dict[str, Any]:
         """The served checkpoint's metadata with an ``adaptation`` block like stereonet_adapt's."""
         served = {key: value for key, value in self.predictor.metadata.items()
@@ -554,7 +560,7 @@ class StereoNetNode(Node):
                     "skipped_steps": report["skipped_steps"], "restores": report["restores"],
                     "before": report["held_back_before"], "after": report["held_back_after"],
                     "start_teacher_epe_px": report["start_teacher_epe_px"],
-                    "teacher": "OpenCV SGBM's confident pixels (uniqueness 15, left-right check 1 px)",
+                    "teacher": TEACHER_DESCRIPTION,
                     "switched_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}}
 
     def adaptation_status(self) -> dict[str, Any]:
@@ -840,9 +846,7 @@ class StereoNetNode(Node):
             self._running = False
             self._mailbox_lock.notify_all()
         self._worker.join(timeout=10.0)
-        with self._adapt_lock:  # a switch still in flight lands before this or not at all
-            supervisor, self.adaptation = self.adaptation, None
-            self._adapt_generation += 1
+        supervisor = self._detach_adaptation()
         if supervisor is not None:
             supervisor.stop()
 

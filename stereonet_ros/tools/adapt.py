@@ -38,6 +38,7 @@ from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
 from stereonet_ros.pipeline.rectify import Rectifier
 from stereonet_ros.training.adapt import (
+    TEACHER_DESCRIPTION,
     Adaptation,
     AdaptationError,
     AdaptationSettings,
@@ -129,7 +130,7 @@ def adapt(args: argparse.Namespace) -> int:
         "steps": result.steps, "best_step": result.best_step, "stopped": result.stopped, "device": str(device),
         "skipped_steps": result.skipped_steps, "restores": result.restores,
         "precision": str(adaptation.dtype or "fp32"), "before": result.before, "after": result.after,
-        "teacher": "OpenCV SGBM's confident pixels (uniqueness 15, left-right check 1 px)", "damaged_input": damage}
+        "teacher": TEACHER_DESCRIPTION, "damaged_input": damage}
     metadata["data"] = f"{metadata.get('data', '')}; adapted to {args.input.name} (no ground truth)".lstrip("; ")
     save_checkpoint(output, adaptation.model, metadata=metadata)
     _print_result(result, output)

@@ -36,6 +36,8 @@ from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teach
 from stereonet_ros.training.train import autocast_context, pad_batch, random_crop, set_training_mode
 
 STATE_FORMAT = "stereonet_ros.adapt_state"
+# What an adapted checkpoint's metadata says taught it (the teacher's settings, data/teacher.py).
+TEACHER_DESCRIPTION = "OpenCV SGBM's confident pixels (uniqueness 15, left-right check 1 px)"
 MIN_FRAMES = 4
 MAX_GRADIENT_NORM = 10.0
 
@@ -217,7 +219,7 @@ class Adaptation:
                     self.history.append({"step": self.step, **figures})
                     since_best = 0 if self._keep_if_best(figures) else since_best + 1
                     if not np.isfinite(figures["teacher_epe_px"]):  # diverged anyway: back to the best weights
-                        self._restore_best()
+                        self.restore(self.best_state)
                     self._save_state(self.elapsed_s + time.monotonic() - started)
                 on_progress(self.step, figures)
                 if since_best >= settings.patience:
@@ -244,8 +246,10 @@ class Adaptation:
         self.best_state = copy.deepcopy(self.model.state_dict())
         return True
 
-    def _restore_best(self) -> None:
-        self.model.load_state_dict(self.best_state)
+    def restore(self, state: dict[str, torch.Tensor]) -> None:
+        """Back to ``state`` (weights that evaluated finite) with a fresh optimiser: after a
+        non-finite evaluation the moments are as suspect as the weights."""
+        self.model.load_state_dict(state)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.settings.lr)
         self.restores += 1
 

@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 import torch
 
-from stereonet_ros.core.checkpoint import load_checkpoint
+from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from stereonet_ros.core.predictor import native_bf16_cpu, resolve_device, scaled_views
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
 from stereonet_ros.data.teacher import TeacherSettings, teacher_labels
@@ -186,8 +186,9 @@ def worker_main(settings: WorkerSettings, inbox, outbox) -> None:
 class OnlineWorker:
     """The worker's loop (module docstring); messages in: ("frame", slot, held, left, right),
     ("stop",); out: ("status", dict), ("weights", path, report dict), ("failed", reason). Weights
-    go through a file in ``settings.handoff_dir`` (written atomically): every message out stays far
-    below a pipe's atomic write, so a worker killed mid-message never leaves the node a torn one."""
+    go through a checkpoint in ``settings.handoff_dir`` (the checkpoint writer's, atomic): every
+    message out stays far below a pipe's atomic write, so a worker killed mid-message never leaves
+    the node a torn one."""
 
     def __init__(self, settings: WorkerSettings, inbox, outbox, *, device: torch.device) -> None:
         self.settings, self.inbox, self.outbox, self.device = settings, inbox, outbox, device
@@ -205,7 +206,8 @@ class OnlineWorker:
         self.frames_changed = False
         self.unlabelled = 0  # frames skipped: the teacher kept too few of their pixels
         self.figures: dict[str, dict | None] = {"start": None, "served": None, "now": None}
-        self.handed_back, self.started, self.step_seconds = 0, time.monotonic(), []
+        self.handed_back, self.started = 0, time.monotonic()
+        self.step_seconds: collections.deque = collections.deque(maxlen=50)
         self._last_status = 0.0
 
     def run(self) -> None:
@@ -217,7 +219,7 @@ class OnlineWorker:
                 self._use_frames()
             started = time.perf_counter()
             self.adaptation.train_step()
-            self.step_seconds = (self.step_seconds + [time.perf_counter() - started])[-50:]
+            self.step_seconds.append(time.perf_counter() - started)
             if self._evaluation_due():
                 if self.frames_changed:
                     self._use_frames()
@@ -274,23 +276,16 @@ class OnlineWorker:
     def _evaluate(self) -> None:
         figures = self.adaptation.evaluate()
         self.figures["now"] = figures
-        self.adaptation.history = (self.adaptation.history + [{"step": self.adaptation.step, **figures}])[-200:]
         served = self.figures["served"]["teacher_epe_px"]
         if not np.isfinite(figures["teacher_epe_px"]):  # diverged: back to the weights being served
-            self.adaptation.model.load_state_dict(self.served_state)
-            self.adaptation.optimizer = torch.optim.AdamW(self.adaptation.model.parameters(), lr=self.settings.lr)
-            self.adaptation.restores += 1
+            self.adaptation.restore(self.served_state)
         elif figures["teacher_epe_px"] <= (1.0 - MIN_GAIN) * served:
-            state = _cpu_copy(self.adaptation.model.state_dict())
             self.handed_back += 1
             report = {**self._report(), "held_back_before": self.figures["served"], "held_back_after": figures}
             folder = pathlib.Path(self.settings.handoff_dir or tempfile.gettempdir())
-            path = folder / f"handed_{os.getpid()}_{self.handed_back}.pt"
-            temporary = path.with_name(path.name + ".tmp")
-            torch.save(state, temporary)
-            os.replace(temporary, path)
+            path = save_checkpoint(folder / f"handed_{os.getpid()}_{self.handed_back}.pt", self.adaptation.model)
             self.outbox.put(("weights", str(path), report))
-            self.served_state, self.figures["served"] = state, figures
+            self.served_state, self.figures["served"] = _cpu_copy(self.adaptation.model.state_dict()), figures
             self._last_status = 0.0  # say so at once
 
     def _report(self) -> dict[str, Any]:
@@ -318,14 +313,11 @@ def _cpu_copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 @dataclasses.dataclass
 class HandedBack:
-    """Weights the worker found better than the served ones: path (a state dict, written
-    atomically, read with weights_only), report (its figures)."""
+    """Weights the worker found better than the served ones: path (a checkpoint, for
+    load_checkpoint), report (its figures)."""
 
     path: pathlib.Path
     report: dict[str, Any]
-
-    def state(self) -> dict[str, torch.Tensor]:
-        return torch.load(self.path, map_location="cpu", weights_only=True)
 
 
 class AdaptationSupervisor:

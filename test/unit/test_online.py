@@ -14,6 +14,7 @@ import pytest
 import torch
 from ros_helpers import CONSTANT_D, write_constant_checkpoint
 
+from stereonet_ros.core.checkpoint import load_checkpoint
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 from stereonet_ros.pipeline import parameters
 from stereonet_ros.pipeline.health import ERROR, OK, WARN, HealthMonitor
@@ -137,7 +138,7 @@ def test_the_worker_waits_for_frames_then_hands_back_only_better_weights(tmp_pat
     for path, report in handed:
         assert report["held_back_after"]["teacher_epe_px"] <= (1 - MIN_GAIN) * report["held_back_before"][
             "teacher_epe_px"]
-        state = torch.load(path, weights_only=True)  # weights go through a file: the messages stay small
+        state = load_checkpoint(path).state_dict  # weights go through a file: the messages stay small
         assert pathlib.Path(path).parent == tmp_path and set(state) == set(worker.adaptation.model.state_dict())
     assert len(worker.frames) <= 5 and sorted(worker.frames) == [0, 1, 2, 3, 4]
 
