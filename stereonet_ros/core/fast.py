@@ -47,14 +47,22 @@ def prepare_for_inference(model: StereoNet, *, device: torch.device, dtype: torc
     if dtype is not None:
         fast = fast.to(dtype)
     if channels_last:
-        for module in fast.modules():
-            if isinstance(module, nn.Conv2d):
-                module.to(memory_format=torch.channels_last)
-            elif isinstance(module, nn.Conv3d):
-                module.to(memory_format=torch.channels_last_3d)
+        to_channels_last(fast)
     if device.type == "cuda":
         torch.backends.cudnn.benchmark = True
     return fast
+
+
+def to_channels_last(model: nn.Module) -> nn.Module:
+    """Every convolution's weights in place as NHWC (2D) or NDHWC (3D, the cost filter): the
+    formats oneDNN and cuDNN prefer. ``Module.to(memory_format=...)`` alone would give the 3D
+    weights the 2D format."""
+    for module in model.modules():
+        if isinstance(module, nn.Conv2d):
+            module.to(memory_format=torch.channels_last)
+        elif isinstance(module, nn.Conv3d):
+            module.to(memory_format=torch.channels_last_3d)
+    return model
 
 
 def input_transform(batch: torch.Tensor, *, dtype: torch.dtype | None, channels_last: bool) -> torch.Tensor:

@@ -218,7 +218,16 @@ def pad_to_multiple(tensor: torch.Tensor, factor: int, *, value: float | None = 
     needs), so no pixel moves and disparities keep their meaning: edge replication for images
     (``value`` None), the constant ``value`` otherwise (NaN for ground truth: "unknown")."""
     height, width = tensor.shape[-2:]
-    padding = (0, (-width) % factor, 0, (-height) % factor)
+    return pad_to_size(tensor, (height + (-height) % factor, width + (-width) % factor), value=value)
+
+
+def pad_to_size(tensor: torch.Tensor, size: tuple[int, int], *, value: float | None = None) -> torch.Tensor:
+    """Pad (..., H, W) at the right and bottom to ``size`` (H', W') >= (H, W), as pad_to_multiple
+    does (edge replication for images, the constant ``value`` otherwise)."""
+    height, width = tensor.shape[-2:]
+    if size[0] < height or size[1] < width:
+        raise ValueError(f"cannot pad {width}x{height} to the smaller {size[1]}x{size[0]}")
+    padding = (0, size[1] - width, 0, size[0] - height)
     if not any(padding):
         return tensor
     if value is None:

@@ -30,6 +30,7 @@ COMMANDS = {
     "stereonet_eval": "stereonet_ros.training.evaluate:main",
     "stereonet_ship_weights": "stereonet_ros.training.ship:main",
     "stereonet_bench": "stereonet_ros.tools.bench:main",
+    "stereonet_train_bench": "stereonet_ros.tools.train_bench:main",
     "stereonet_export": "stereonet_ros.tools.export:main",
     "stereonet_dds_bench": "stereonet_ros.tools.dds_bench:main",
     "stereonet_fake_camera": "stereonet_ros.ros.fake_camera:main",

@@ -42,7 +42,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from stereonet_ros import __version__
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from stereonet_ros.core.loss import PAPER_LOSS_SCALE, hierarchical_loss, self_supervised_loss, valid_ground_truth
-from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple
+from stereonet_ros.core.fast import to_channels_last
+from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple, pad_to_size
 from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, swap_and_flip
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
@@ -81,7 +82,9 @@ def _model_and_schedule_arguments(parser) -> None:
     parser.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
     parser.add_argument("--lr-half-life", type=int, default=50_000, help="steps for the exponential decay to halve "
                                                                           "the learning rate")
-    parser.add_argument("--batch-size", type=int, default=1, help="pairs per step per process (paper: 1)")
+    parser.add_argument("--batch-size", type=int, default=1,
+                        help="pairs per step per process (paper: 1); each is cropped on its own and the batch padded "
+                             "to its largest pair, so real pairs of different sizes batch")
     parser.add_argument("--precision", choices=("auto", "fp32", "bf16", "fp16"), default="auto",
                         help="autocast with fp32 master weights; auto = fp16 on CUDA, bf16 on CPUs "
                              "with native bf16, else fp32")
@@ -153,6 +156,11 @@ def _data_arguments(parser) -> None:
 
 def _run_arguments(parser) -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--compile", action="store_true",
+                        help="torch.compile (inductor) the network's forward and backward passes; compiles again "
+                             "for each new input size (fixed with --crop) and when batch norm freezes")
+    parser.add_argument("--channels-last", choices=("auto", "on", "off"), default="auto",
+                        help="convolution weights and inputs as NHWC/NDHWC (auto: on CUDA only)")
     parser.add_argument("--checkpoint-every", type=int, default=500)
     parser.add_argument("--validate-every", type=int, default=500)
     parser.add_argument("--log-every", type=int, default=50, help="steps per CSV row (mean loss)")
@@ -342,6 +350,34 @@ def random_crop(batch: dict, crop: str, generator: torch.Generator) -> dict:
             for key, value in batch.items()}
 
 
+def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: int,
+                   generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+    """One step's network inputs from a loader's list of samples (each left, right (3, H, W),
+    disparity (1, H, W) px, optional disparity_right and labelled).
+
+    Each sample is cropped on its own (``crop`` "HxW" or "" for none; the same draws as one
+    sample alone), then followed by its swapped, mirrored view when ``both_views`` and it has a
+    right disparity; the views are padded to the largest among them, rounded up to ``factor``
+    (images by edge replication, ground truth with NaN, which the loss ignores). Returns left,
+    right (B', 3, H', W'), target (B', 1, H', W') and labelled (B',) bool.
+    """
+    views = []
+    for sample in samples:
+        if crop:
+            sample = random_crop(sample, crop, generator)
+        sample = {"labelled": torch.tensor(True), **sample}
+        views.append(sample)
+        if both_views and "disparity_right" in sample:
+            views.append(swap_and_flip(sample))
+    height = max(view["left"].shape[-2] for view in views)
+    width = max(view["left"].shape[-1] for view in views)
+    size = (height + (-height) % factor, width + (-width) % factor)
+    left, right, target = (torch.stack([pad_to_size(view[key], size, value=fill) for view in views])
+                           for key, fill in (("left", None), ("right", None), ("disparity", float("nan"))))
+    labelled = torch.stack([torch.as_tensor(view["labelled"], dtype=torch.bool).reshape(()) for view in views])
+    return left, right, target, labelled
+
+
 def pad_batch(left: torch.Tensor, right: torch.Tensor, target: torch.Tensor, factor: int):
     """Images padded by edge replication, ground truth with NaN (unknown: the loss ignores it)."""
     return (pad_to_multiple(left, factor), pad_to_multiple(right, factor),
@@ -508,8 +544,9 @@ class Trainer:
         self.model = StereoNet(self.config).to(runtime.device)
         if not args.resume:  # a resumed run's weights come from its state file
             self._initial_weights()
-        if runtime.device.type == "cuda":
-            self.model = self.model.to(memory_format=torch.channels_last)
+        self.channels_last = args.channels_last == "on" or (args.channels_last == "auto" and runtime.device.type == "cuda")
+        if self.channels_last:
+            to_channels_last(self.model)
         self.optimizer, self.scheduler = make_optimizer(args, self.model)
         self.average = None
         self.dtype = autocast_dtype(args, runtime.device)
@@ -522,6 +559,9 @@ class Trainer:
         if args.ema_decay and self.average is None:  # a new run, or a resumed one that starts averaging now
             self.average = _moving_average(self.model, args.ema_decay)
         self.network = torch.nn.parallel.DistributedDataParallel(self.model) if runtime.distributed else self.model
+        if args.compile:
+            # Not core.predictor.compile_network: its inductor freezing is process-wide and for inference.
+            self.network = torch.compile(self.network)
         self.dataset = make_dataset(args, self.config)
         self.validation = make_validation(args, self.dataset)
         args.out.mkdir(parents=True, exist_ok=True)
@@ -591,7 +631,9 @@ class Trainer:
         sampler = ResumableDistributedSampler(self.dataset, rank=runtime.rank, world=runtime.world, seed=args.seed,
                                               shuffle=not isinstance(self.dataset, (SyntheticStereo, MixedStereo)),
                                               start=self.step * args.batch_size)
+        # Samples stay a list (collate_fn=list): training_views crops and pads them, so sizes may differ.
         loader = DataLoader(self.dataset, batch_size=args.batch_size, sampler=sampler, num_workers=args.workers,
+                            collate_fn=list,
                             persistent_workers=args.workers > 0, prefetch_factor=4 if args.workers > 0 else None)
         if runtime.is_main:
             print(f"stereonet_train: {self.config.variant_name} ({sum(p.numel() for p in self.model.parameters())} "
@@ -616,28 +658,22 @@ class Trainer:
             _report_checksums(args.out, self.model, runtime)
         self.log.close()
 
-    def _network_inputs(self, batch: dict) -> tuple[torch.Tensor, ...]:
-        """left, right (B', 3, H, W), target (B', 1, H, W) and labelled (B',) bool on the device:
-        cropped, with the swapped mirrored pair where the source has both disparities, padded to 2^K."""
+    def _network_inputs(self, samples: list[dict]) -> tuple[torch.Tensor, ...]:
+        """training_views of the loader's samples, on the device (images NHWC with channels-last)."""
         args, device = self.args, self.runtime.device
-        if args.crop:
-            batch = random_crop(batch, args.crop, self.crop_generator)
-        if "labelled" not in batch:
-            batch = {**batch, "labelled": torch.ones(batch["left"].shape[0], dtype=torch.bool)}
-        parts = [batch] if args.no_both_views or "disparity_right" not in batch else [batch, swap_and_flip(batch)]
-        left, right, target, labelled = (torch.cat([p[key] for p in parts])
-                                         for key in ("left", "right", "disparity", "labelled"))
-        left, right, target = pad_batch(left, right, target, self.config.downsample_factor)
-        left, right, target, labelled = (t.to(device, non_blocking=True) for t in (left, right, target, labelled))
-        if device.type == "cuda":
+        views = training_views(samples, crop=args.crop, both_views=not args.no_both_views,
+                               factor=self.config.downsample_factor, generator=self.crop_generator)
+        left, right, target, labelled = (t.to(device, non_blocking=True) for t in views)
+        if self.channels_last:
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
         return left, right, target, labelled
 
-    def train_step(self, batch: dict) -> float:
-        """One optimisation step on a loader batch (both views where the source has both); returns the loss."""
+    def train_step(self, samples: list[dict]) -> float:
+        """One optimisation step on a loader's list of samples (both views where a sample has both);
+        returns the loss."""
         args, device = self.args, self.runtime.device
         set_training_mode(self.model, frozen_batchnorm=batchnorm_frozen_at(args, self.step))
-        left, right, target, labelled = self._network_inputs(batch)
+        left, right, target, labelled = self._network_inputs(samples)
         with autocast_context(device, self.dtype):
             output = self.network(left, right)
         loss = hierarchical_loss(output["disparities"], target, max_disparity=self.config.max_disparity,

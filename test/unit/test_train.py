@@ -1,4 +1,5 @@
-"""The trainer: loss falls, exact resume, two-process DDP with gloo, fine-tuning from a checkpoint."""
+"""The trainer: loss falls, exact resume, two-process DDP with gloo, fine-tuning from a checkpoint,
+batches of pairs of different sizes, torch.compile and channels-last against eager."""
 
 from __future__ import annotations
 
@@ -253,8 +254,7 @@ def test_self_supervised_term_trains_on_unlabelled_pairs(tmp_path):
     losses = [float(row["loss"]) for row in log_rows(out)]
     assert len(losses) == 6 and all(np.isfinite(losses)) and all(loss > 0 for loss in losses)
     # A step on an unlabelled pair alone: no ground truth, so its whole loss is the photometric term.
-    unlabelled_only = torch.utils.data.default_collate([{**open_dataset("unlabelled", tmp_path / "unlabelled")[0],
-                                                        "labelled": torch.tensor(False)}])
+    unlabelled_only = [{**open_dataset("unlabelled", tmp_path / "unlabelled")[0], "labelled": torch.tensor(False)}]
     for weight, positive in (("1.0", True), ("0", False)):
         args = train.build_parser().parse_args(["--out", str(tmp_path / "step"), "--data", "pairs_csv",
                                                 "--data-root", str(tmp_path), "--crop", "48x96",
@@ -307,3 +307,87 @@ def test_best_validated_weights_are_kept_beside_the_latest_and_survive_a_resume(
     assert load_checkpoint(out / "model.pt").metadata["iterations"] == 40
     latest, kept = load_checkpoint(out / "model.pt").state_dict, best.state_dict
     assert (best_step == 40) == all(torch.equal(latest[key], kept[key]) for key in latest)
+
+
+def _sample(seed: int, height: int, width: int, *, right: bool = True) -> dict:
+    pair = generate_pair(seed, SceneConfig(height=height, width=width, max_disparity=12.0))
+    sample = {"left": torch.from_numpy(pair.left.copy()).permute(2, 0, 1).float(),
+              "right": torch.from_numpy(pair.right.copy()).permute(2, 0, 1).float(),
+              "disparity": torch.from_numpy(pair.disparity_left.copy())[None]}
+    if right:
+        sample["disparity_right"] = torch.from_numpy(pair.disparity_right.copy())[None]
+    return sample
+
+
+def test_training_views_crop_each_sample_and_pad_pairs_of_different_sizes():
+    small, large = _sample(1, 40, 72, right=False), _sample(2, 56, 100)
+    left, right, target, labelled = train.training_views([small, large], crop="", both_views=True, factor=8,
+                                                          generator=torch.Generator().manual_seed(0))
+    # small, large, large's swapped mirrored view; padded to 56x100 rounded up to 8: 56x104
+    assert left.shape == right.shape == (3, 3, 56, 104) and target.shape == (3, 1, 56, 104)
+    assert labelled.tolist() == [True, True, True]
+    torch.testing.assert_close(left[0, :, :40, :72], small["left"], rtol=0, atol=0)
+    torch.testing.assert_close(left[0, :, 39, 72:], small["left"][:, 39, 71:72].expand(3, 32), rtol=0, atol=0)
+    assert torch.isnan(target[0, :, 40:]).all() and torch.isnan(target[0, :, :, 72:]).all()
+    assert torch.isfinite(target[0, :, :40, :72]).all()
+    torch.testing.assert_close(left[2, :, :, :100], large["right"].flip(-1), rtol=0, atol=0)
+    torch.testing.assert_close(target[2, :, :, :100], large["disparity_right"].flip(-1), rtol=0, atol=0)
+    # Crops: each sample its own window, drawn as random_crop draws it for that sample alone.
+    crops = train.training_views([large, {**small, "labelled": torch.tensor(False)}], crop="32x64",
+                                 both_views=False, factor=8, generator=torch.Generator().manual_seed(5))
+    assert crops[0].shape == (2, 3, 32, 64) and crops[3].tolist() == [True, False]
+    generator = torch.Generator().manual_seed(5)
+    for index, sample in enumerate((large, small)):
+        alone = train.random_crop(sample, "32x64", generator)
+        torch.testing.assert_close(crops[0][index], alone["left"], rtol=0, atol=0)
+        torch.testing.assert_close(crops[2][index], alone["disparity"], rtol=0, atol=0, equal_nan=True)
+
+
+def test_batches_of_real_pairs_of_different_sizes_train(tmp_path):
+    """--batch-size 2 on real pairs of two sizes without crops: each step's batch is padded."""
+    data = tmp_path / "train"
+    _write_pairs_csv(data)
+    big = data / "middlebury2006" / "ThirdSize" / "s1"
+    for name in ("view1.png", "view5.png", "disp1.png", "disp5.png"):  # one scene at 64x120 instead of 48x96
+        image = cv2.imread(str(big / name), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(big / name), cv2.resize(image, (120, 64), interpolation=cv2.INTER_NEAREST))
+    csv_path = data / "pairs.csv"
+    csv_path.write_text(csv_path.read_text().replace("s1/disp1.png,96,48", "s1/disp1.png,120,64"))
+    out = tmp_path / "run"
+    assert train.main(["--out", str(out), "--data", "pairs_csv", "--data-root", str(data), "--batch-size", "2",
+                       "--steps", "3", "--log-every", "1", "--validate-every", "1000", "--precision", "fp32",
+                       *TINY]) == 0
+    losses = [float(row["loss"]) for row in log_rows(out)]
+    assert len(losses) == 3 and all(np.isfinite(losses) & (np.array(losses) > 0))
+
+
+def test_compiled_step_has_the_eager_gradients(tmp_path):
+    """--compile (inductor, forward and backward) computes the gradients eager computes, and trains."""
+    samples = [_sample(3, 32, 64), _sample(4, 32, 64)]
+    gradients = []
+    for compiled in (False, True):
+        # batch norm frozen, as every fine-tune trains
+        args = train.parse_arguments(["--out", str(tmp_path / f"run{int(compiled)}"), "--precision", "fp32",
+                                      "--freeze-bn-after", "0", *TINY, *(["--compile"] if compiled else [])])
+        trainer = train.Trainer(args, train.setup_runtime())
+        assert isinstance(trainer.network, torch._dynamo.eval_frame.OptimizedModule) == compiled
+        loss = trainer.train_step(samples)
+        gradients.append((loss, torch.cat([p.grad.detach().flatten() for p in trainer.model.parameters()]).double()))
+    (eager_loss, eager), (compiled_loss, compiled) = gradients
+    assert compiled_loss == pytest.approx(eager_loss, rel=1e-4)
+    assert float(eager.norm()) > 0 and float((compiled - eager).norm() / eager.norm()) < 1e-3
+
+
+def test_channels_last_step_matches_the_contiguous_one(tmp_path):
+    samples = [_sample(5, 32, 64)]
+    results = []
+    for layout in ("off", "on"):
+        args = train.parse_arguments(["--out", str(tmp_path / layout), "--precision", "fp32", "--channels-last", layout,
+                                      "--freeze-bn-after", "-1", *TINY])
+        trainer = train.Trainer(args, train.setup_runtime())
+        convolutions = [m for m in trainer.model.modules() if isinstance(m, torch.nn.Conv3d)]
+        assert convolutions[0].weight.is_contiguous(memory_format=torch.channels_last_3d) == (layout == "on")
+        results.append((trainer.train_step(samples), [p.grad.detach().clone() for p in trainer.model.parameters()]))
+    assert results[1][0] == pytest.approx(results[0][0], rel=1e-4)
+    largest = max(float(g.abs().max()) for g in results[0][1])
+    assert max(float((a - b).abs().max()) for a, b in zip(results[0][1], results[1][1])) < 1e-3 * largest

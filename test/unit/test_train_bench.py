@@ -1,0 +1,29 @@
+"""stereonet_train_bench: the trainer's own step timed per option, FLOPs counted, ratios printed."""
+
+from __future__ import annotations
+
+import argparse
+import re
+
+import pytest
+
+from stereonet_ros.tools import train_bench
+
+
+def test_options_parse_into_what_the_trainer_is_asked():
+    option = train_bench.parse_option("threads2+batch4+channels-last+compile")
+    assert (option.threads, option.batch, option.channels_last, option.compile) == (2, 4, True, True)
+    assert train_bench.parse_option("threads1") == train_bench.StepOption(name="threads1")
+    for wrong in ("threads0", "batch", "fast"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            train_bench.parse_option(wrong)
+
+
+def test_table_has_a_row_per_option_and_flops_that_scale_with_the_batch(capsys):
+    assert train_bench.main(["--crop", "32x64", "--options", "threads1,threads1+batch2", "--warmup", "1",
+                             "--steps", "2", "--precision", "fp32", "--k", "3", "--refinement-levels", "1"]) == 0
+    out = capsys.readouterr().out
+    rows = [line for line in out.splitlines() if line.startswith("| threads1")]
+    assert len(rows) == 2 and "1.00x" in rows[0]
+    flops = {int(batch): float(giga) for batch, giga in re.findall(r"batch (\d+): ([\d.]+) G", out)}
+    assert set(flops) == {1, 2} and flops[2] == pytest.approx(2 * flops[1], rel=0.01) and flops[1] > 0
