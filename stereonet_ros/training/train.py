@@ -41,8 +41,8 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 
 from stereonet_ros import __version__
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
-from stereonet_ros.core.loss import PAPER_LOSS_SCALE, hierarchical_loss, self_supervised_loss, valid_ground_truth
 from stereonet_ros.core.fast import to_channels_last
+from stereonet_ros.core.loss import PAPER_LOSS_SCALE, hierarchical_loss, self_supervised_loss, valid_ground_truth
 from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple, pad_to_size
 from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, swap_and_flip
@@ -544,7 +544,8 @@ class Trainer:
         self.model = StereoNet(self.config).to(runtime.device)
         if not args.resume:  # a resumed run's weights come from its state file
             self._initial_weights()
-        self.channels_last = args.channels_last == "on" or (args.channels_last == "auto" and runtime.device.type == "cuda")
+        self.channels_last = args.channels_last == "on" or (args.channels_last == "auto"
+                                                            and runtime.device.type == "cuda")
         if self.channels_last:
             to_channels_last(self.model)
         self.optimizer, self.scheduler = make_optimizer(args, self.model)
