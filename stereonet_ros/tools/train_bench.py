@@ -125,7 +125,6 @@ def gradient_difference(option: StepOption, args, out: pathlib.Path, samples: li
 
 
 def measure(option: StepOption, args, out: pathlib.Path, samples: list[dict]) -> list[float]:
-    torch.set_num_threads(option.threads)
     trainer = trainer_for(option, args, out)
     for _ in range(args.warmup):
         trainer.train_step(samples)
@@ -152,14 +151,13 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="stereonet_train_bench_") as folder:
         out = pathlib.Path(folder)
         for index, option in enumerate(options):
+            torch.set_num_threads(option.threads)
             samples = step_samples(args, option.batch)
             if option.batch not in flops_by_batch:
-                torch.set_num_threads(option.threads)
                 eager = dataclasses.replace(option, compile=False)  # the same arithmetic, counted where it runs
                 flops_by_batch[option.batch] = step_flops(trainer_for(eager, args, out / "flops"), samples)
             check = ""
             if option.compile:
-                torch.set_num_threads(option.threads)
                 difference = gradient_difference(option, args, out, samples)
                 check = f"gradients vs eager: relative difference {difference:.1e}"
                 if not math.isfinite(difference) or difference > 1e-3:

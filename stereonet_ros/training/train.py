@@ -369,13 +369,11 @@ def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: 
         views.append(sample)
         if both_views and "disparity_right" in sample:
             views.append(swap_and_flip(sample))
-    height = max(view["left"].shape[-2] for view in views)
-    width = max(view["left"].shape[-1] for view in views)
-    size = (height + (-height) % factor, width + (-width) % factor)
+    size = (max(view["left"].shape[-2] for view in views), max(view["left"].shape[-1] for view in views))
     left, right, target = (torch.stack([pad_to_size(view[key], size, value=fill) for view in views])
                            for key, fill in (("left", None), ("right", None), ("disparity", float("nan"))))
-    labelled = torch.stack([torch.as_tensor(view["labelled"], dtype=torch.bool).reshape(()) for view in views])
-    return left, right, target, labelled
+    labelled = torch.tensor([bool(view["labelled"]) for view in views])
+    return (*pad_batch(left, right, target, factor), labelled)
 
 
 def pad_batch(left: torch.Tensor, right: torch.Tensor, target: torch.Tensor, factor: int):
