@@ -38,11 +38,13 @@ def valid_ground_truth(target, max_disparity: float):
 
 
 def hierarchical_loss(disparities: Sequence[torch.Tensor], target: torch.Tensor, *, max_disparity: float,
-                      valid: torch.Tensor | None = None, scale: float = PAPER_LOSS_SCALE) -> torch.Tensor:
+                      valid: torch.Tensor | None = None, scale: float = PAPER_LOSS_SCALE,
+                      weights: Sequence[float] | None = None) -> torch.Tensor:
     """Sum over levels of the mean robust loss against ground truth (paper eq. 4).
 
     scale: the robust function's c in pixels (paper: 2). Below about c the loss is nearly quadratic,
     so a smaller c keeps a near-constant pull on sub-c errors, the ones that decide bad-1 and bad-2.
+    weights: one per level, coarse first (default all 1: the paper's plain sum).
 
     disparities: per-level predictions (B, 1, h_l, w_l), each in pixels of its own resolution.
     target: (B, 1, H, W) ground-truth disparity in pixels at full resolution; non-finite values,
@@ -52,16 +54,27 @@ def hierarchical_loss(disparities: Sequence[torch.Tensor], target: torch.Tensor,
     """
     if target.dim() != 4 or target.shape[1] != 1:
         raise ValueError(f"target must be (B, 1, H, W), got {tuple(target.shape)}")
+    weights = level_weights(weights, len(disparities))
     mask = valid_ground_truth(target, max_disparity)
     if valid is not None:
         mask &= valid.bool()
     safe_target = torch.where(mask, target, torch.zeros_like(target))
     count = mask.sum().clamp(min=1)
     total = target.new_zeros(())
-    for prediction in disparities:
+    for weight, prediction in zip(weights, disparities):
         full = upsample_disparity(prediction.float(), tuple(target.shape[-2:]))
-        total = total + (robust_loss(full - safe_target, scale=scale) * mask).sum() / count
+        total = total + weight * (robust_loss(full - safe_target, scale=scale) * mask).sum() / count
     return total
+
+
+def level_weights(weights: Sequence[float] | None, levels: int) -> list[float]:
+    """Per-level loss weights, coarse first: ``weights`` checked against the number of levels, or all 1."""
+    if weights is None or len(weights) == 0:
+        return [1.0] * levels
+    if len(weights) != levels or any(w < 0 for w in weights):
+        raise ValueError(f"{len(weights)} level weights {list(weights)} for {levels} levels: give one non-negative "
+                         "weight per level (refinement levels + 1), coarse first")
+    return [float(w) for w in weights]
 
 
 def warp_right_to_left(right: torch.Tensor, disparity: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -126,4 +139,47 @@ def self_supervised_loss(disparities: Sequence[torch.Tensor], left: torch.Tensor
         smooth_y = ((normalised[..., 1:, :] - normalised[..., :-1, :]).abs() * torch.exp(-image_dy)).mean(dim=(1, 2, 3))
         smoothness = ((smooth_x + smooth_y) * weight.flatten()).sum() / weight.sum().clamp(min=1)
         total = total + photometric + smoothness_weight * smoothness
+    return total
+
+
+@torch.no_grad()
+def visible_in_right_view(disparity: torch.Tensor, *, tolerance_px: float = 0.5) -> torch.Tensor:
+    """Where a left disparity map says the pixel is seen by the right camera: (B, 1, H, W) px ->
+    (B, 1, H, W) bool.
+
+    A left pixel x matches x - d(x) in the right view; it is occluded there when a pixel to its
+    right lands left of that match or less than ``tolerance_px`` right of it (a nearer surface
+    covers it: on a visible surface the next column lands about 1 px further right, less only
+    where the disparity grows by more than 1 - tolerance px a column). This is what a left-right
+    consistency check finds at occlusions, read from the one disparity map the training step has
+    (a right map would cost a second forward pass). Matches outside the right view are not visible.
+    """
+    width = disparity.shape[-1]
+    columns = torch.arange(width, device=disparity.device, dtype=disparity.dtype)
+    match = columns - disparity
+    suffix_min = torch.flip(torch.cummin(torch.flip(match, dims=[-1]), dim=-1).values, dims=[-1])
+    right_of = torch.cat([suffix_min[..., 1:], torch.full_like(suffix_min[..., :1], float("inf"))], dim=-1)
+    return (right_of >= match + tolerance_px) & (match >= 0)
+
+
+def masked_photometric_loss(disparities: Sequence[torch.Tensor], left: torch.Tensor, right: torch.Tensor,
+                            where: torch.Tensor, *, ssim_weight: float = 0.85,
+                            weights: Sequence[float] | None = None) -> torch.Tensor:
+    """Photometric reconstruction on chosen pixels: per level (upsampled to full size), the SSIM +
+    L1 distance (Monodepth's 0.85 / 0.15) between the left view and the right view warped by the
+    disparity, averaged over the pixels of ``where`` whose match lies inside the right view; summed
+    over levels with ``weights`` (default all 1).
+
+    disparities: per-level (B, 1, h_l, w_l) px; left, right: (B, 3, H, W) in [-1, 1]; where:
+    (B, 1, H, W) bool (e.g. unlabelled by the teacher and visible_in_right_view). Returns a scalar;
+    zero (with a gradient) when no pixel is chosen.
+    """
+    left01, right01 = (left + 1) / 2, (right + 1) / 2
+    total = left.new_zeros(())
+    for weight, prediction in zip(level_weights(weights, len(disparities)), disparities):
+        full = upsample_disparity(prediction.float(), tuple(left.shape[-2:]))
+        warped, inside = warp_right_to_left(right01, full)
+        distance = ssim_weight * _ssim_distance(left01, warped) + (1 - ssim_weight) * (left01 - warped).abs()
+        mask = (where & inside).to(distance.dtype)
+        total = total + weight * (distance.mean(1, keepdim=True) * mask).sum() / mask.sum().clamp(min=1)
     return total

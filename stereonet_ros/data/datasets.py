@@ -6,6 +6,7 @@ Every sample is a dict of tensors:
   disparity_right: (1, H, W) the right view's, when the source has it (else absent);
   valid_noc: (1, H, W) bool, non-occluded pixels with ground truth, when known;
   labelled: () bool, from MixedStereo only: False for an unlabelled pair (self-supervised term);
+  teacher: () bool, from MixedStereo only: True for a pair labelled by the teacher;
   name: str.
 """
 
@@ -56,8 +57,9 @@ def swap_and_flip(batch: dict) -> dict:
     disparity' = flip(right disparity). Lets one pair train with both disparity maps (paper 3.4)."""
     flip = lambda t: torch.flip(t, dims=[-1])  # noqa: E731
     swapped = {"left": flip(batch["right"]), "right": flip(batch["left"]), "disparity": flip(batch["disparity_right"])}
-    if "labelled" in batch:
-        swapped["labelled"] = batch["labelled"]
+    for key in ("labelled", "teacher"):
+        if key in batch:
+            swapped[key] = batch[key]
     return swapped
 
 
@@ -93,14 +95,15 @@ class MixedStereo(Dataset):
     rest is mixed as above, exactly as without them. With ``teacher`` pairs (real pairs whose
     disparity is the teacher's labels, NaN where it kept none), a share ``teacher_fraction`` of
     what remains is drawn from them next, scaled, changed and later cropped exactly like a labelled
-    real pair (``labelled`` True: the same robust loss on the kept pixels).
+    real pair (``labelled`` True: the same robust loss on the kept pixels; ``teacher`` True), with
+    one photometric change for both views when ``teacher_same_change`` (for a photometric term).
     """
 
     def __init__(self, *, real: Dataset, synthetic: Dataset | None, real_fraction: float, seed: int = 0,
                  length: int = 10_000_000, scale_range: tuple[float, float] = (1.0, 1.0),
                  min_size: tuple[int, int] = (0, 0), unlabelled: Dataset | None = None,
                  unlabelled_fraction: float = 0.0, teacher: Dataset | None = None,
-                 teacher_fraction: float = 0.0) -> None:
+                 teacher_fraction: float = 0.0, teacher_same_change: bool = False) -> None:
         if not 0.0 < real_fraction <= 1.0 or (synthetic is None and real_fraction < 1.0):
             raise ValueError(f"real_fraction {real_fraction} must be in (0, 1], and 1 without synthetic data")
         if not 0.0 <= unlabelled_fraction < 1.0 or (unlabelled is None and unlabelled_fraction > 0.0):
@@ -110,7 +113,7 @@ class MixedStereo(Dataset):
         if not 0.0 <= teacher_fraction <= 1.0 or (teacher is None and teacher_fraction > 0.0):
             raise ValueError(f"teacher_fraction {teacher_fraction} must be in [0, 1], and 0 without teacher pairs")
         self.unlabelled, self.unlabelled_fraction = unlabelled, unlabelled_fraction
-        self.teacher, self.teacher_fraction = teacher, teacher_fraction
+        self.teacher, self.teacher_fraction, self.teacher_same_change = teacher, teacher_fraction, teacher_same_change
         self.seed, self.length, self.scale_range, self.min_size = seed, length, scale_range, min_size
         self.config = getattr(synthetic, "config", None)
 
@@ -125,7 +128,8 @@ class MixedStereo(Dataset):
             return {**self._rescaled_and_changed(sample, rng, same_change=True), "labelled": torch.tensor(False)}
         if self.teacher_fraction and rng.random() < self.teacher_fraction:
             sample = self.teacher[int(rng.integers(len(self.teacher)))]
-            return {**self._rescaled_and_changed(sample, rng), "labelled": torch.tensor(True)}
+            return {**self._rescaled_and_changed(sample, rng, same_change=self.teacher_same_change),
+                    "labelled": torch.tensor(True), "teacher": torch.tensor(True)}
         if rng.random() >= self.real_fraction:
             return {**self.synthetic[int(index)], "labelled": torch.tensor(True)}
         sample = self.real[int(rng.integers(len(self.real)))]

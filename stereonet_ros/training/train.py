@@ -42,12 +42,29 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Sampler
 from stereonet_ros import __version__
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from stereonet_ros.core.fast import to_channels_last
-from stereonet_ros.core.loss import PAPER_LOSS_SCALE, hierarchical_loss, self_supervised_loss, valid_ground_truth
-from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple, pad_to_size
+from stereonet_ros.core.loss import (
+    PAPER_LOSS_SCALE,
+    hierarchical_loss,
+    level_weights,
+    masked_photometric_loss,
+    self_supervised_loss,
+    valid_ground_truth,
+    visible_in_right_view,
+)
+from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple, pad_to_size, upsample_disparity
 from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, swap_and_flip
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
 from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teacher_labels, without_labelled_images
+from stereonet_ros.training.validation import (
+    SPLITS,
+    HeldOut,
+    ValidationSplitError,
+    describe,
+    resolve_split,
+    score,
+    validate_groups,
+)
 
 STATE_FORMAT = "stereonet_ros.train_state"
 VALIDATION_SEED = 10_000_000  # scenes no training seed reaches (training uses seed + index)
@@ -138,8 +155,20 @@ def _data_arguments(parser) -> None:
     parser.add_argument("--validation-pairs", default="", metavar="NAME,NAME,...",
                         help="hold the real pairs whose names contain one of these out of training and validate on "
                              "them (whole scenes: a name matches every size of a scene) instead of --validate-on")
+    parser.add_argument("--validation-split", choices=tuple(SPLITS), default=None,
+                        help="hold out of --data-root (../shared/data/train) pairs of each kind of scene "
+                             "(training/validation.py: Middlebury-like, driving, outdoor, indoor grey; labelled ones "
+                             "against ground truth, whole sequences against the teacher), kept out of every training "
+                             "source, each kind reported, best.pt chosen by the mean over the kinds")
     parser.add_argument("--loss-scale", type=float, default=PAPER_LOSS_SCALE, metavar="PIXELS",
                         help="the robust loss's c (paper: 2); smaller keeps more gradient on errors under c")
+    parser.add_argument("--level-weights", default="", metavar="W,W,...",
+                        help="weight of each level's loss, coarse first (one per level: refinement levels + 1; "
+                             "default all 1, the paper's plain sum)")
+    parser.add_argument("--photometric-weight", type=float, default=0.0,
+                        help="weight of a photometric term (SSIM + L1 of the right view warped into the left) on the "
+                             "teacher's pairs, over the pixels the teacher left unlabelled and the predicted "
+                             "disparity shows visible in the right view (0 = off)")
     parser.add_argument("--scale-range", default="1-1", metavar="MIN-MAX",
                         help="with --synthetic-fraction: real pairs resized by a log-uniform factor in this range")
     parser.add_argument("--synthetic-size", default="160x320", metavar="HxW", help="generated image size")
@@ -223,60 +252,74 @@ def setup_runtime() -> Runtime:
     return Runtime(rank=rank, world=world, device=device, distributed=world > 1)
 
 
-def make_dataset(args, config: StereoNetConfig) -> Dataset:
+def make_dataset(args, config: StereoNetConfig, held_out: HeldOut | None = None) -> Dataset:
+    """The training samples of --data; with ``held_out`` (--validation-split), none of its pairs."""
     if args.data == "synthetic":
-        height, width = (int(v) for v in args.synthetic_size.split("x"))
-        scene = SceneConfig(height=height, width=width,
-                            max_disparity=args.synthetic_max_disparity or 0.9 * config.max_disparity)
-        if args.synthetic_surfaces:
-            low, high = (int(v) for v in args.synthetic_surfaces.split("-"))
-            if not 0 <= low <= high:
-                raise TrainingError(f"--synthetic-surfaces {args.synthetic_surfaces}: expected MIN-MAX with "
-                                    "0 <= MIN <= MAX")
-            scene = dataclasses.replace(scene, min_surfaces=low, max_surfaces=high)
-        if args.synthetic_textures:
-            kinds = tuple(args.synthetic_textures.split(","))
-            unknown = set(kinds) - set(TEXTURE_KINDS)
-            if unknown:
-                raise TrainingError(f"--synthetic-textures: unknown kinds {sorted(unknown)}; known: "
-                                    f"{', '.join(TEXTURE_KINDS)}")
-            scene = dataclasses.replace(scene, texture_kinds=kinds)
-        return SyntheticStereo(length=10_000_000, seed=args.seed, config=scene)
+        return _synthetic_dataset(args, config)
     from stereonet_ros.data.readers import BenchmarkDataset, open_dataset
     if args.data_root is None:
         raise TrainingError(f"--data {args.data} needs --data-root")
-    training_files, _ = split_validation_pairs(args)
+    training_files, _ = split_validation_pairs(args, held_out)
     real = BenchmarkDataset(training_files, cache=True)
     if bool(args.unlabelled_fraction) != bool(args.unlabelled_root):
         raise TrainingError("--unlabelled-fraction and --unlabelled-root go together")
-    unlabelled = open_dataset("unlabelled", args.unlabelled_root, cache=True) if args.unlabelled_root else None
+    unlabelled = None
+    if args.unlabelled_root:
+        unlabelled = open_dataset("unlabelled", args.unlabelled_root, cache=True)
+        if held_out is not None:
+            unlabelled = BenchmarkDataset([f for f in unlabelled.files if held_out.keeps(f.name)], cache=True)
     if bool(args.teacher_fraction) != bool(args.teacher_data):
         raise TrainingError("--teacher-fraction and --teacher-data go together")
-    teacher = make_teacher_dataset(args, training_files) if args.teacher_data else None
+    teacher = make_teacher_dataset(args, training_files, held_out) if args.teacher_data else None
     if not args.synthetic_fraction and args.scale_range == "1-1" and unlabelled is None and teacher is None:
         return real
     crop = tuple(int(v) for v in args.crop.split("x")) if args.crop else (0, 0)
     synthetic = None
     if args.synthetic_fraction:
         height, width = crop if args.crop else (int(v) for v in args.synthetic_size.split("x"))
-        synthetic = make_dataset(argparse.Namespace(**{**vars(args), "data": "synthetic",
-                                                       "synthetic_size": f"{height}x{width}"}), config)
+        synthetic = _synthetic_dataset(argparse.Namespace(**{**vars(args), "synthetic_size": f"{height}x{width}"}),
+                                       config)
     low, high = (float(v) for v in args.scale_range.split("-"))
     return MixedStereo(real=real, synthetic=synthetic, real_fraction=1.0 - args.synthetic_fraction, seed=args.seed,
                        scale_range=(low, high), min_size=crop, unlabelled=unlabelled,
                        unlabelled_fraction=args.unlabelled_fraction, teacher=teacher,
-                       teacher_fraction=args.teacher_fraction)
+                       teacher_fraction=args.teacher_fraction,
+                       # The photometric term compares the two views: one photometric change for both.
+                       teacher_same_change=bool(args.photometric_weight))
 
 
-def split_validation_pairs(args) -> tuple[list, list]:
-    """The real pairs of --data as (training, held out): held out are those whose name contains one
-    of --validation-pairs (none without it)."""
+def _synthetic_dataset(args, config: StereoNetConfig) -> SyntheticStereo:
+    height, width = (int(v) for v in args.synthetic_size.split("x"))
+    scene = SceneConfig(height=height, width=width,
+                        max_disparity=args.synthetic_max_disparity or 0.9 * config.max_disparity)
+    if args.synthetic_surfaces:
+        low, high = (int(v) for v in args.synthetic_surfaces.split("-"))
+        if not 0 <= low <= high:
+            raise TrainingError(f"--synthetic-surfaces {args.synthetic_surfaces}: expected MIN-MAX with "
+                                "0 <= MIN <= MAX")
+        scene = dataclasses.replace(scene, min_surfaces=low, max_surfaces=high)
+    if args.synthetic_textures:
+        kinds = tuple(args.synthetic_textures.split(","))
+        unknown = set(kinds) - set(TEXTURE_KINDS)
+        if unknown:
+            raise TrainingError(f"--synthetic-textures: unknown kinds {sorted(unknown)}; known: "
+                                f"{', '.join(TEXTURE_KINDS)}")
+        scene = dataclasses.replace(scene, texture_kinds=kinds)
+    return SyntheticStereo(length=10_000_000, seed=args.seed, config=scene)
+
+
+def split_validation_pairs(args, held_out: HeldOut | None = None) -> tuple[list, list]:
+    """The real pairs of --data as (training, held out by --validation-pairs): held out are those
+    whose name contains one of --validation-pairs (none without it); ``held_out``'s pairs
+    (--validation-split) are in neither list."""
     from stereonet_ros.data.readers import READERS
     if args.data not in READERS:
         raise TrainingError(f"unknown --data {args.data!r}; known: synthetic, {', '.join(READERS)}")
     files = list(READERS[args.data](pathlib.Path(args.data_root)))
     if not files:
         raise TrainingError(f"no {args.data} samples under {args.data_root}")
+    if held_out is not None:
+        files = [found for found in files if held_out.keeps(found.name)]
     wanted = [name for name in args.validation_pairs.split(",") if name]
     unmatched = [name for name in wanted if not any(name in found.name for found in files)]
     if unmatched:
@@ -288,8 +331,9 @@ def split_validation_pairs(args) -> tuple[list, list]:
     return training, held
 
 
-def make_teacher_dataset(args, labelled_files: list) -> Dataset:
-    """The --teacher-data pairs with the teacher's labels (computed now, once, into the cache)."""
+def make_teacher_dataset(args, labelled_files: list, held_out: HeldOut | None = None) -> Dataset:
+    """The --teacher-data pairs with the teacher's labels (computed now, once, into the cache),
+    less the pairs ``held_out`` keeps for validation."""
     from stereonet_ros.data.readers import READERS, BenchmarkDataset
     files = []
     for entry in args.teacher_data:
@@ -301,7 +345,9 @@ def make_teacher_dataset(args, labelled_files: list) -> Dataset:
         if not found:
             raise TrainingError(f"--teacher-data {entry!r}: no pairs found")
         files.extend(found)
-    _, held = split_validation_pairs(args)
+    withheld = [found.name for found in files if held_out is not None and not held_out.keeps(found.name)]
+    files = [found for found in files if held_out is None or held_out.keeps(found.name)]
+    _, held = split_validation_pairs(args, held_out)
     files, dropped = without_labelled_images(files, labelled_files + held)
     cache = TeacherCache(args.teacher_cache, TeacherSettings(uniqueness=args.teacher_uniqueness,
                                                              max_disparity=args.max_disparity))
@@ -309,8 +355,34 @@ def make_teacher_dataset(args, labelled_files: list) -> Dataset:
     density = [float(torch.isfinite(dataset[index]["disparity"]).float().mean()) for index in range(len(dataset))]
     print(f"stereonet_train: teacher labels for {len(files)} pairs ({cache.computed} computed, the rest cached in "
           f"{cache.folder}; mean density {100 * sum(density) / len(density):.0f} %); {len(dropped)} left out as "
-          "labelled", flush=True)
+          f"labelled, {len(withheld)} held out for validation", flush=True)
     return BenchmarkDataset(dataset.files, cache=True)
+
+
+def make_held_out(args) -> HeldOut | None:
+    """--validation-split resolved against --data-root (None without it)."""
+    if not args.validation_split:
+        return None
+    if args.data != "pairs_csv" or args.data_root is None or args.validation_pairs:
+        raise TrainingError("--validation-split takes --data pairs_csv --data-root <the training folder>, and no "
+                            "--validation-pairs")
+    try:
+        # Validation labels use the teacher's default strictness, so trials of other strictness compare.
+        return resolve_split(SPLITS[args.validation_split], args.data_root,
+                             teacher_cache=TeacherCache(args.teacher_cache,
+                                                        TeacherSettings(max_disparity=args.max_disparity)))
+    except ValidationSplitError as error:
+        raise TrainingError(str(error)) from error
+
+
+def parse_level_weights(text: str, levels: int) -> list[float] | None:
+    """--level-weights "W,W,..." (coarse first) checked against the variant's levels; None when not given."""
+    if not text:
+        return None
+    try:
+        return level_weights([float(w) for w in text.split(",")], levels)
+    except ValueError as error:
+        raise TrainingError(f"--level-weights {text}: {error}") from error
 
 
 def make_optimizer(args, model: torch.nn.Module):
@@ -359,21 +431,22 @@ def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: 
     sample alone), then followed by its swapped, mirrored view when ``both_views`` and it has a
     right disparity; the views are padded to the largest among them, rounded up to ``factor``
     (images by edge replication, ground truth with NaN, which the loss ignores). Returns left,
-    right (B', 3, H', W'), target (B', 1, H', W') and labelled (B',) bool.
+    right (B', 3, H', W'), target (B', 1, H', W'), labelled (B',) bool and teacher (B',) bool
+    (the view's labels are the teacher's).
     """
     views = []
     for sample in samples:
         if crop:
             sample = random_crop(sample, crop, generator)
-        sample = {"labelled": torch.tensor(True), **sample}
+        sample = {"labelled": torch.tensor(True), "teacher": torch.tensor(False), **sample}
         views.append(sample)
         if both_views and "disparity_right" in sample:
             views.append(swap_and_flip(sample))
     size = (max(view["left"].shape[-2] for view in views), max(view["left"].shape[-1] for view in views))
     left, right, target = (torch.stack([pad_to_size(view[key], size, value=fill) for view in views])
                            for key, fill in (("left", None), ("right", None), ("disparity", float("nan"))))
-    labelled = torch.tensor([bool(view["labelled"]) for view in views])
-    return (*pad_batch(left, right, target, factor), labelled)
+    labelled, teacher = (torch.tensor([bool(view[key]) for view in views]) for key in ("labelled", "teacher"))
+    return (*pad_batch(left, right, target, factor), labelled, teacher)
 
 
 def pad_batch(left: torch.Tensor, right: torch.Tensor, target: torch.Tensor, factor: int):
@@ -452,36 +525,19 @@ def autocast_dtype(args, device: torch.device):
     return {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
 
 
-@torch.no_grad()
-def validate(model: StereoNet, dataset: Dataset, device: torch.device, dtype, max_disparity: float) -> list[float]:
-    """Per-level EPE (px), coarse first, each level upsampled to full size, averaged over the
-    validation scenes (pixels with ground truth <= D). The last entry is the network's output."""
-    from stereonet_ros.core.model import upsample_disparity
-    model.eval()
-    errors = []
-    for index in range(len(dataset)):
-        sample = dataset[index]
-        left, right, target = pad_batch(sample["left"][None], sample["right"][None], sample["disparity"][None],
-                                        model.config.downsample_factor)
-        with autocast_context(device, dtype):
-            levels = model(left.to(device), right.to(device))["disparities"]
-        target = target.to(device)
-        mask = valid_ground_truth(target, max_disparity)
-        errors.append([(upsample_disparity(level.float(), tuple(target.shape[-2:])) - target).abs()[mask].mean().item()
-                       for level in levels])
-    model.train()
-    return [float(sum(column) / len(column)) for column in zip(*errors)]
-
-
-def make_validation(args, dataset: Dataset) -> Dataset:
+def make_validation(args, dataset: Dataset, held_out: HeldOut | None = None) -> list[tuple[str, Dataset]]:
+    """The validation groups, (label, dataset) each: --validation-split's kinds, the pairs of
+    --validation-pairs, the generator's fixed split, or the scenes of a --validate-on folder."""
+    if held_out is not None:
+        return held_out.groups
+    from stereonet_ros.data.readers import BenchmarkDataset, read_shared_benchmarks
     if args.validation_pairs:
-        from stereonet_ros.data.readers import BenchmarkDataset
-        return BenchmarkDataset(split_validation_pairs(args)[1])
+        return [("validation", BenchmarkDataset(split_validation_pairs(args)[1]))]
     if args.validate_on == "synthetic":
         config = getattr(dataset, "config", None) or SceneConfig()
-        return SyntheticStereo(length=args.validation_size, seed=VALIDATION_SEED, config=config, augment=False)
-    from stereonet_ros.data.readers import BenchmarkDataset, read_shared_benchmarks
-    return BenchmarkDataset(list(read_shared_benchmarks(pathlib.Path(args.validate_on))))
+        return [("synthetic", SyntheticStereo(length=args.validation_size, seed=VALIDATION_SEED, config=config,
+                                              augment=False))]
+    return [("validation", BenchmarkDataset(list(read_shared_benchmarks(pathlib.Path(args.validate_on)))))]
 
 
 def autocast_context(device: torch.device, dtype):
@@ -547,6 +603,7 @@ class Trainer:
         if self.channels_last:
             to_channels_last(self.model)
         self.optimizer, self.scheduler = make_optimizer(args, self.model)
+        self.level_weights = parse_level_weights(args.level_weights, self.config.refinement_levels + 1)
         self.average = None
         self.dtype = autocast_dtype(args, runtime.device)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.dtype == torch.float16)
@@ -561,8 +618,9 @@ class Trainer:
         if args.compile:
             # Not core.predictor.compile_network: its inductor freezing is process-wide and for inference.
             self.network = torch.compile(self.network)
-        self.dataset = make_dataset(args, self.config)
-        self.validation = make_validation(args, self.dataset)
+        held_out = make_held_out(args)
+        self.dataset = make_dataset(args, self.config, held_out)
+        self.validation = make_validation(args, self.dataset, held_out)
         args.out.mkdir(parents=True, exist_ok=True)
         self.log = _Log(args.out, enabled=runtime.is_main, resume=bool(args.resume))
 
@@ -662,24 +720,28 @@ class Trainer:
         args, device = self.args, self.runtime.device
         views = training_views(samples, crop=args.crop, both_views=not args.no_both_views,
                                factor=self.config.downsample_factor, generator=self.crop_generator)
-        left, right, target, labelled = (t.to(device, non_blocking=True) for t in views)
+        left, right, target, labelled, teacher = (t.to(device, non_blocking=True) for t in views)
         if self.channels_last:
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
-        return left, right, target, labelled
+        return left, right, target, labelled, teacher
 
     def train_step(self, samples: list[dict]) -> float:
         """One optimisation step on a loader's list of samples (both views where a sample has both);
         returns the loss."""
         args, device = self.args, self.runtime.device
         set_training_mode(self.model, frozen_batchnorm=batchnorm_frozen_at(args, self.step))
-        left, right, target, labelled = self._network_inputs(samples)
+        left, right, target, labelled, teacher = self._network_inputs(samples)
         with autocast_context(device, self.dtype):
             output = self.network(left, right)
-        loss = hierarchical_loss(output["disparities"], target, max_disparity=self.config.max_disparity,
-                                 scale=args.loss_scale)
+        disparities = output["disparities"]
+        loss = hierarchical_loss(disparities, target, max_disparity=self.config.max_disparity,
+                                 scale=args.loss_scale, weights=self.level_weights)
         if not bool(labelled.all()):  # unlabelled pairs have no ground truth: photometric reconstruction
             loss = loss + args.self_supervised_weight * self_supervised_loss(
-                output["disparities"], left, right, samples=~labelled)
+                disparities, left, right, samples=~labelled)
+        if args.photometric_weight and bool(teacher.any()):
+            loss = loss + args.photometric_weight * self._photometric_where_unlabelled(disparities, left, right,
+                                                                                        target, teacher)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.step(self.optimizer)
@@ -690,36 +752,53 @@ class Trainer:
         self.step += 1
         return loss.item()
 
+    def _photometric_where_unlabelled(self, disparities, left, right, target, teacher) -> torch.Tensor:
+        """The photometric term on the teacher's views, over the pixels it left unlabelled and
+        that the network's finest disparity shows visible in the right view (occlusions have no
+        photometric answer). The robust loss keeps the labelled pixels; this term only reaches
+        where the teacher is silent, so it cannot outvote it."""
+        finest = upsample_disparity(disparities[-1].detach().float(), tuple(target.shape[-2:]))
+        where = (~valid_ground_truth(target, self.config.max_disparity) & visible_in_right_view(finest)
+                 & teacher.view(-1, 1, 1, 1))
+        return masked_photometric_loss(disparities, left.float(), right.float(), where, weights=self.level_weights)
+
     def _report(self, loss: float, losses: list[float], elapsed: float, out_of_time: bool) -> None:
         """Validation, the CSV row and the progress line, on rank 0, when they are due."""
         args, step = self.args, self.step
         if not self.runtime.is_main:
             return
-        level_epes = None
+        level_epes, groups = None, None
         if step % args.validate_every == 0 or step == args.steps or out_of_time:
-            level_epes = validate(self.output_model, self.validation, self.runtime.device, self.dtype,
-                                  self.config.max_disparity)
-            self._keep_if_best(level_epes)
+            groups = validate_groups(self.output_model, self.validation, device=self.runtime.device,
+                                     autocast=lambda: autocast_context(self.runtime.device, self.dtype),
+                                     max_disparity=self.config.max_disparity)
+            level_epes = score(groups)
+            self._keep_if_best(level_epes, groups)
         lr = self.scheduler.get_last_lr()[0]
         if step % args.log_every == 0 or level_epes is not None:
             self.log.write(step, sum(losses) / len(losses), lr, level_epes[-1] if level_epes else None, elapsed,
-                           level_epes)
+                           level_epes, groups if groups and len(groups) > 1 else None)
             losses.clear()
         if not args.no_progress and (elapsed - self.last_report > 10 or level_epes is not None):
             self.last_report = elapsed
             rate = f" {step / elapsed:.2f} steps/s" if not args.resume else ""
             validation = (f" val EPE {level_epes[-1]:.3f} px (levels {' '.join(f'{e:.2f}' for e in level_epes)})"
                           if level_epes else "")
+            if groups and len(groups) > 1:
+                validation += " [" + ", ".join(f"{label} {levels[-1]:.2f}" for label, levels in groups.items()) + "]"
             print(f"step {step}/{args.steps} loss {loss:.3f} lr {lr:.2e}{validation}{rate} {elapsed / 60:.1f} min",
                   flush=True)
 
-    def _keep_if_best(self, level_epes: list[float]) -> None:
-        """best.pt: the weights of the best validation so far (finest level's EPE; a non-finite one
-        never counts), written atomically at once, so a run that later gets worse loses nothing."""
+    def _keep_if_best(self, level_epes: list[float], groups: dict[str, list[float]]) -> None:
+        """best.pt: the weights of the best validation so far (the finest level's EPE, with
+        --validation-split the mean over kinds; a non-finite one never counts), written atomically
+        at once, so a run that later gets worse loses nothing."""
         epe = level_epes[-1]
         if not math.isfinite(epe) or (self.best is not None and epe >= self.best["epe_px"]):
             return
         self.best = {"epe_px": float(epe), "step": self.step, "level_epe_px": [float(e) for e in level_epes]}
+        if len(groups) > 1:
+            self.best["groups_level_epe_px"] = {label: [float(e) for e in levels] for label, levels in groups.items()}
         save_checkpoint(self.args.out / "best.pt", self.output_model, metadata={
             **self._checkpoint_metadata(), "best_validation": dict(self.best)})
 
@@ -789,7 +868,7 @@ class _Log:
         self.file = open(path, "w" if new else "a", newline="")
         self.csv = csv.writer(self.file)
         if new:
-            self.csv.writerow(["step", "loss", "lr", "val_epe_px", "minutes", "val_level_epe_px"])
+            self.csv.writerow(["step", "loss", "lr", "val_epe_px", "minutes", "val_level_epe_px", "val_kinds"])
         try:
             from torch.utils.tensorboard import SummaryWriter
             self.writer = SummaryWriter(str(out / "tensorboard"))
@@ -797,14 +876,14 @@ class _Log:
             self.writer = None
 
     def write(self, step: int, loss: float, lr: float, epe: float | None, elapsed: float,
-              level_epes: list[float] | None = None) -> None:
+              level_epes: list[float] | None = None, groups: dict[str, list[float]] | None = None) -> None:
         if not self.enabled:
             return
         if epe is not None:
             self.last_epe = epe
         levels = "/".join(f"{e:.3f}" for e in level_epes) if level_epes else ""
         self.csv.writerow([step, f"{loss:.5f}", f"{lr:.3e}", "" if epe is None else f"{epe:.4f}", f"{elapsed / 60:.2f}",
-                           levels])
+                           levels, describe(groups) if groups else ""])
         self.file.flush()
         if self.writer:
             self.writer.add_scalar("loss", loss, step)

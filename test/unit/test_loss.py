@@ -3,7 +3,14 @@ import math
 import pytest
 import torch
 
-from stereonet_ros.core.loss import hierarchical_loss, robust_loss, self_supervised_loss, warp_right_to_left
+from stereonet_ros.core.loss import (
+    hierarchical_loss,
+    masked_photometric_loss,
+    robust_loss,
+    self_supervised_loss,
+    visible_in_right_view,
+    warp_right_to_left,
+)
 
 
 def test_robust_loss_is_barron_alpha1_c2():
@@ -91,3 +98,48 @@ def test_self_supervised_loss_only_counts_selected_samples():
     assert torch.allclose(selected, alone)
     nothing = self_supervised_loss([wrong], both_left, both_right, samples=torch.tensor([False, False]))
     assert float(nothing) == 0.0
+
+
+def test_level_weights_scale_each_level_and_are_checked():
+    target = torch.full((1, 1, 8, 8), 4.0)
+    coarse_off = torch.full((1, 1, 4, 4), 3.0)  # 6 px at full resolution: 2 px off
+    exact = torch.full((1, 1, 8, 8), 4.0)
+    plain = hierarchical_loss([coarse_off, exact], target, max_disparity=192)
+    assert plain.item() == pytest.approx(math.sqrt(2) - 1, rel=1e-5)
+    assert hierarchical_loss([coarse_off, exact], target, max_disparity=192, weights=[0.5, 3.0]).item() == \
+        pytest.approx(0.5 * plain.item(), rel=1e-5)
+    assert hierarchical_loss([coarse_off, exact], target, max_disparity=192, weights=[0.0, 1.0]).item() == 0.0
+    for bad in ([1.0], [1.0, 1.0, 1.0], [1.0, -1.0]):
+        with pytest.raises(ValueError, match="one non-negative weight per level"):
+            hierarchical_loss([coarse_off, exact], target, max_disparity=192, weights=bad)
+
+
+def test_visible_in_right_view_marks_the_background_a_nearer_surface_covers():
+    # One row: background at 2 px, a foreground block at 6 px over columns 10..15. The right camera
+    # sees the foreground 6 px to the left (columns 4..9), so background columns whose match falls
+    # under it (x - 2 in 4..9, i.e. x = 6..9 left of the block) are occluded; x < 2 matches outside.
+    disparity = torch.full((1, 1, 1, 20), 2.0)
+    disparity[..., 10:16] = 6.0
+    visible = visible_in_right_view(disparity)[0, 0, 0].tolist()
+    occluded = [x for x, seen in enumerate(visible) if not seen]
+    assert occluded == [0, 1, 6, 7, 8, 9]
+    # A slanted surface (disparity falling 0.5 px a column) hides nothing.
+    slant = torch.linspace(12.0, 2.5, 20).view(1, 1, 1, 20)
+    assert visible_in_right_view(slant)[0, 0, 0, 12:].all()
+
+
+def test_masked_photometric_loss_is_zero_at_the_true_disparity_and_only_where_asked():
+    generator = torch.Generator().manual_seed(0)
+    right = torch.rand((1, 3, 16, 48), generator=generator) * 2 - 1
+    true = torch.full((1, 1, 16, 48), 3.0)
+    left, inside = warp_right_to_left(right, true)  # the left view that 3 px explains exactly
+    where = torch.zeros((1, 1, 16, 48), dtype=torch.bool)
+    where[..., 8:40] = True
+    assert masked_photometric_loss([true], left, right, where).item() == pytest.approx(0.0, abs=1e-5)
+    wrong = torch.full((1, 1, 16, 48), 5.0, requires_grad=True)
+    loss = masked_photometric_loss([wrong], left, right, where)
+    assert loss.item() > 0.05
+    loss.backward()
+    # (SSIM's 3x3 window reaches one column past the chosen pixels)
+    assert wrong.grad[..., :7].abs().sum() == 0 and wrong.grad[..., 8:40].abs().sum() > 0
+    assert masked_photometric_loss([wrong], left, right, torch.zeros_like(where)).item() == 0.0

@@ -321,11 +321,11 @@ def _sample(seed: int, height: int, width: int, *, right: bool = True) -> dict:
 
 def test_training_views_crop_each_sample_and_pad_pairs_of_different_sizes():
     small, large = _sample(1, 40, 72, right=False), _sample(2, 56, 100)
-    left, right, target, labelled = train.training_views([small, large], crop="", both_views=True, factor=8,
+    left, right, target, labelled, teacher = train.training_views([small, large], crop="", both_views=True, factor=8,
                                                           generator=torch.Generator().manual_seed(0))
     # small, large, large's swapped mirrored view; padded to 56x100 rounded up to 8: 56x104
     assert left.shape == right.shape == (3, 3, 56, 104) and target.shape == (3, 1, 56, 104)
-    assert labelled.tolist() == [True, True, True]
+    assert labelled.tolist() == [True, True, True] and teacher.tolist() == [False, False, False]
     torch.testing.assert_close(left[0, :, :40, :72], small["left"], rtol=0, atol=0)
     torch.testing.assert_close(left[0, :, 39, 72:], small["left"][:, 39, 71:72].expand(3, 32), rtol=0, atol=0)
     assert torch.isnan(target[0, :, 40:]).all() and torch.isnan(target[0, :, :, 72:]).all()
