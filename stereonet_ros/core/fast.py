@@ -1,6 +1,6 @@
 """The fast inference path: the same network, rewritten once for speed, outputs within tolerance.
 
-Steps, each measured by `stereonet_bench` (README, "Speed"):
+Steps, each measured by `stereonet_bench model` (docs/speed.md):
 * fold every batch norm into the convolution before it (eval mode: BN is an affine map per
   channel), removing a full read and write of every feature map;
 * cast the weights to the inference dtype (bf16 on CPU, fp16 on CUDA) instead of autocasting each

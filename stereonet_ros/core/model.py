@@ -6,7 +6,7 @@ Shapes use B = batch, C = channels, H x W = input size, h x w = the coarse size 
 N = number of disparity candidates at the coarse resolution. Disparities are in pixels of the
 resolution they are returned at, positive, with the left-image convention x_right = x_left - d.
 
-Choices the paper leaves open, and what we chose (also listed in the README):
+Choices the paper leaves open, and what we chose (also listed in docs/architecture.md):
 
 * Residual blocks hold two 3x3 convolutions (He et al. basic block): conv-BN-LeakyReLU-conv-BN, the
   skip added, then LeakyReLU. With that block the parameter counts match a published

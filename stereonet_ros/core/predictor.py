@@ -61,7 +61,7 @@ def resolve_device(device: str) -> torch.device:
 def compile_network(network: torch.nn.Module, device: torch.device):
     """torch.compile for a fixed input size. On the CPU, inductor's freezing lets it prepack the
     (constant) weights for oneDNN and fuse convolution + bias + leaky ReLU / residual add, which
-    is where most of the gain over eager comes from (README "Speed")."""
+    is where most of the gain over eager comes from (docs/speed.md)."""
     if device.type == "cpu":
         import torch._inductor.config as inductor_config
         inductor_config.freezing = True
@@ -79,7 +79,7 @@ def native_bf16_cpu() -> bool:
 
 def resolve_precision(precision: str, device: torch.device) -> str:
     """``auto`` -> fp16 on CUDA, bf16 on CPUs with native bf16, else fp32 (the fastest accurate
-    choice measured by stereonet_bench; README "Speed")."""
+    choice measured by stereonet_bench model; docs/speed.md)."""
     if precision != "auto":
         return precision
     if device.type == "cuda":

@@ -109,7 +109,7 @@ class HealthMonitor:
             latencies = [seconds * 1e3 for _, seconds in self.latencies]
             failures, last_failure = dict(self.failures), self.last_failure
         pairs, published = recent.get("pair", 0), recent.get("published", 0)
-        failed, dropped, unwatched = recent.get("failed", 0), recent.get("dropped", 0), recent.get("unwatched", 0)
+        failed, dropped = recent.get("failed", 0), recent.get("dropped", 0)
         values = {"input pairs/s": f"{pairs / self.window_s:.2f}", "published/s": f"{published / self.window_s:.2f}",
                   "latency median ms": f"{statistics.median(latencies):.0f}" if latencies else "-",
                   "latency max ms": f"{max(latencies):.0f}" if latencies else "-",
@@ -119,6 +119,13 @@ class HealthMonitor:
                 for side, other in zip(SIDES, reversed(SIDES))}
         arrived = {side: recent.get(f"received:{side}", 0) for side in SIDES}
         values.update({f"{side} images lost": str(lost[side]) for side in SIDES})
+        return self._level(values, recent, lost, arrived, last_failure, input_qos or {})
+
+    def _level(self, values: dict[str, str], recent: dict[str, int], lost: dict[str, int], arrived: dict[str, int],
+               last_failure: str, input_qos: dict[str, str]) -> HealthReport:
+        """The report's level and message from the window's counts: faults, then every warning at once."""
+        pairs, published = recent.get("pair", 0), recent.get("published", 0)
+        failed, dropped, unwatched = recent.get("failed", 0), recent.get("dropped", 0), recent.get("unwatched", 0)
         window = f"the last {self.window_s:g} s"
         with self.lock:
             faults = list(self.faults.values())
@@ -136,7 +143,7 @@ class HealthMonitor:
             warnings.extend(self.conditions.values())
         losing = [side for side in SIDES if lost[side] > LOSS_WARN_FRACTION * (lost[side] + arrived[side])]
         if losing:
-            warnings.append(_loss_message(losing, lost, arrived, window, input_qos or {}))
+            warnings.append(_loss_message(losing, lost, arrived, window, input_qos))
         if pairs and dropped > pairs / 2:
             warnings.append(f"{dropped} of {pairs} pairs in {window} dropped: the model is slower than the camera; "
                             "lower its rate or use a lighter variant (k: 4, fewer refinement levels)")
@@ -172,7 +179,7 @@ def _loss_message(losing: list[str], lost: dict[str, int], arrived: dict[str, in
 FIRST_FRAMES = 5  # the median of the first frames' inference: one compilation does not skew it
 SLOW_CPU_ADVICE = ("what helps on this CPU: input_scale 0.75 or 0.5 (the network sees 56 % or 25 % of the pixels), "
                    "the K=4 single variant (k: 4, refinement_levels: 1), or a CUDA GPU (device: auto uses it); "
-                   "README 'Speed' has the figures for CPUs without native bf16")
+                   "docs/speed.md has the figures for CPUs without native bf16")
 BF16_UNUSED_ADVICE = "this CPU computes bf16 natively: precision auto (bf16) runs several times faster than fp32"
 
 

@@ -145,6 +145,37 @@ MODEL_PARAMETERS = ("k", "refinement_levels", "max_disparity", "weights", "preci
 STOPS_ADAPTATION = ("k", "refinement_levels", "weights", "precision")
 NODE_ONLY_PARAMETERS = tuple(spec.name for spec in PARAMETERS if spec.node_only)
 
+# docs/parameters.md holds the table between these markers, rendered by markdown_table().
+TABLE_MARKERS = ("<!-- parameter table: rendered from stereonet_ros/pipeline/parameters.py -->",
+                 "<!-- /parameter table -->")
+
+
+def markdown_table() -> str:
+    """The reference table of every parameter (default, run-time change, whether the replay reads
+    it, meaning with its allowed values), as docs/parameters.md shows it."""
+    def shown(value: Any) -> str:
+        return ("true" if value else "false") if isinstance(value, bool) else ('""' if value == "" else str(value))
+
+    def allowed(spec: ParameterSpec) -> str:
+        if spec.choices:
+            return f" [{' / '.join(spec.choices)}]"
+        low_high = spec.integer_range or spec.float_range
+        return f" [{low_high[0]:g}..{low_high[1]:g}]" if low_high else ""
+    rows = ["| parameter | default | at run time | replay and fleet | meaning |", "|---|---|---|---|---|"]
+    rows += [f"| `{spec.name}` | `{shown(spec.default)}` | {'yes' if spec.runtime_changeable else 'restart'} | "
+             f"{'ignored (node only)' if spec.node_only else 'read'} | {spec.description}{allowed(spec)} |"
+             for spec in PARAMETERS]
+    return "\n".join(rows)
+
+
+def update_markdown_table(path: str | os.PathLike) -> None:
+    """Rewrite the parameter table between TABLE_MARKERS in ``path`` (docs/parameters.md)."""
+    path = pathlib.Path(path)
+    text = path.read_text()
+    start, end = TABLE_MARKERS
+    head, rest = text.split(start, 1)
+    path.write_text(f"{head}{start}\n{markdown_table()}\n{end}{rest.split(end, 1)[1]}")
+
 
 def check_consistency(values: dict[str, Any]) -> None:
     """Rules that involve two parameters."""

@@ -58,15 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.frames is not None:
-        pairs = [(sample.left, sample.right) for sample in (found.load() for found in read_frame_folders(args.frames))]
-        if not pairs:
-            print(f"stereonet_fake_camera: no pairs under {args.frames}", file=sys.stderr)
-            return 2
-    else:
-        width, height = (int(v) for v in args.size.split("x"))
-        rng = np.random.default_rng(0)
-        pairs = [tuple(rng.integers(0, 256, (height, width, 3), dtype=np.uint8) for _ in ("left", "right"))]
+    pairs = _pairs(args)
+    if not pairs:
+        print(f"stereonet_fake_camera: no pairs under {args.frames}", file=sys.stderr)
+        return 2
     reliability = ReliabilityPolicy.RELIABLE if args.reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     # A driver's usual QoS: keep last, a short history.
     qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5, reliability=reliability)
@@ -81,6 +76,30 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr, flush=True)
         return 1
     time.sleep(READER_MATCH_MARGIN_S)
+    _send(publishers, pairs, args)
+    if reliability == ReliabilityPolicy.RELIABLE:  # stay until every sample is acknowledged
+        for publisher in publishers.values():
+            publisher.wait_for_all_acked(rclpy.duration.Duration(seconds=20))
+    else:
+        time.sleep(1.0)  # let the last best-effort samples go before the process ends
+    print(f"sent {args.count}", flush=True)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+def _pairs(args) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The (left, right) views to send: --frames' pairs in order, else one random --size pair."""
+    if args.frames is not None:
+        return [(sample.left, sample.right) for sample in (found.load() for found in read_frame_folders(args.frames))]
+    width, height = (int(v) for v in args.size.split("x"))
+    rng = np.random.default_rng(0)
+    return [tuple(rng.integers(0, 256, (height, width, 3), dtype=np.uint8) for _ in ("left", "right"))]
+
+
+def _send(publishers: dict, pairs: list, args) -> None:
+    """--count pairs at --rate with fresh stamps, looping over ``pairs``; camera_info first, then
+    left and right, as a stereo driver does."""
     views = [{side: (image.shape, image.tobytes()) for side, image in zip(("left", "right"), pair)} for pair in pairs]
     start_ns = time.time_ns()
     for index in range(args.count):
@@ -98,16 +117,6 @@ def main(argv: list[str] | None = None) -> int:
             msg.header.frame_id = "left_optical"
             publishers[f"{side}/image_rect"].publish(msg)
         time.sleep(max(0.0, start_ns / 1e9 + (index + 1) / args.rate - time.time()))
-    if reliability == ReliabilityPolicy.RELIABLE:  # stay until every sample is acknowledged
-        for publisher in publishers.values():
-            publisher.wait_for_all_acked(rclpy.duration.Duration(seconds=20))
-    else:
-        time.sleep(1.0)  # let the last best-effort samples go before the process ends
-    print(f"sent {args.count}", flush=True)
-    node.destroy_node()
-    rclpy.try_shutdown()
-    return 0
-
 
 if __name__ == "__main__":
     sys.exit(main())

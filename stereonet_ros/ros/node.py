@@ -2,7 +2,8 @@
 
 Thin rclpy wiring over the ROS-free pipeline: pipeline/messages.py (conversions), pipeline/sync.py
 (pairing), pipeline/frame.py (one frame's work), pipeline/health.py (diagnostics), core/geometry.py
-(calibration, depth, points) and core/predictor.py (the network).
+(calibration, depth, points) and core/predictor.py (the network); online adaptation's side is
+ros/adaptation.py (the worker itself is training/online.py).
 
 Threads: the executor thread only pairs stamps (cheap, no conversion); a worker thread
 takes the newest complete frame from a one-slot mailbox and runs the model, so a camera faster
@@ -15,13 +16,13 @@ import argparse
 import array
 import contextlib
 import json
-import math
 import os
 import statistics
 import sys
 import threading
 import time
 from collections import deque
+from operator import attrgetter
 from typing import Any
 
 import numpy as np
@@ -40,7 +41,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, Poi
 from std_msgs.msg import String
 from stereo_msgs.msg import DisparityImage
 
-from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.health import HealthMonitor, SpeedNote
@@ -56,26 +57,22 @@ from stereonet_ros.pipeline.parameters import (
     MODEL_PARAMETERS,
     PARAMETERS,
     SPECS,
-    STOPS_ADAPTATION,
-    adapt_output_path,
     check_consistency,
     check_model_parameters,
     predictor_from_params,
-    unwritable_reason,
 )
 from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier
 from stereonet_ros.pipeline.resources import fastdds_profile
 from stereonet_ros.pipeline.sync import SequenceGaps, StampGaps, StereoSynchronizer
+from stereonet_ros.ros.adaptation import NodeAdaptation, adapted_predictor
 from stereonet_ros.ros.qos import InputSubscription
-from stereonet_ros.training.adapt import TEACHER_DESCRIPTION
-from stereonet_ros.training.online import AdaptationSupervisor, HandedBack, WorkerSettings
+from stereonet_ros.training.online import AdaptationSupervisor
 
 ERROR_THROTTLE_S = 2.0
 INFO_WAIT_S = 0.1
 DIAGNOSTICS_PERIOD_S = 1.0  # diagnostic_updater's default rate
 QOS_REFRESH_S = 0.5  # qos_reliability auto: how often the input topics' publishers are looked at
 ADAPT_POLL_S = 0.5  # how often the adaptation worker's news are read
-ADAPT_OFFER_PERIOD_S = 0.5  # at most two frames a second are considered for the adaptation's reservoir
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -147,17 +144,27 @@ class StartupError(RuntimeError):
 
 
 class StereoNetNode(Node):
-    """The node. See the module docstring and config/stereonet.yaml."""
+    """The node: a frame's way is subscribe, pair (executor thread), prepare, infer, publish
+    (inference thread), report (timers). Parameter changes switch the model at run time; online
+    adaptation is the NodeAdaptation it holds (ros/adaptation.py). See config/stereonet.yaml."""
+
+    # The output publishers under the names tests and tools wait on.
+    pub_disparity = property(attrgetter("outputs.disparity"))
+    pub_depth = property(attrgetter("outputs.depth"))
+    pub_depth_info = property(attrgetter("outputs.depth_info"))
+    pub_confidence = property(attrgetter("outputs.confidence"))
+    pub_points = property(attrgetter("outputs.points"))
 
     def __init__(self, *, node_name: str = "stereonet_node", **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         try:
-            self.params = self._declare_parameters()
+            self.params = _declare_parameters(self)
         except (InvalidParameterValueException, ValueError) as error:
             raise StartupError(str(error)) from error
         if self.params["inference_threads"]:
             torch.set_num_threads(self.params["inference_threads"])
-        self.predictor = self._load_predictor()
+        self.predictor, self.weights_source, self.adapt_output_refused = _startup_predictor(
+            self.params, node_name=self.get_fully_qualified_name(), logger=self.get_logger())
         self.pipeline = StereoPipeline(self.predictor)
         self._switching = threading.Lock()
         self._own_change = threading.local()  # .active: this thread sets values the node decided itself
@@ -165,7 +172,41 @@ class StereoNetNode(Node):
         self.get_logger().info(self.predictor.describe())
         self.speed = SpeedNote.of(self.predictor)
         self.get_logger().info(self.speed.start_message())
+        self._create_pairing()
+        self._mailbox = _Mailbox()
+        self._last_error: dict[str, float] = {}
+        self.stats = _Stats()
+        self.health = HealthMonitor(window_s=self.params["status_period"])
+        self._create_interfaces()
+        self._pending_switch = None
+        self.online = NodeAdaptation(
+            params=self.params, node_name=self.get_fully_qualified_name(), logger=self.get_logger(),
+            health=self.health, report_error=self._error, served=lambda: self.predictor, serve=self._serve,
+            warm_up=self._warm_up, set_own_parameters=self._set_own_parameters, switch_lock=self._switching)
+        if self.params["adapt"]:
+            self.online.begin()
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
+        self._worker = threading.Thread(target=self._work, name="stereonet_inference", daemon=True)
+        self._worker.start()
+        self.create_timer(self.params["status_period"], self._report_status)
+        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
+        self.create_timer(ADAPT_POLL_S, self.online.poll)
+        # A pair waiting for its own CameraInfo gets at most ~INFO_WAIT_S before the latched one is used.
+        self.create_timer(INFO_WAIT_S, self._flush_waiting_pair)
+        self.get_logger().info(f"ready: waiting for {self._image_topics['left']} and {self._image_topics['right']}")
 
+    @property
+    def adaptation(self) -> AdaptationSupervisor | None:
+        """The online adaptation's supervisor (its worker process), None while adaptation is off."""
+        return self.online.supervisor
+
+    def adaptation_status(self) -> dict[str, Any]:
+        """``~/status``'s adaptation block (NodeAdaptation.status)."""
+        return self.online.status()
+
+    # ---- set-up -------------------------------------------------------------------------------
+    def _create_pairing(self) -> None:
         slop_ns = int(self.params["slop"] * 1e9) if self.params["sync"] == "approximate" else 0
         self.sync = StereoSynchronizer(slop_ns=slop_ns, queue_size=self.params["queue_size"])
         self.stamp_gaps = {side: StampGaps() for side in ("left", "right")}
@@ -174,95 +215,7 @@ class StereoNetNode(Node):
         self.rectifier = Rectifier() if self.params["rectify"] else None
         self.input_check = None if self.params["rectify"] else RectificationCheck()
         self._input_warned = False
-
-        self._mailbox_lock = threading.Condition()
-        self._mailbox = None
-        self._running = True
-        self._last_error: dict[str, float] = {}
         self._pair_waited = False
-        self.stats = _Stats()
-        self.health = HealthMonitor(window_s=self.params["status_period"])
-        self._create_interfaces()
-        self._pending_switch, self._pending_adapt = None, ""
-        self.adaptation: AdaptationSupervisor | None = None
-        self.adapt_output = adapt_output_path(self.params, self.get_fully_qualified_name())
-        self._adapt_pending, self._adapt_generation, self._adapt_started_from = None, 0, ""
-        self._adapt_switched_at, self._adapt_switches, self._adapt_last_switch = -math.inf, 0, None
-        self._adapt_error, self._last_offer = "", -math.inf
-        self._adapt_lock, self._adapted_switching = threading.Lock(), False
-        if self.params["adapt"]:
-            self._adapt_at_start()
-        self.add_on_set_parameters_callback(self._on_set_parameters)
-        self.add_post_set_parameters_callback(self._after_set_parameters)
-        self._worker = threading.Thread(target=self._work, name="stereonet_inference", daemon=True)
-        self._worker.start()
-        self.create_timer(self.params["status_period"], self._report_status)
-        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
-        self.create_timer(ADAPT_POLL_S, self._poll_adaptation)
-        # A pair waiting for its own CameraInfo gets at most ~INFO_WAIT_S before the latched one is used.
-        self.create_timer(INFO_WAIT_S, self._flush_waiting_pair)
-        self.get_logger().info(f"ready: waiting for {self._image_topics['left']} and {self._image_topics['right']}")
-
-    # ---- set-up -------------------------------------------------------------------------------
-    def _adapt_at_start(self) -> None:
-        """adapt: true at start: on, or off with an ERROR (diagnostics, log) naming the reason."""
-        reason = unwritable_reason(self.adapt_output)
-        if not reason:
-            self._start_adaptation()
-            return
-        self._adapt_error = f"adapt refused at start: {reason} (adapt_output); adaptation stays off"
-        self.get_logger().error(self._adapt_error)
-        self.health.error("adaptation_output", self._adapt_error)
-        self._set_own_parameters({"adapt": False})
-
-    def _declare_parameters(self) -> dict[str, Any]:
-        values = {}
-        for spec in PARAMETERS:
-            descriptor = ParameterDescriptor(description=spec.description, additional_constraints=spec.constraints,
-                                             read_only=False)
-            if spec.integer_range:
-                descriptor.integer_range = [IntegerRange(from_value=spec.integer_range[0],
-                                                         to_value=spec.integer_range[1], step=1)]
-            if spec.float_range:
-                descriptor.floating_point_range = [FloatingPointRange(from_value=spec.float_range[0],
-                                                                      to_value=spec.float_range[1], step=0.0)]
-            # ROS enforces types and ranges on declaration; validate() adds choices and devices.
-            values[spec.name] = spec.validate(self.declare_parameter(spec.name, spec.default, descriptor).value)
-        check_consistency(values)
-        return values
-
-    def _load_predictor(self):
-        p = self.params
-        self.weights_source = "weights" if p["weights"] else "shipped"
-        self.adapt_output_refused = ""
-        if not p["weights"]:
-            adapted = self._adapted_predictor()
-            if adapted is not None:
-                return adapted
-        try:
-            return predictor_from_params(p)
-        except (CheckpointError, ValueError) as error:
-            raise StartupError(f"{error} (parameters: k={p['k']}, refinement_levels={p['refinement_levels']}, "
-                               f"weights={p['weights']!r})") from error
-
-    def _adapted_predictor(self):
-        """The predictor of adapt_output when that file exists and holds the variant asked for;
-        None otherwise (a refused file is logged with the reason; the shipped weights serve)."""
-        path = adapt_output_path(self.params, self.get_fully_qualified_name())
-        if not path.is_file():
-            return None
-        try:
-            predictor = predictor_from_params({**self.params, "weights": str(path)})
-        except (CheckpointError, ValueError) as error:
-            self.adapt_output_refused = f"adapt_output {path} refused: {error}; serving the shipped weights"
-            self.get_logger().error(self.adapt_output_refused)
-            return None
-        self.weights_source = "adapt_output"
-        adaptation = predictor.metadata.get("adaptation") or {}
-        after = (adaptation.get("after") or {}).get("teacher_epe_px")
-        self.get_logger().info(f"starting from this camera's adapted weights, adapt_output {path}"
-                               + (f" (held-back EPE vs teacher {after:.2f} px)" if isinstance(after, float) else ""))
-        return predictor
 
     def _create_interfaces(self) -> None:
         reliability = {"reliable": ReliabilityPolicy.RELIABLE, "best_effort": ReliabilityPolicy.BEST_EFFORT,
@@ -283,17 +236,7 @@ class StereoNetNode(Node):
                                                      reliability=reliability, on_change=self._qos_chosen)
         if reliability is None:
             self.create_timer(QOS_REFRESH_S, self._refresh_input_qos)
-        # Outputs are reliable: a reliable publisher serves reliable and best-effort subscribers.
-        qos_out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.params["qos_depth"],
-                             reliability=ReliabilityPolicy.RELIABLE)
-        self.pub_disparity = self.create_publisher(DisparityImage, "disparity", qos_out)
-        self.pub_depth = self.create_publisher(Image, "depth/image", qos_out)
-        self.pub_depth_info = self.create_publisher(CameraInfo, "depth/camera_info", qos_out)
-        self.pub_confidence = self.create_publisher(Image, "confidence", qos_out)
-        self.pub_points = self.create_publisher(PointCloud2, "points2", qos_out)
-        # With rectify, the rectified views for viewers to overlay (image_proc's names).
-        self.pub_rectified = ({side: self.create_publisher(Image, f"{side}/image_rect", qos_out)
-                               for side in ("left", "right")} if self.params["rectify"] else {})
+        self.outputs = _Outputs(self, params=self.params)
         self.pub_status = self.create_publisher(String, "~/status", 10)
         # Absolute, as diagnostic_updater publishes: aggregators and rqt_robot_monitor listen there.
         self.pub_diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
@@ -309,45 +252,33 @@ class StereoNetNode(Node):
         """Input topic -> the QoS its subscription uses now (see ros/qos.py)."""
         return {subscription.resolved_topic: subscription.describe() for subscription in self.inputs.values()}
 
+    # ---- parameters at run time ---------------------------------------------------------------
     def _on_set_parameters(self, parameters):
         """Checks synchronously what is cheap to check and refuses with the reason; a model change
         that passes is built off the callback while the old model keeps serving (_switch_model)."""
         if getattr(self._own_change, "active", False):  # values the node sets itself (a revert, adapt off)
             return SetParametersResult(successful=True)
-        changed = {}
-        for parameter in parameters:
-            spec = SPECS.get(parameter.name)
-            if spec is None:
-                continue
-            if not spec.runtime_changeable:
-                # Device, sync, QoS and transport are fixed for the node's life (they shape its topics
-                # and threads): restart the node to change them.
-                return SetParametersResult(successful=False, reason=(
-                    f"'{parameter.name}' cannot be changed at run time; restart the node with the new value "
-                    f"(runtime-changeable: {', '.join(s.name for s in PARAMETERS if s.runtime_changeable)})"))
-            try:
-                changed[parameter.name] = spec.validate(parameter.value)
-            except ValueError as error:
-                return SetParametersResult(successful=False, reason=str(error))
+        try:
+            changed = _validated_changes(parameters)
+        except ValueError as error:
+            return SetParametersResult(successful=False, reason=str(error))
         candidate = {**self.params, **changed}
         model_change = any(candidate[name] != self.params[name] for name in MODEL_PARAMETERS if name in changed)
         try:
             check_consistency(candidate)
             if model_change:
                 if self._switching.locked():
-                    what = "a switch to adapted weights" if self._adapted_switching else "a model switch"
+                    what = "a switch to adapted weights" if self.online.switching else "a model switch"
                     raise ValueError(f"{what} is still in progress; set the parameters again when it is done")
                 check_model_parameters(candidate)
         except (ValueError, CheckpointError) as error:
             return SetParametersResult(successful=False, reason=str(error))
-        adapt_change = self._adapt_change(changed, candidate)
-        if adapt_change.startswith("refused: "):
-            return SetParametersResult(successful=False, reason=adapt_change.removeprefix("refused: "))
+        refused = self.online.accept_change(changed, candidate, model_switch_busy=self._switching.locked()
+                                            or self._pending_switch is not None)
+        if refused:
+            return SetParametersResult(successful=False, reason=refused)
         previous = {name: self.params[name] for name in changed}
         self.params.update(changed)
-        self._pending_adapt = adapt_change
-        if self.adaptation is not None and "input_scale" in changed:
-            self.adaptation.input_scale = changed["input_scale"]
         if model_change:
             self._switching.acquire()
             # Started once rclpy has stored the new values (post-set callback): a switch that fails
@@ -355,41 +286,10 @@ class StereoNetNode(Node):
             self._pending_switch = (previous, dict(candidate))
         return SetParametersResult(successful=True)
 
-    def _adapt_change(self, changed: dict[str, Any], candidate: dict[str, Any]) -> str:
-        """What a parameter change does to online adaptation: "" nothing, "start", "stop: <why>",
-        or "refused: <why>" (adapt asked for where adapt_output cannot be written)."""
-        stopping = [name for name in STOPS_ADAPTATION if name in changed and changed[name] != self.params[name]]
-        was_on, wanted = self.params["adapt"], candidate["adapt"]
-        if was_on and not wanted:
-            return "stop: adapt set to false"
-        if was_on and stopping:
-            return f"stop: {', '.join(stopping)} changed (adapted weights belong to a variant and its weights)"
-        if wanted and not was_on:
-            if any(candidate[name] != self.params[name] for name in MODEL_PARAMETERS):
-                return "refused: set adapt on its own, once the model change is done"
-            if self._switching.locked() or self._pending_switch is not None:
-                return "refused: a model switch is in progress; set adapt again when it is done"
-            reason = unwritable_reason(adapt_output_path(candidate, self.get_fully_qualified_name()))
-            return f"refused: adapt cannot be switched on: {reason} (adapt_output)" if reason else "start"
-        return ""
-
     def _after_set_parameters(self, parameters) -> None:
         if getattr(self._own_change, "active", False):  # the node's own values: nothing was left pending by them
             return
-        adapt_change, self._pending_adapt = self._pending_adapt, ""
-        try:
-            if adapt_change == "start":
-                self._start_adaptation()
-            elif adapt_change.startswith("stop: "):
-                self._stop_adaptation(adapt_change.removeprefix("stop: "))
-        except Exception as error:  # e.g. the worker process cannot be spawned: adapt stays off, said why
-            self._adapt_error = f"adaptation failed to start or stop: {type(error).__name__}: {error}"
-            self._error("adaptation", self._adapt_error)
-            self.adaptation = None
-        if adapt_change and self.params["adapt"] and self.adaptation is None:
-            # stopped by another change, or failed to start: the parameter says so too
-            threading.Thread(target=self._set_own_parameters, args=({"adapt": False},), daemon=True,
-                             name="stereonet_adapt_off").start()
+        self.online.apply_change()
         pending, self._pending_switch = self._pending_switch, None
         if pending is not None:
             threading.Thread(target=self._switch_model, args=pending, daemon=True,
@@ -405,11 +305,9 @@ class StereoNetNode(Node):
             predictor = predictor_from_params({**candidate, "weights": self.predictor.metadata["path"]}
                                               if keep_adapted else candidate)
             self._warm_up(predictor)
-            self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
-            if not keep_adapted:
-                self.weights_source = "weights" if candidate["weights"] else "shipped"
+            self._serve(predictor, source=self.weights_source if keep_adapted
+                        else "weights" if candidate["weights"] else "shipped")
             self.get_logger().info(f"switched model: {predictor.describe()}")
-            self.speed = SpeedNote.of(predictor)
             self.get_logger().info(self.speed.start_message())
         except Exception as error:  # anything that stops the build leaves the old model in place
             self._error("model_switch", f"model switch to k={candidate['k']}, refinement_levels="
@@ -419,6 +317,18 @@ class StereoNetNode(Node):
         finally:
             self._switching.release()
 
+    def _warm_up(self, predictor: StereoPredictor) -> None:
+        """Run (and so compile) a new predictor once at the camera's last size, before it serves."""
+        if self._last_input is not None:
+            shape, dtype, order = self._last_input
+            predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
+
+    def _serve(self, predictor: StereoPredictor, *, source: str) -> None:
+        """Swap a built predictor in: the inference thread takes it up with its next frame."""
+        self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
+        self.speed = SpeedNote.of(predictor)
+        self.weights_source = source
+
     def _set_own_parameters(self, values: dict[str, Any]) -> None:
         """Set parameters to values the node chose (not checked again, no switch started)."""
         self.params.update(values)
@@ -427,168 +337,6 @@ class StereoNetNode(Node):
             self.set_parameters([Parameter(name, value=value) for name, value in values.items()])
         finally:
             self._own_change.active = False
-
-    # ---- online adaptation (training/online.py does the work) ------------------------------------
-    def _start_adaptation(self) -> None:
-        p = self.params
-        self.adapt_output = adapt_output_path(p, self.get_fully_qualified_name())
-        self._adapt_started_from = self.predictor.metadata.get("path", "")
-
-        def worker_settings() -> WorkerSettings:  # a restarted worker starts from what is served then
-            served = self.predictor
-            return WorkerSettings(weights=served.metadata["path"], max_disparity=served.config.max_disparity,
-                                  device=str(served.device), precision=p["adapt_precision"],
-                                  threads=p["adapt_threads"], evaluate_every=p["adapt_evaluate_every"])
-        self.adaptation = AdaptationSupervisor(worker_settings, capacity=p["adapt_frames"],
-                                               input_scale=p["input_scale"])
-        self.adaptation.start()
-        self.health.clear("adaptation")
-        self.health.clear("adaptation_output")
-        self._adapt_error = ""
-        self.get_logger().info(f"adaptation on: collecting up to {p['adapt_frames']} frames, worker pid "
-                               f"{self.adaptation.pid} ({p['adapt_threads']} thread(s), precision "
-                               f"{p['adapt_precision']}); adapted weights go to {self.adapt_output}")
-        if self.predictor.device.type == "cpu" and not p["inference_threads"]:
-            self.get_logger().info(
-                f"inference uses every core (inference_threads: 0, {torch.get_num_threads()} threads); the worker runs "
-                "at a lower priority on what inference leaves: where the model is busier than the camera allows, "
-                "set inference_threads to leave it a core (e.g. inference_threads: 1, adapt_threads: 1 on 2 cores)")
-
-    def _stop_adaptation(self, why: str) -> None:
-        """Stop the worker (off the caller's thread: it may take a step's time) and drop what it
-        offered; the weights being served stay."""
-        supervisor = self._detach_adaptation()
-        self._drop_pending()
-        self.health.clear("adaptation")
-        if supervisor is not None:
-            threading.Thread(target=supervisor.stop, daemon=True, name="stereonet_adapt_stop").start()
-            self.get_logger().info(f"adaptation off ({why}); serving {self.predictor.metadata.get('path')}")
-
-    def _detach_adaptation(self) -> AdaptationSupervisor | None:
-        """Take the supervisor away; a switch in flight lands before this or not at all."""
-        with self._adapt_lock:
-            supervisor, self.adaptation = self.adaptation, None
-            self._adapt_generation += 1
-        return supervisor
-
-    def _poll_adaptation(self) -> None:
-        """Executor timer: the worker's news; a switch to better weights when one is due."""
-        supervisor = self.adaptation
-        if supervisor is None:
-            return
-        handed, died = supervisor.poll()
-        if died:
-            # The new worker starts from the weights being served: what the dead one offered and was
-            # not switched in yet is judged against those, not against its own offer, so it goes.
-            self._drop_pending()
-            self.get_logger().warning(f"{died}; serving on with the last good weights")
-            self.health.warn("adaptation", f"{died}; serving on with the last good weights")
-        elif supervisor.running and supervisor.status()["state"] == "adapting":
-            self.health.clear("adaptation")
-        if handed:  # each is better than the one before on the held-back frames: the newest wins
-            for superseded in handed[:-1]:
-                superseded.path.unlink(missing_ok=True)
-            self._drop_pending()
-            self._adapt_pending = handed[-1]
-        due = time.monotonic() - self._adapt_switched_at >= self.params["adapt_switch_period"]
-        if self._adapt_pending is not None and due and self._switching.acquire(blocking=False):
-            pending, self._adapt_pending = self._adapt_pending, None
-            self._adapted_switching = True
-            threading.Thread(target=self._switch_to_adapted, args=(pending, self._adapt_generation), daemon=True,
-                             name="stereonet_adapt_switch").start()
-
-    def _drop_pending(self) -> None:
-        if self._adapt_pending is not None:
-            self._adapt_pending.path.unlink(missing_ok=True)
-        self._adapt_pending = None
-
-    def _switch_to_adapted(self, handed: HandedBack, generation: int) -> None:
-        """Build a predictor with the worker's weights (compiled for the camera's size) while the
-        old one serves, write them to adapt_output (atomically), then swap them in between frames.
-        Holds self._switching (acquired by the caller)."""
-        try:
-            p, config = self.params, self.predictor.config
-            model = load_checkpoint(handed.path, expected={"k": config.k, "refinement_levels": config.refinement_levels}
-                                    ).build_model(max_disparity=p["max_disparity"])
-            metadata = self._adapted_metadata(handed.report)
-            predictor = StereoPredictor(model, device=p["device"], precision=p["precision"], compile_model=p["compile"],
-                                        metadata={**metadata, "path": str(self.adapt_output)})
-            self._warm_up(predictor)
-            with self._adapt_lock:
-                if generation != self._adapt_generation:  # adaptation was stopped meanwhile: serve what was asked
-                    return
-                save_checkpoint(self.adapt_output, model, metadata=metadata)
-                self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
-            self.speed = SpeedNote.of(predictor)
-            self.weights_source = "adapted online"
-            self._adapt_switched_at, self._adapt_switches = time.monotonic(), self._adapt_switches + 1
-            self._adapt_last_switch = {"time": metadata["adaptation"]["switched_at"],
-                                       "step": handed.report["steps"],
-                                       "held_back_before": handed.report["held_back_before"]["teacher_epe_px"],
-                                       "held_back_after": handed.report["held_back_after"]["teacher_epe_px"]}
-            self.get_logger().info(
-                f"switched to adapted weights (step {handed.report['steps']}): held-back EPE vs teacher "
-                f"{self._adapt_last_switch['held_back_before']:.3f} -> {self._adapt_last_switch['held_back_after']:.3f}"
-                f" px on {handed.report['frames_held_back']} frame(s); wrote {self.adapt_output}")
-        except Exception as error:  # the old weights keep serving
-            if generation == self._adapt_generation:  # else: stopped meanwhile, its files already gone
-                self._error("adaptation_switch", f"switch to adapted weights failed, keeping "
-                            f"{self.predictor.metadata.get('path')}: {type(error).__name__}: {error}")
-        finally:
-            handed.path.unlink(missing_ok=True)
-            self._adapted_switching = False
-            self._switching.release()
-
-    def _warm_up(self, predictor: StereoPredictor) -> None:
-        """Run (and so compile) a new predictor once at the camera's last size, before it serves."""
-        if self._last_input is not None:
-            shape, dtype, order = self._last_input
-            predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
-
-    def _adapted_metadata(self, report: dict[str, Any]) -> dict[str, Any]:
-        """The served checkpoint's metadata with an ``adaptation`` block like stereonet_adapt's."""
-        served = {key: value for key, value in self.predictor.metadata.items()
-                  if key not in ("metrics", "package_version", "path", "adaptation")}
-        started = (self.predictor.metadata.get("adaptation") or {}).get("started_from") or self._adapt_started_from
-        node = self.get_fully_qualified_name()
-        data = str(served.get("data", "")).split("; adapted online")[0]
-        return {**served, "data": f"{data}; adapted online by {node} (no ground truth)".lstrip("; "),
-                "adaptation": {
-                    "online": True, "node": node, "started_from": started, "steps": report["steps"],
-                    "frames_adapted_on": report["frames_adapted_on"], "frames_held_back": report["frames_held_back"],
-                    "minutes": report["minutes"], "device": report["device"], "precision": report["precision"],
-                    "skipped_steps": report["skipped_steps"], "restores": report["restores"],
-                    "before": report["held_back_before"], "after": report["held_back_after"],
-                    "start_teacher_epe_px": report["start_teacher_epe_px"],
-                    "teacher": TEACHER_DESCRIPTION,
-                    "switched_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}}
-
-    def adaptation_status(self) -> dict[str, Any]:
-        """``~/status``'s adaptation block: state (off, collecting, adapting, failed), frames kept,
-        worker figures (held-back EPE vs the teacher at the start, served, now), switches."""
-        supervisor = self.adaptation
-        status = {"state": "off", **(supervisor.status() if supervisor is not None else {})}
-        if status["state"] == "stopped":
-            status["state"] = "off"
-        status.update({"enabled": self.params["adapt"], "output": str(adapt_output_path(
-            self.params, self.get_fully_qualified_name())), "switches": self._adapt_switches,
-            "last_switch": self._adapt_last_switch, "error": self._adapt_error})
-        return status
-
-    def _adaptation_summary(self, status: dict[str, Any]) -> str:
-        state = status["state"]
-        if state == "off":
-            return f"off ({status['error']})" if status["error"] else "off"
-        if state == "failed":
-            return f"failed: {status['failure']}"
-        if state == "collecting":
-            return (f"collecting: {status['frames']} frames kept of {status['capacity']} ({status['held_back']} held "
-                    f"back; {status['needed']} needed to start)")
-        last = status["last_switch"]
-        return (f"adapting: {status.get('steps', 0)} steps on {status['frames']} frames, held-back EPE vs teacher "
-                f"{_px(status.get('start_teacher_epe_px'))} at the start, {_px(status.get('teacher_epe_px'))} now, "
-                f"{_px(status.get('served_teacher_epe_px'))} served; {status['switches']} switch(es)"
-                + (f", last {last['time']}" if last else ""))
 
     # ---- executor thread: pairing only ---------------------------------------------------------
     def _image_callback(self, side: str):
@@ -637,24 +385,15 @@ class StereoNetNode(Node):
                             + ", ".join(f"{side}/camera_info" for side in self.sync.missing_info_sides())
                             + "; waiting (depth needs the calibration)")
             return
-        with self._mailbox_lock:
-            self.health.record("pair")
-            if self._mailbox is not None:
-                self.stats.dropped_stale += 1  # the model is slower than the camera: keep the newest
-                self.health.record("dropped")
-            self._mailbox = (frame, time.monotonic())
-            self._mailbox_lock.notify()
+        self.health.record("pair")
+        if self._mailbox.put((frame, time.monotonic())):
+            self.stats.dropped_stale += 1  # the model is slower than the camera: keep the newest
+            self.health.record("dropped")
 
-    # ---- worker thread: the model and publishing --------------------------------------------------
+    # ---- worker thread: prepare, infer, publish -------------------------------------------------
     def _work(self) -> None:
-        while True:
-            with self._mailbox_lock:
-                while self._mailbox is None and self._running:
-                    self._mailbox_lock.wait(timeout=0.5)
-                if not self._running:
-                    return
-                frame, queued_at = self._mailbox
-                self._mailbox = None
+        while (taken := self._mailbox.take()) is not None:
+            frame, queued_at = taken
             try:
                 self._process(frame, queued_at)
             except Exception as error:  # never let one frame kill the worker
@@ -666,62 +405,64 @@ class StereoNetNode(Node):
     def _process(self, frame, queued_at: float) -> None:
         started = time.perf_counter()
         pipeline = self.pipeline  # one model for the whole frame, even if a switch lands meanwhile
-        try:
-            prepared = pipeline.prepare(frame, rectifier=self.rectifier, check=self.input_check)
-        except FrameSkipped as skipped:
-            topics = [self._image_topics[skipped.side]] if skipped.side else list(self._image_topics.values())
-            self._error(skipped.kind, f"{', '.join(topics)}: {skipped}", frame_failed=True)
+        prepared = self._prepare(pipeline, frame)
+        if prepared is None:
             return
-        self._warn_if_not_rectified()
-        # Disparity is still published without usable calibration; the status says why depth is not.
-        self.stats.depth_missing = prepared.calibration_error or ""
-        if prepared.calibration_error:
-            self._error("camera_info", f"{self._info_topics}: {prepared.calibration_error}")
-        wanted = self._wanted_outputs(prepared)
-        self._publish_rectified(frame.left_image.header, prepared)
+        wanted = self.outputs.wanted(prepared)
+        self.outputs.publish_rectified(frame.left_image.header, prepared)
         if not any(wanted.values()):
             self.stats.skipped_no_subscriber += 1
             self.health.record("unwatched")
-            self._offer_to_adaptation(prepared)
+            self.online.offer(prepared)
             return
         decode_s = time.perf_counter() - started
         self._note_input(prepared)
-        try:
-            (prediction,), inference_s = pipeline.infer([prepared], input_scale=self.params["input_scale"])
-        except ValueError as error:
-            self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}", frame_failed=True)
+        inferred = self._infer(pipeline, frame, prepared)
+        if inferred is None:
             return
-        except RuntimeError as error:  # CUDA out of memory and friends: skip this frame, keep going
-            self._error("inference", f"frame at stamp {frame.stamp_ns} ns skipped, inference failed: {error}",
-                        frame_failed=True)
-            _release_cuda_memory()
-            return
+        prediction, inference_s = inferred
         outputs = pipeline.outputs(prepared, prediction, depth=wanted["depth"], points=wanted["points"],
-                                        min_depth=self.params["min_depth"], max_depth=self.params["max_depth"],
-                                        confidence_threshold=self.params["confidence_threshold"],
-                                        input_scale=self.params["input_scale"])
+                                   min_depth=self.params["min_depth"], max_depth=self.params["max_depth"],
+                                   confidence_threshold=self.params["confidence_threshold"],
+                                   input_scale=self.params["input_scale"])
         header = frame.left_image.header
-        self._publish(header, frame, prepared, outputs, wanted)
+        self.outputs.publish(header, frame, prepared, outputs, wanted)
         self.health.published(_stamp_age_s(self, header.stamp))
         self.stats.record(decode=decode_s, inference=inference_s, frame=time.perf_counter() - started,
                           pipeline=time.monotonic() - queued_at, latency=_stamp_age_s(self, header.stamp))
         first_frames = self.speed.record(inference_s)
         if first_frames:
             self.get_logger().info(first_frames)
-        self._offer_to_adaptation(prepared)  # after publishing: the frame's latency is not the adaptation's
+        self.online.offer(prepared)  # after publishing: the frame's latency is not the adaptation's
 
-    def _offer_to_adaptation(self, prepared) -> None:
-        """While adapting, at most one frame per ADAPT_OFFER_PERIOD_S is considered for the
-        reservoir (a thumbnail; the frame is resized and copied only when kept)."""
-        supervisor = self.adaptation
-        now = time.monotonic()
-        if supervisor is None or now - self._last_offer < ADAPT_OFFER_PERIOD_S:
-            return
-        self._last_offer = now
+    def _prepare(self, pipeline: StereoPipeline, frame):
+        """Decode and check the pair; None when it is skipped (the error names the topic)."""
         try:
-            supervisor.offer(prepared.left, prepared.right, color_order=prepared.color_order)
-        except Exception as error:  # adaptation must never cost a frame
-            self._error("adaptation", f"a frame could not be kept for adaptation: {type(error).__name__}: {error}")
+            prepared = pipeline.prepare(frame, rectifier=self.rectifier, check=self.input_check)
+        except FrameSkipped as skipped:
+            topics = [self._image_topics[skipped.side]] if skipped.side else list(self._image_topics.values())
+            self._error(skipped.kind, f"{', '.join(topics)}: {skipped}", frame_failed=True)
+            return None
+        self._warn_if_not_rectified()
+        # Disparity is still published without usable calibration; the status says why depth is not.
+        self.stats.depth_missing = prepared.calibration_error or ""
+        if prepared.calibration_error:
+            self._error("camera_info", f"{self._info_topics}: {prepared.calibration_error}")
+        return prepared
+
+    def _infer(self, pipeline: StereoPipeline, frame, prepared):
+        """(prediction, seconds) for the prepared pair; None when it is skipped (counted, logged)."""
+        try:
+            (prediction,), inference_s = pipeline.infer([prepared], input_scale=self.params["input_scale"])
+        except ValueError as error:
+            self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}", frame_failed=True)
+            return None
+        except RuntimeError as error:  # CUDA out of memory and friends: skip this frame, keep going
+            self._error("inference", f"frame at stamp {frame.stamp_ns} ns skipped, inference failed: {error}",
+                        frame_failed=True)
+            _release_cuda_memory()
+            return None
+        return prediction, inference_s
 
     def _warn_if_not_rectified(self) -> None:
         """Once: the images called rectified do not look rectified (pipeline/rectify.py's check)."""
@@ -735,14 +476,6 @@ class StereoNetNode(Node):
         self.health.warn("input_not_rectified", message)
         self.get_logger().warning(message)
 
-    def _publish_rectified(self, header, prepared) -> None:
-        if not (self.pub_rectified and self.params["publish_rectified"]):
-            return
-        for side, view in (("left", prepared.left), ("right", prepared.right)):
-            if self.pub_rectified[side].get_subscription_count():
-                fields = image_fields(view, prepared.color_order)
-                self.pub_rectified[side].publish(_image_from_fields(header, fields))
-
     def _note_input(self, prepared) -> None:
         """Remember the input's size (a new model compiles for it) and say when it changes: the
         network is served at the new size (compiled anew where compiled), without a restart."""
@@ -754,36 +487,6 @@ class StereoNetNode(Node):
                                    + (" (compiling for it; this frame waits)" if self.params["compile"] else ""))
         self.stats.input_size = f"{current[0][1]}x{current[0][0]}"
         self._last_input = current
-
-    def _wanted_outputs(self, prepared) -> dict[str, bool]:
-        """Which outputs to compute: switched on, and somebody subscribes (depth and points also
-        need usable calibration)."""
-        calibrated = prepared.geometry is not None
-        return {
-            "disparity": self.params["publish_disparity"] and self.pub_disparity.get_subscription_count() > 0,
-            "depth": (self.params["publish_depth"] and calibrated
-                      and (self.pub_depth.get_subscription_count() > 0
-                           or self.pub_depth_info.get_subscription_count() > 0)),
-            "confidence": self.params["publish_confidence"] and self.pub_confidence.get_subscription_count() > 0,
-            "points": self.params["publish_points"] and calibrated and self.pub_points.get_subscription_count() > 0,
-        }
-
-    def _publish(self, header, frame, prepared, outputs, wanted: dict[str, bool]) -> None:
-        if wanted["disparity"]:
-            self.pub_disparity.publish(_disparity_msg(header, outputs.disparity))
-        if wanted["depth"]:
-            self.pub_depth.publish(_image_from_fields(header, depth_image_fields(outputs.depth,
-                                                                                 self.params["depth_encoding"])))
-            info = _copy_camera_info(frame.left_info)
-            if prepared.rectified_infos is not None:  # rectified here: the depth is in P's frame, undistorted
-                rectified = prepared.rectified_infos[0]
-                info.d, info.k, info.r = [], list(rectified.k), list(rectified.r)
-            info.header = header
-            self.pub_depth_info.publish(info)
-        if wanted["confidence"]:
-            self.pub_confidence.publish(_image_msg(header, outputs.confidence))
-        if wanted["points"] and outputs.points is not None:
-            self.pub_points.publish(_points_msg(header, outputs.points))
 
     # ---- reporting ----------------------------------------------------------------------------
     def _error(self, kind: str, message: str, *, frame_failed: bool = False) -> None:
@@ -818,37 +521,181 @@ class StereoNetNode(Node):
                                      "device": str(self.predictor.device), "precision": self.predictor.precision,
                                      **self.speed.values(), "frames published": str(self.stats.frames),
                                      "weights": f"{self.predictor.metadata.get('path', '')} ({self.weights_source})",
-                                     "adaptation": self._adaptation_summary(self.adaptation_status()),
+                                     "adaptation": self.online.summary(),
                                      "unmatched images": str(self.sync.unmatched_images),
                                      **{f"input QoS {side}": text for side, text in qos.items()}}, input_qos=qos)
-        status = DiagnosticStatus(level=bytes([report.level]), message=report.message,
-                                  name=f"stereonet_node: {self.get_fully_qualified_name()}",
-                                  hardware_id=str(self.predictor.device),
-                                  values=[KeyValue(key=key, value=value) for key, value in report.values.items()])
-        array_msg = DiagnosticArray(status=[status])
-        array_msg.header.stamp = self.get_clock().now().to_msg()
-        self.pub_diagnostics.publish(array_msg)
+        self.pub_diagnostics.publish(_diagnostics_msg(report, name=f"stereonet_node: {self.get_fully_qualified_name()}",
+                                                      hardware_id=str(self.predictor.device),
+                                                      stamp=self.get_clock().now().to_msg()))
 
     def _report_status(self) -> None:
         status = self.status()
         self.pub_status.publish(String(data=json.dumps(status)))
         if status["frames"]:
-            self.get_logger().info(
-                f"{status['fps']:.1f} fps, median: decode+checks {status['decode_ms_median']:.0f} ms, inference "
-                f"{status['inference_ms_median']:.0f} ms, frame {status['frame_ms_median']:.0f} ms, pair-to-publish "
-                f"{status['pipeline_ms_median']:.0f} ms, stamp-to-publish {status['latency_ms_median']:.0f} ms; "
-                f"dropped {status['dropped_stale']} stale / "
-                f"{status['unmatched_images']} unmatched, errors {status['errors'] or 'none'}",
-                throttle_duration_sec=max(self.params["status_period"], 1.0))
+            self.get_logger().info(_status_line(status), throttle_duration_sec=max(self.params["status_period"], 1.0))
 
     def stop(self) -> None:
-        with self._mailbox_lock:
-            self._running = False
-            self._mailbox_lock.notify_all()
+        self._mailbox.close()
         self._worker.join(timeout=10.0)
-        supervisor = self._detach_adaptation()
-        if supervisor is not None:
-            supervisor.stop()
+        self.online.close()
+
+
+def _declare_parameters(node: Node) -> dict[str, Any]:
+    """Declare every parameter of the one table (pipeline/parameters.py) on ``node``; their values, checked."""
+    values = {}
+    for spec in PARAMETERS:
+        descriptor = ParameterDescriptor(description=spec.description, additional_constraints=spec.constraints,
+                                         read_only=False)
+        if spec.integer_range:
+            descriptor.integer_range = [IntegerRange(from_value=spec.integer_range[0],
+                                                     to_value=spec.integer_range[1], step=1)]
+        if spec.float_range:
+            descriptor.floating_point_range = [FloatingPointRange(from_value=spec.float_range[0],
+                                                                  to_value=spec.float_range[1], step=0.0)]
+        # ROS enforces types and ranges on declaration; validate() adds choices and devices.
+        values[spec.name] = spec.validate(node.declare_parameter(spec.name, spec.default, descriptor).value)
+    check_consistency(values)
+    return values
+
+
+def _startup_predictor(p: dict[str, Any], *, node_name: str, logger) -> tuple[StereoPredictor, str, str]:
+    """(predictor, weights_source, why adapt_output was refused or ""): the weights asked for; with
+    none, this camera's adapt_output where it holds the variant asked for, else the shipped ones."""
+    adapt_output_refused = ""
+    if not p["weights"]:
+        adapted, adapt_output_refused = adapted_predictor(p, node_name=node_name, logger=logger)
+        if adapted is not None:
+            return adapted, "adapt_output", ""
+    try:
+        return predictor_from_params(p), "weights" if p["weights"] else "shipped", adapt_output_refused
+    except (CheckpointError, ValueError) as error:
+        raise StartupError(f"{error} (parameters: k={p['k']}, refinement_levels={p['refinement_levels']}, "
+                           f"weights={p['weights']!r})") from error
+
+
+def _validated_changes(parameters) -> dict[str, Any]:
+    """Name -> checked value for the node's parameters among ``parameters``; ValueError names the
+    first one refused (a value out of its choices, or one fixed for the node's life)."""
+    changed = {}
+    for parameter in parameters:
+        spec = SPECS.get(parameter.name)
+        if spec is None:
+            continue
+        if not spec.runtime_changeable:
+            # Device, sync, QoS and transport are fixed for the node's life (they shape its topics
+            # and threads): restart the node to change them.
+            raise ValueError(
+                f"'{parameter.name}' cannot be changed at run time; restart the node with the new value "
+                f"(runtime-changeable: {', '.join(s.name for s in PARAMETERS if s.runtime_changeable)})")
+        changed[parameter.name] = spec.validate(parameter.value)
+    return changed
+
+
+def _status_line(status: dict[str, Any]) -> str:
+    """The status timer's log line."""
+    return (f"{status['fps']:.1f} fps, median: decode+checks {status['decode_ms_median']:.0f} ms, inference "
+            f"{status['inference_ms_median']:.0f} ms, frame {status['frame_ms_median']:.0f} ms, pair-to-publish "
+            f"{status['pipeline_ms_median']:.0f} ms, stamp-to-publish {status['latency_ms_median']:.0f} ms; "
+            f"dropped {status['dropped_stale']} stale / "
+            f"{status['unmatched_images']} unmatched, errors {status['errors'] or 'none'}")
+
+
+def _diagnostics_msg(report, *, name: str, hardware_id: str, stamp) -> DiagnosticArray:
+    status = DiagnosticStatus(level=bytes([report.level]), message=report.message, name=name, hardware_id=hardware_id,
+                              values=[KeyValue(key=key, value=value) for key, value in report.values.items()])
+    array_msg = DiagnosticArray(status=[status])
+    array_msg.header.stamp = stamp
+    return array_msg
+
+
+class _Mailbox:
+    """One slot between the executor thread (put) and the inference thread (take): a new pair
+    replaces the one waiting, so a camera faster than the model costs dropped frames, never a
+    growing queue or growing latency."""
+
+    def __init__(self) -> None:
+        self._ready = threading.Condition()
+        self._item = None
+        self._open = True
+
+    def put(self, item) -> bool:
+        """Leave ``item`` for the taker; True when it replaced one not taken yet."""
+        with self._ready:
+            replaced = self._item is not None
+            self._item = item
+            self._ready.notify()
+        return replaced
+
+    def take(self):
+        """The item left, once there is one; None once closed."""
+        with self._ready:
+            while self._item is None and self._open:
+                self._ready.wait(timeout=0.5)
+            if not self._open:
+                return None
+            item, self._item = self._item, None
+            return item
+
+    def close(self) -> None:
+        """Wake the taker: take() returns None from now on."""
+        with self._ready:
+            self._open = False
+            self._ready.notify_all()
+
+
+class _Outputs:
+    """The output publishers and what one frame publishes on them. Reliable: a reliable publisher
+    serves reliable and best-effort subscribers."""
+
+    def __init__(self, node: Node, *, params: dict[str, Any]) -> None:
+        self._params = params  # the node's, read per frame: publish_* and depth_encoding change at run time
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=params["qos_depth"],
+                         reliability=ReliabilityPolicy.RELIABLE)
+        self.disparity = node.create_publisher(DisparityImage, "disparity", qos)
+        self.depth = node.create_publisher(Image, "depth/image", qos)
+        self.depth_info = node.create_publisher(CameraInfo, "depth/camera_info", qos)
+        self.confidence = node.create_publisher(Image, "confidence", qos)
+        self.points = node.create_publisher(PointCloud2, "points2", qos)
+        # With rectify, the rectified views for viewers to overlay (image_proc's names).
+        self.rectified = ({side: node.create_publisher(Image, f"{side}/image_rect", qos)
+                           for side in ("left", "right")} if params["rectify"] else {})
+
+    def wanted(self, prepared) -> dict[str, bool]:
+        """Which outputs to compute: switched on, and somebody subscribes (depth and points also
+        need usable calibration)."""
+        p, calibrated = self._params, prepared.geometry is not None
+        return {
+            "disparity": p["publish_disparity"] and self.disparity.get_subscription_count() > 0,
+            "depth": (p["publish_depth"] and calibrated
+                      and (self.depth.get_subscription_count() > 0 or self.depth_info.get_subscription_count() > 0)),
+            "confidence": p["publish_confidence"] and self.confidence.get_subscription_count() > 0,
+            "points": p["publish_points"] and calibrated and self.points.get_subscription_count() > 0,
+        }
+
+    def publish_rectified(self, header, prepared) -> None:
+        if not (self.rectified and self._params["publish_rectified"]):
+            return
+        for side, view in (("left", prepared.left), ("right", prepared.right)):
+            if self.rectified[side].get_subscription_count():
+                fields = image_fields(view, prepared.color_order)
+                self.rectified[side].publish(_image_from_fields(header, fields))
+
+    def publish(self, header, frame, prepared, outputs, wanted: dict[str, bool]) -> None:
+        if wanted["disparity"]:
+            self.disparity.publish(_disparity_msg(header, outputs.disparity))
+        if wanted["depth"]:
+            self.depth.publish(_image_from_fields(header, depth_image_fields(outputs.depth,
+                                                                             self._params["depth_encoding"])))
+            info = _copy_camera_info(frame.left_info)
+            if prepared.rectified_infos is not None:  # rectified here: the depth is in P's frame, undistorted
+                rectified = prepared.rectified_infos[0]
+                info.d, info.k, info.r = [], list(rectified.k), list(rectified.r)
+            info.header = header
+            self.depth_info.publish(info)
+        if wanted["confidence"]:
+            self.confidence.publish(_image_msg(header, outputs.confidence))
+        if wanted["points"] and outputs.points is not None:
+            self.points.publish(_points_msg(header, outputs.points))
 
 
 # What each timer measures (node status keys are <name>_ms_median):
@@ -905,10 +752,6 @@ class _Stats:
                 "errors": dict(self.errors),
                 "last_errors": dict(self.last_errors),
             }
-
-
-def _px(value) -> str:
-    return f"{value:.2f} px" if isinstance(value, float) else "-"
 
 
 def _stamp_age_s(node, stamp) -> float:

@@ -80,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=pathlib.Path, required=True, help="run folder")
     _model_and_schedule_arguments(parser.add_argument_group("model and optimisation"))
     _data_arguments(parser.add_argument_group("data"))
+    _teacher_and_validation_arguments(parser.add_argument_group("the teacher's pairs, validation and loss terms"))
     _run_arguments(parser.add_argument_group("run, checkpoints and validation"))
     return parser
 
@@ -141,6 +142,21 @@ def _data_arguments(parser) -> None:
                              "core.loss.self_supervised_loss instead of ground truth)")
     parser.add_argument("--self-supervised-weight", type=float, default=1.0,
                         help="weight of the self-supervised loss against the supervised one")
+    parser.add_argument("--scale-range", default="1-1", metavar="MIN-MAX",
+                        help="with --synthetic-fraction: real pairs resized by a log-uniform factor in this range")
+    parser.add_argument("--synthetic-size", default="160x320", metavar="HxW", help="generated image size")
+    parser.add_argument("--synthetic-max-disparity", type=float, default=None,
+                        help="largest generated disparity (default: 0.9 x --max-disparity)")
+    parser.add_argument("--synthetic-surfaces", default="", metavar="MIN-MAX",
+                        help="foreground surfaces per generated scene (default: the generator's 5-30)")
+    parser.add_argument("--synthetic-textures", default="", metavar="KIND,KIND,...",
+                        help="texture kinds drawn uniformly, repeats weight them (default: the generator's "
+                             "noise,noise,stripes,checkers,flat,natural,natural)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=1, help="data loader processes (generation runs there)")
+
+
+def _teacher_and_validation_arguments(parser) -> None:
     parser.add_argument("--teacher-data", action="append", default=[], metavar="READER:FOLDER",
                         help="real pairs without ground truth labelled by the teacher (SGBM's confident pixels), "
                              "e.g. unlabelled:../shared/data/train/unlabelled or sequences:...; repeatable. Pairs "
@@ -169,18 +185,6 @@ def _data_arguments(parser) -> None:
                         help="weight of a photometric term (SSIM + L1 of the right view warped into the left) on the "
                              "teacher's pairs, over the pixels the teacher left unlabelled and the predicted "
                              "disparity shows visible in the right view (0 = off)")
-    parser.add_argument("--scale-range", default="1-1", metavar="MIN-MAX",
-                        help="with --synthetic-fraction: real pairs resized by a log-uniform factor in this range")
-    parser.add_argument("--synthetic-size", default="160x320", metavar="HxW", help="generated image size")
-    parser.add_argument("--synthetic-max-disparity", type=float, default=None,
-                        help="largest generated disparity (default: 0.9 x --max-disparity)")
-    parser.add_argument("--synthetic-surfaces", default="", metavar="MIN-MAX",
-                        help="foreground surfaces per generated scene (default: the generator's 5-30)")
-    parser.add_argument("--synthetic-textures", default="", metavar="KIND,KIND,...",
-                        help="texture kinds drawn uniformly, repeats weight them (default: the generator's "
-                             "noise,noise,stripes,checkers,flat,natural,natural)")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=1, help="data loader processes (generation runs there)")
 
 
 def _run_arguments(parser) -> None:

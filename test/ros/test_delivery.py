@@ -4,7 +4,7 @@ started with the shipped YAML as a user starts it, and the node's own counters s
 Counted, not assumed: with a reliable driver (Fast DDS defaults) every pair must arrive at camera
 sizes (the node subscribes reliable because qos_reliability auto follows the publishers), and so
 with a best-effort driver that runs with the shipped Fast DDS profile. A best-effort driver with
-Fast DDS defaults may lose images (that is the transport, measured in the README); whenever the
+Fast DDS defaults may lose images (that is the transport, measured in docs/inputs.md); whenever the
 node can tell that more than 10 % of a side's images were lost, its diagnostics must say so, with
 the fix.
 """

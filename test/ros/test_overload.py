@@ -12,7 +12,7 @@ def test_a_camera_faster_than_the_model_costs_whole_pairs_counted_as_dropped(tmp
     arrives and the pairs it has no time for are dropped whole in its one-pair mailbox, counted as
     dropped (the diagnostics say so), never as lost input. The driver runs with the shipped Fast
     DDS profile: with Fast DDS defaults a driver whose 640x480 images go over UDP fragments lost
-    1-5 of 200 left images to a node keeping both cores busy, reliable or not (README)."""
+    1-5 of 200 left images to a node keeping both cores busy, reliable or not (docs/inputs.md)."""
     pairs, rate = 30, 15.0
     with running_node(qos="auto", log=tmp_path / "node.log", outputs=("disparity",),
                       params=("compile:=false",)) as (observer, process):

@@ -2,7 +2,13 @@ import pathlib
 
 import pytest
 
-from stereonet_ros.pipeline.parameters import PARAMETERS, load_params_file, read_params_file
+from stereonet_ros.pipeline.parameters import (
+    PARAMETERS,
+    TABLE_MARKERS,
+    load_params_file,
+    markdown_table,
+    read_params_file,
+)
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
@@ -48,19 +54,13 @@ def test_unreadable_file(tmp_path):
         load_params_file(tmp_path / "absent.yaml")
 
 
-def test_readme_parameter_table_matches_the_definitions():
-    """Every parameter has one row in the README's table with its real default and whether it
-    changes at run time, and the table lists nothing else: the two cannot drift apart."""
-    text = (REPO / "README.md").read_text()
-    table = text[text.index("| parameter | default | at run time | meaning |"):]
-    rows = {}
-    for line in table.splitlines()[2:]:
-        if not line.startswith("| `"):
-            break
-        name, default, runtime = (cell.strip().strip("`") for cell in line.split("|")[1:4])
-        rows[name] = (default, runtime)
-
-    def shown(value):
-        return ("true" if value else "false") if isinstance(value, bool) else ('""' if value == "" else str(value))
-    assert rows == {spec.name: (shown(spec.default), "yes" if spec.runtime_changeable else "restart")
-                    for spec in PARAMETERS}
+def test_docs_parameter_table_is_the_one_rendered_from_the_definitions():
+    """docs/parameters.md shows exactly the table rendered from PARAMETERS (every parameter, its
+    real default, run-time change and meaning, nothing else), so the two cannot drift apart."""
+    text = (REPO / "docs" / "parameters.md").read_text()
+    start, end = TABLE_MARKERS
+    assert f"{start}\n{markdown_table()}\n{end}" in text, (
+        "docs/parameters.md's table is stale: python -c \"from stereonet_ros.pipeline.parameters import "
+        "update_markdown_table as u; u('docs/parameters.md')\"")
+    rows = [line for line in markdown_table().splitlines()[2:]]
+    assert [row.split("|")[1].strip().strip("`") for row in rows] == [spec.name for spec in PARAMETERS]

@@ -117,24 +117,25 @@ def test_pairs_that_have_ground_truth_get_no_teacher_labels(scene, tmp_path):
     assert [f.name for f in kept] == ["unlabelled/other"] and dropped == ["unlabelled/same"]
 
 
-def _write_pairs_csv(root: pathlib.Path) -> None:
+def write_pairs_csv(root: pathlib.Path, scenes: tuple[str, ...] = ("s0", "s1")) -> None:
+    """A pairs.csv folder of generated Middlebury-2006-like scenes (48x96, d = value / 4)."""
     rows = ["benchmark,scene,left,right,disp_left,width,height,gt_format,disp_scale,source_repo"]
-    for index in range(2):
+    for index, scene in enumerate(scenes):
         pair = generate_pair(index, SceneConfig(height=48, width=96, max_disparity=20.0))
-        folder = root / "middlebury2006" / f"s{index}"
+        folder = root / "middlebury2006" / scene
         folder.mkdir(parents=True)
         cv2.imwrite(str(folder / "view1.png"), pair.left[..., ::-1])
         cv2.imwrite(str(folder / "view5.png"), pair.right[..., ::-1])
         cv2.imwrite(str(folder / "disp1.png"), np.clip(np.round(pair.disparity_left * 4), 1, 255).astype(np.uint8))
-        rel = f"middlebury2006/s{index}"
-        rows.append(f"middlebury2006,s{index},{rel}/view1.png,{rel}/view5.png,{rel}/disp1.png,96,48,png,"
+        rel = f"middlebury2006/{scene}"
+        rows.append(f"middlebury2006,{scene},{rel}/view1.png,{rel}/view5.png,{rel}/disp1.png,96,48,png,"
                     "disparity=value/4,test")
     (root / "pairs.csv").write_text("\n".join(rows) + "\n")
 
 
 def test_trainer_learns_from_teacher_pairs_and_validates_on_held_out_scenes(scene, tmp_path, capsys):
     data = tmp_path / "train"
-    _write_pairs_csv(data)
+    write_pairs_csv(data)
     sequence = tmp_path / "sequences" / "cam" / "seq"
     for side, view in (("left", scene.left), ("right", scene.right)):
         (sequence / side).mkdir(parents=True)

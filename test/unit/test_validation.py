@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from test_teacher import write_pairs_csv
 
 from stereonet_ros.core.checkpoint import load_checkpoint
 from stereonet_ros.data.readers import READERS
@@ -34,18 +35,7 @@ TINY_SPLIT = (
 def _write_training_folder(root: pathlib.Path) -> None:
     """pairs.csv with three labelled scenes, sequences/cam/{held_seq (3 frames), kept_seq, forest_1},
     unlabelled/forest_2 (the held-out place's other copy) and unlabelled/meadow."""
-    rows = ["benchmark,scene,left,right,disp_left,width,height,gt_format,disp_scale,source_repo"]
-    for index, scene in enumerate(("held_scene", "kept_a", "kept_b")):
-        pair = generate_pair(index, SceneConfig(height=48, width=96, max_disparity=20.0))
-        folder = root / "middlebury2006" / scene
-        folder.mkdir(parents=True)
-        cv2.imwrite(str(folder / "view1.png"), pair.left[..., ::-1])
-        cv2.imwrite(str(folder / "view5.png"), pair.right[..., ::-1])
-        cv2.imwrite(str(folder / "disp1.png"), np.clip(np.round(pair.disparity_left * 4), 1, 255).astype(np.uint8))
-        rel = f"middlebury2006/{scene}"
-        rows.append(f"middlebury2006,{scene},{rel}/view1.png,{rel}/view5.png,{rel}/disp1.png,96,48,png,"
-                    "disparity=value/4,test")
-    (root / "pairs.csv").write_text("\n".join(rows) + "\n")
+    write_pairs_csv(root, ("held_scene", "kept_a", "kept_b"))
     frames = {"held_seq": 3, "kept_seq": 2, "forest_1": 1}
     seed = 10
     for sequence, count in frames.items():
