@@ -28,7 +28,7 @@
     rectify: false          # true: inputs are raw (left|right/image_raw + calibrated camera_info), rectified here
     publish_rectified: false  # with rectify: the rectified views on left|right/image_rect (run time)
     input_scale: 1.0        # 0.25..1: run the network at this fraction of the resolution; outputs stay full size (run time)
-    inference_threads: 0    # CPU threads of inference; 0 = torch's default (one per core)
+    inference_threads: 0    # CPU threads of inference; 0 = every core, less adapt_threads while adapting
     # Online adaptation to this camera (node only; the replay and the fleet ignore these):
     adapt: false            # true: adapt while serving, better weights switched in and written to adapt_output (run time)
     adapt_output: ""        # "" = $ROS_HOME/stereonet_ros/<node's full name>_<variant>.pt (~/.ros without ROS_HOME)
@@ -36,4 +36,6 @@
     adapt_threads: 1        # CPU threads of the adaptation worker (lower priority than inference)
     adapt_precision: auto   # the worker's training precision: auto (bf16 where native, else fp32) | fp32 | bf16
     adapt_evaluate_every: 50  # steps between held-back evaluations (each may hand better weights back)
+    adapt_minutes: 0.0      # budget from each 'adapt: true' (0 = until set false); then the cores go back
+    adapt_patience: 10      # evaluations without a 2 % gain before the worker ends as converged (0 = never)
     adapt_switch_period: 60.0  # least seconds between two switches to adapted weights

@@ -65,6 +65,9 @@ def compile_network(network: torch.nn.Module, device: torch.device):
     if device.type == "cpu":
         import torch._inductor.config as inductor_config
         inductor_config.freezing = True
+        # Kernels read the thread count when they run, not when compiled: the node gives a core to
+        # online adaptation and takes it back between frames (torch.set_num_threads).
+        inductor_config.cpp.dynamic_threads = True
         return torch.compile(network, dynamic=False)
     # CUDA: "reduce-overhead" captures CUDA graphs, so a frame is one graph launch, no host syncs.
     return torch.compile(network, dynamic=False, mode="reduce-overhead")

@@ -116,9 +116,9 @@ PARAMETERS = (
                   runtime_changeable=True),
     ParameterSpec("status_period", 5.0, "seconds between status summaries (log + '~/status')",
                   float_range=(0.1, 3600.0), node_only=True),
-    ParameterSpec("inference_threads", 0, "CPU threads of the network's inference (0 = torch's default, one per "
-                  "core); on a small CPU with adapt, leave the worker a core (e.g. 1 and adapt_threads 1 on 2 cores)",
-                  integer_range=(0, 256), node_only=True),
+    ParameterSpec("inference_threads", 0, "CPU threads of the network's inference: 0 = every core, less "
+                  "adapt_threads while adaptation runs on the CPU (every core again when it ends); a number is kept "
+                  "as set", integer_range=(0, 256), node_only=True),
     ParameterSpec("adapt", False, "adapt the network to this camera while serving (no ground truth: SGBM's confident "
                   "pixels teach it, in a separate low-priority process); better weights are switched in and written "
                   "to adapt_output", runtime_changeable=True, node_only=True),
@@ -135,6 +135,11 @@ PARAMETERS = (
                   choices=("auto", "fp32", "bf16"), node_only=True),
     ParameterSpec("adapt_evaluate_every", 50, "adaptation steps between evaluations on the held-back frames (each may "
                   "hand better weights back)", integer_range=(1, 100000), node_only=True),
+    ParameterSpec("adapt_minutes", 0.0, "adaptation's time budget in minutes from each time adapt is switched on "
+                  "(0 = until adapt is set to false); when it is spent the worker ends, its cores go back to inference "
+                  "and the served weights stay", float_range=(0.0, 100000.0), node_only=True),
+    ParameterSpec("adapt_patience", 10, "held-back evaluations in a row that find nothing 2 % better than the served "
+                  "weights before the worker ends as converged (0 = never)", integer_range=(0, 1000), node_only=True),
     ParameterSpec("adapt_switch_period", 60.0, "least seconds between two switches to adapted weights (each switch "
                   "rebuilds, and recompiles, the network)", float_range=(1.0, 86400.0), node_only=True),
 )

@@ -21,8 +21,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import torch
-
 from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.parameters import (
@@ -84,6 +82,7 @@ class NodeAdaptation:
         self._last_offer = -math.inf
         self._lock = threading.Lock()  # generation, write and swap against a stop
         self.switching = False  # a switch to adapted weights holds the model-switch lock
+        self._ended: dict[str, Any] | None = None  # how the last run ended by itself (converged, budget)
 
     # ---- parameters ---------------------------------------------------------------------------
     def begin(self) -> None:
@@ -151,26 +150,33 @@ class NodeAdaptation:
         p = self._params
         self.output = adapt_output_path(p, self._node_name)
         self._started_from = self._served().metadata.get("path", "")
+        deadline = time.time() + 60.0 * p["adapt_minutes"] if p["adapt_minutes"] else 0.0  # a fresh budget
 
         def worker_settings() -> WorkerSettings:  # a restarted worker starts from what is served then
             served = self._served()
             return WorkerSettings(weights=served.metadata["path"], max_disparity=served.config.max_disparity,
                                   device=str(served.device), precision=p["adapt_precision"],
-                                  threads=p["adapt_threads"], evaluate_every=p["adapt_evaluate_every"])
+                                  threads=p["adapt_threads"], evaluate_every=p["adapt_evaluate_every"],
+                                  patience=p["adapt_patience"], deadline=deadline)
         self.supervisor = AdaptationSupervisor(worker_settings, capacity=p["adapt_frames"],
                                                input_scale=p["input_scale"])
         self.supervisor.start()
         self._health.clear("adaptation")
         self._health.clear("adaptation_output")
-        self.error = ""
+        self.error, self._ended = "", None
+        budget = f"{p['adapt_minutes']:g} min" if p["adapt_minutes"] else "until adapt is set to false"
         self._logger.info(f"adaptation on: collecting up to {p['adapt_frames']} frames, worker pid "
                           f"{self.supervisor.pid} ({p['adapt_threads']} thread(s), precision "
-                          f"{p['adapt_precision']}); adapted weights go to {self.output}")
-        if self._served().device.type == "cpu" and not p["inference_threads"]:
-            self._logger.info(
-                f"inference uses every core (inference_threads: 0, {torch.get_num_threads()} threads); the worker runs "
-                "at a lower priority on what inference leaves: where the model is busier than the camera allows, "
-                "set inference_threads to leave it a core (e.g. inference_threads: 1, adapt_threads: 1 on 2 cores)")
+                          f"{p['adapt_precision']}, budget {budget}, ends after {p['adapt_patience']} evaluations "
+                          f"without a gain); adapted weights go to {self.output}")
+
+    def cores_held(self) -> int:
+        """CPU threads the worker holds now, which inference leaves it when inference_threads is 0
+        (none on CUDA, where the worker shares the GPU, and none once it has ended)."""
+        supervisor = self.supervisor
+        if supervisor is None or not supervisor.running or self._served().device.type != "cpu":
+            return 0
+        return self._params["adapt_threads"]
 
     def _stop(self, why: str) -> None:
         """Stop the worker (off the caller's thread: it may take a step's time) and drop what it
@@ -211,7 +217,8 @@ class NodeAdaptation:
                                              f"{type(error).__name__}: {error}")
 
     def poll(self) -> None:
-        """Executor timer: the worker's news; a switch to better weights when one is due."""
+        """Executor timer: the worker's news; a switch to better weights when one is due; the end
+        of a worker that stopped by itself (its last weights switched in first)."""
         supervisor = self.supervisor
         if supervisor is None:
             return
@@ -220,8 +227,12 @@ class NodeAdaptation:
             # The new worker starts from the weights being served: what the dead one offered and was
             # not switched in yet is judged against those, not against its own offer, so it goes.
             self._drop_pending()
-            self._logger.warning(f"{died}; serving on with the last good weights")
-            self._health.warn("adaptation", f"{died}; serving on with the last good weights")
+            if supervisor.running:
+                self._logger.warning(f"{died}; serving on with the last good weights")
+                self._health.warn("adaptation", f"{died}; serving on with the last good weights")
+            else:  # no restarts left: adaptation has failed, which is an error, not a passing state
+                self._logger.error(f"{died}; serving on with the last good weights")
+                self._health.error("adaptation", f"{died}; serving on with the last good weights")
         elif supervisor.running and supervisor.status()["state"] == "adapting":
             self._health.clear("adaptation")
         if handed:  # each is better than the one before on the held-back frames: the newest wins
@@ -229,12 +240,33 @@ class NodeAdaptation:
                 superseded.path.unlink(missing_ok=True)
             self._drop_pending()
             self._pending = handed[-1]
-        due = time.monotonic() - self._switched_at >= self._params["adapt_switch_period"]
+        ended = supervisor.finished is not None and not supervisor.running
+        due = ended or time.monotonic() - self._switched_at >= self._params["adapt_switch_period"]
         if self._pending is not None and due and self._switch_lock.acquire(blocking=False):
             pending, self._pending = self._pending, None
             self.switching = True
+            self._logger.info(f"switching to adapted weights from step {pending.report['steps']} (building the "
+                              "predictor while the current one serves)")
             threading.Thread(target=self._switch, args=(pending, self._generation), daemon=True,
                              name="stereonet_adapt_switch").start()
+        elif ended and self._pending is None and not self.switching:
+            self._end(supervisor)
+
+    def _end(self, supervisor: AdaptationSupervisor) -> None:
+        """The worker ended by itself (converged, or its budget spent): adaptation goes off, the
+        served weights stay, the status keeps how it ended, and adapt goes back to false (setting
+        it again starts afresh from what is served, with a fresh budget)."""
+        state, why = supervisor.finished
+        status = supervisor.status()
+        self._ended = {"state": state, "why": why, "steps": status.get("steps"),
+                       "served_teacher_epe_px": status.get("served_teacher_epe_px"),
+                       "start_teacher_epe_px": status.get("start_teacher_epe_px"),
+                       "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        self._detach()
+        threading.Thread(target=supervisor.stop, daemon=True, name="stereonet_adapt_stop").start()
+        self._logger.info(f"adaptation finished ({state}: {why}); serving {self._served().metadata.get('path')}")
+        threading.Thread(target=self._set_own_parameters, args=({"adapt": False},), daemon=True,
+                         name="stereonet_adapt_off").start()
 
     def _drop_pending(self) -> None:
         if self._pending is not None:
@@ -303,7 +335,9 @@ class NodeAdaptation:
         """``~/status``'s adaptation block: state (off, collecting, adapting, failed), frames kept,
         worker figures (held-back EPE vs the teacher at the start, served, now), switches."""
         supervisor = self.supervisor
-        status = {"state": "off", **(supervisor.status() if supervisor is not None else {})}
+        ended = self._ended if supervisor is None else None
+        status = {"state": ended["state"] if ended else "off", **(ended or {}),
+                  **(supervisor.status() if supervisor is not None else {})}
         if status["state"] == "stopped":
             status["state"] = "off"
         status.update({"enabled": self._params["adapt"], "output": str(adapt_output_path(
@@ -319,6 +353,10 @@ class NodeAdaptation:
             return f"off ({status['error']})" if status["error"] else "off"
         if state == "failed":
             return f"failed: {status['failure']}"
+        if state in ("converged", "budget"):
+            return (f"{state}: {status.get('why') or status.get('ended')}; serving held-back EPE vs teacher "
+                    f"{_px(status.get('served_teacher_epe_px'))} (start {_px(status.get('start_teacher_epe_px'))}) "
+                    f"after {status.get('steps') or 0} steps; {status['switches']} switch(es)")
         if state == "collecting":
             return (f"collecting: {status['frames']} frames kept of {status['capacity']} ({status['held_back']} held "
                     f"back; {status['needed']} needed to start)")

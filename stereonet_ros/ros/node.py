@@ -161,8 +161,7 @@ class StereoNetNode(Node):
             self.params = _declare_parameters(self)
         except (InvalidParameterValueException, ValueError) as error:
             raise StartupError(str(error)) from error
-        if self.params["inference_threads"]:
-            torch.set_num_threads(self.params["inference_threads"])
+        self.threads = _InferenceThreads(self.params, logger=self.get_logger())
         self.predictor, self.weights_source, self.adapt_output_refused = _startup_predictor(
             self.params, node_name=self.get_fully_qualified_name(), logger=self.get_logger())
         self.pipeline = StereoPipeline(self.predictor)
@@ -404,6 +403,8 @@ class StereoNetNode(Node):
 
     def _process(self, frame, queued_at: float) -> None:
         started = time.perf_counter()
+        if self.predictor.device.type == "cpu":
+            self.threads.use(held_by_adaptation=self.online.cores_held())
         pipeline = self.pipeline  # one model for the whole frame, even if a switch lands meanwhile
         prepared = self._prepare(pipeline, frame)
         if prepared is None:
@@ -513,7 +514,8 @@ class StereoNetNode(Node):
                 "precision": self.predictor.precision, "precision_reason": self.speed.reason,
                 "speed_advice": self.speed.advice, "first_frames_inference_ms": self.speed.first_frames_ms,
                 "weights": self.predictor.metadata.get("path", ""), "weights_source": self.weights_source,
-                "adapt_output_refused": self.adapt_output_refused, "adaptation": self.adaptation_status()}
+                "adapt_output_refused": self.adapt_output_refused, "adaptation": self.adaptation_status(),
+                "inference_threads": self.threads.in_use if self.predictor.device.type == "cpu" else None}
 
     def _publish_diagnostics(self) -> None:
         qos = {side: self.inputs[side].describe() for side in ("left", "right")}
@@ -706,6 +708,30 @@ TIMINGS = {
     "pipeline": "pair complete -> published, waiting in the mailbox included",
     "latency": "camera stamp -> published (meaningful when camera and node clocks agree)",
 }
+
+
+class _InferenceThreads:
+    """inference_threads: when set, the threads inference runs on; 0: every core, less those the
+    online adaptation's worker holds while it runs (every core again once it ends or stops)."""
+
+    def __init__(self, params: dict[str, Any], *, logger) -> None:
+        self._params, self._logger = params, logger
+        self.cores = torch.get_num_threads()  # torch's default before any change: one per core
+        if params["inference_threads"]:
+            torch.set_num_threads(params["inference_threads"])
+        self.in_use = params["inference_threads"] or self.cores  # what the last frame ran on
+
+    def wanted(self, held_by_adaptation: int) -> int:
+        return self._params["inference_threads"] or max(1, self.cores - held_by_adaptation)
+
+    def use(self, *, held_by_adaptation: int) -> None:
+        """On the inference thread, between frames: torch's thread count is the calling thread's."""
+        wanted = self.in_use = self.wanted(held_by_adaptation)
+        if torch.get_num_threads() != wanted:
+            torch.set_num_threads(wanted)
+            left = self.cores - wanted if not self._params["inference_threads"] else 0
+            self._logger.info(f"inference on {wanted} of {self.cores} CPU thread(s)"
+                              + (f" ({left} left to the adaptation worker)" if left > 0 else ""))
 
 
 class _Stats:

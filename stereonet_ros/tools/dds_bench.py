@@ -1,4 +1,4 @@
-"""`stereonet_dds_bench`: how many large best-effort images reach a subscriber in another process,
+"""`stereonet_bench dds`: how many large best-effort images reach a subscriber in another process,
 with Fast DDS's default transports and with the shipped large shared-memory profile.
 
 A publisher process sends --count images of --size (32FC1, the node's disparity and depth format:
@@ -56,7 +56,7 @@ PUBLISHER = textwrap.dedent("""
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stereonet_dds_bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="stereonet_bench dds", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--size", default="1280x720", help="WxH of the 32FC1 images")
     parser.add_argument("--count", type=int, default=50)
@@ -88,17 +88,13 @@ def deliver(width: int, height: int, count: int, rate: float, *, profile: str | 
     return int(output.strip().split()[-1])
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     width, height = (int(v) for v in args.size.split("x"))
-    print(f"stereonet_dds_bench: {args.count} best-effort 32FC1 images of {width}x{height} "
+    print(f"stereonet_bench dds: {args.count} best-effort 32FC1 images of {width}x{height} "
           f"({width * height * 4 / 1e6:.1f} MB) at {args.rate:g} Hz between two processes")
     for name, profile in (("Fast DDS defaults", None), ("shipped profile", str(fastdds_profile()))):
         received = deliver(width, height, args.count, args.rate, profile=profile)
         print(f"{name:18}: {received:4d}/{args.count} received ({100 * received / args.count:.0f} %)", flush=True)
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""`stereonet_delivery_bench`: how many of a camera driver's pairs reach `stereonet_node`.
+"""`stereonet_bench delivery`: how many of a camera driver's pairs reach `stereonet_node`.
 
 For each configuration, the node runs as its own process with the shipped YAML (and the input QoS
 given), `stereonet_fake_camera` runs as another with the publisher's QoS and Fast DDS settings, and
@@ -87,16 +87,15 @@ def running_node(*, qos: str, log: pathlib.Path, startup_timeout: float = 120.0,
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stereonet_delivery_bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="stereonet_bench delivery", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     add_stream_options(parser, sizes="384x288,640x480,1280x720")
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    print(f"stereonet_delivery_bench: {args.count} rgb8 pairs at {args.rate:g} Hz per run, the node with the "
+    print(f"stereonet_bench delivery: {args.count} rgb8 pairs at {args.rate:g} Hz per run, the node with the "
           "shipped YAML (profile: the node sets the shipped Fast DDS profile for itself)\n")
     print("| publisher | publisher's Fast DDS | node `qos_reliability` | size | left received | right received "
           "| unmatched left / right | node's input QoS | WARN |")
@@ -116,6 +115,3 @@ def main(argv: list[str] | None = None) -> int:
                           flush=True)
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

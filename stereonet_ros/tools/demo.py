@@ -40,8 +40,7 @@ from stereonet_ros.pipeline.messages import stamp_to_ns
 from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
 from stereonet_ros.pipeline.resources import default_params_file, fastdds_profile
 from stereonet_ros.tools.node_process import start_node, stop_node
-from stereonet_ros.tools.visualize import colorize_confidence, colorize_disparity, side_by_side
-from stereonet_ros.training.baselines import sgbm_matcher
+from stereonet_ros.tools.visualize import beside_sgbm, colorize_disparity
 
 SAMPLE_BAG = SAMPLE_DIR / "sample_bag"
 NAMESPACE = "/stereo"
@@ -103,11 +102,8 @@ def _single_pair(predictor: StereoPredictor, output: pathlib.Path, trained: bool
     depth = geometry.disparity_to_depth(prediction.disparity - geometry.cx_offset)
     out = output / f"{sample.name}_{predictor.config.variant_name}.png"
     # SGBM (the classical matcher the network must beat) on the same colour scale, holes black.
-    sgbm = sgbm_matcher(predictor.config.max_disparity).compute(sample.left, sample.right).astype(np.float32) / 16.0
-    scale = float(np.percentile(prediction.disparity, 99))
-    cv2.imwrite(str(out), side_by_side(sample.left, colorize_disparity(prediction.disparity, max_disparity=scale),
-                                       colorize_disparity(np.where(sgbm > 0, sgbm, np.nan), max_disparity=scale),
-                                       colorize_confidence(prediction.confidence)))
+    cv2.imwrite(str(out), beside_sgbm(sample.left, sample.right, prediction.disparity, prediction.confidence,
+                                      max_disparity=predictor.config.max_disparity))
     height, width = sample.left.shape
     finite = np.isfinite(depth)
     print(predictor.describe())

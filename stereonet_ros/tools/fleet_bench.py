@@ -1,4 +1,4 @@
-"""`stereonet_fleet_bench`: bags per minute of `stereonet_fleet` against `stereonet_replay` run
+"""`stereonet_bench fleet`: bags per minute of `stereonet_fleet` against `stereonet_replay` run
 one bag after the other, on the same bags, in the same run.
 
 Writes --bags bags of the bundled pair (--frames stereo frames each, raw, mcap), then times, each
@@ -24,16 +24,19 @@ from stereonet_ros.bag.sample_bag import find_pairs, write_bag
 from stereonet_ros.data.sample import SAMPLE_DIR, load_calibration
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="stereonet_fleet_bench", description=__doc__,
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stereonet_bench fleet", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--bags", type=int, default=8)
     parser.add_argument("--frames", type=int, default=10, help="stereo frames per bag")
     parser.add_argument("--params-file", type=pathlib.Path, help="YAML for both (default: the parameters' defaults)")
     parser.add_argument("--workers", default="1,2", help="fleet worker counts to time (default 1,2)")
     parser.add_argument("--cores", type=int, default=os.cpu_count(), help="cores for Ray (default: all)")
-    args = parser.parse_args(argv)
-    workdir = pathlib.Path(tempfile.mkdtemp(prefix="stereonet_fleet_bench_"))
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    workdir = pathlib.Path(tempfile.mkdtemp(prefix="stereonet_bench_fleet_"))
     try:
         pairs, calibration = find_pairs(SAMPLE_DIR), load_calibration(next(iter(sorted(SAMPLE_DIR.glob("*.json")))))
         for index in range(args.bags):
@@ -73,9 +76,6 @@ def _timed(command: list[str]) -> float:
 def _run(command: list[str]) -> None:
     done = subprocess.run(command, capture_output=True, text=True)
     if done.returncode != 0:
-        raise SystemExit(f"stereonet_fleet_bench: {' '.join(command)} failed ({done.returncode}):\n"
+        raise SystemExit(f"stereonet_bench fleet: {' '.join(command)} failed ({done.returncode}):\n"
                          f"{done.stdout}{done.stderr}")
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -3,7 +3,7 @@
 Three steps, each run as the user would run the tool, each written to one JSON report whether or
 not the others succeed (a step that fails records why):
 
-1. model only: `stereonet_bench` for the four variants at 1280x720 and 960x540, fp16 and fp32,
+1. model only: `stereonet_bench model` for the four variants at 1280x720 and 960x540, fp16 and fp32,
    with SGBM in the same run;
 2. the node end to end: `stereonet_node` (shipped YAML: the default variant, precision auto,
    compile) fed by `stereonet_fake_camera` (reliable, 1280x720), frames/s and latency as a
@@ -47,9 +47,9 @@ FORMS = {
 
 
 def model_only(form: dict, device: str, folder: pathlib.Path) -> dict:
-    """stereonet_bench's JSON for the four variants (rows with median ms and the ratio to SGBM)."""
+    """stereonet_bench model's JSON for the four variants (rows with median ms and the ratio to SGBM)."""
     path = folder / "bench.json"
-    _run([sys.executable, "-m", "stereonet_ros.tools.bench", "--variants", VARIANTS, "--sizes", form["sizes"],
+    _run([sys.executable, "-m", "stereonet_ros.tools.bench", "model", "--variants", VARIANTS, "--sizes", form["sizes"],
           "--device", device, "--options", form["options"], "--repeats", str(form["repeats"]),
           "--warmup", str(form["warmup"]), "--json", str(path)], timeout=300)
     return json.loads(path.read_text())

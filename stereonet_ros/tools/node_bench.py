@@ -1,4 +1,4 @@
-"""`stereonet_node_bench`: the node end to end over loopback DDS, next to the model alone.
+"""`stereonet_bench node`: the node end to end over loopback DDS, next to the model alone.
 
 Starts `stereonet_node` as its own process (as a user runs it), publishes the bundled sample pair
 resized to each size at a fixed rate with fresh stamps, and measures what a subscriber sees:
@@ -19,7 +19,6 @@ import os
 import pathlib
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
 
@@ -31,7 +30,7 @@ from stereonet_ros.tools.node_process import start_node, stop_node
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stereonet_node_bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="stereonet_bench node", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="640x480,960x540", help="comma-separated WxH list")
     parser.add_argument("--k", type=int, default=3)
@@ -61,8 +60,7 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(fastdds_profile()))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     from stereonet_ros.ros.client import NodeClient  # rclpy only once the environment above is set
@@ -79,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
             client.recording.set()
             if not client.wait_until(client.inputs_matched, timeout=60, alive=lambda: node.poll() is None):
                 raise RuntimeError("the node did not come up (run stereonet_node by hand to see why)")
-            print(f"stereonet_node_bench: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}"
+            print(f"stereonet_bench node: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}"
                   f"{'' if args.no_compile else ' compiled'}, weights {weights_note}, publishing at {args.rate:g} Hz, "
                   f"Fast DDS profile {os.environ['FASTRTPS_DEFAULT_PROFILES_FILE']}", flush=True)
             rows = [_measure(client, node, args, weights, width, height)
@@ -166,6 +164,3 @@ def _row(width: int, height: int, arrivals: list[tuple[int, int]], model_ms: flo
             "p90_ms": latencies[int(0.9 * (len(latencies) - 1))] if latencies else float("nan"),
             "received": len(arrivals), "sent": sent}
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
-"""`stereonet_online_adapt_bench`: the node adapting to a camera while it serves, measured.
+"""`stereonet_bench online-adapt`: the node adapting to a camera while it serves, measured.
 
-    stereonet_online_adapt_bench --frames ../shared/data/adapt/drivingstereo --out runs/online
+    stereonet_bench online-adapt --frames ../shared/data/adapt/drivingstereo --out runs/online
         [--rate 2] [--minutes 10,20] [--baseline-minutes 3] [--inference-threads 1] [--adapt-threads 1]
 
 `stereonet_node` runs as its own process with the shipped YAML (the shipped default weights) and
@@ -32,7 +32,7 @@ SNAPSHOT_PERIOD_S = 60.0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stereonet_online_adapt_bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="stereonet_bench online-adapt", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=pathlib.Path, required=True,
                         help="one folder per frame with left.* and right.* (looped into the node)")
@@ -45,8 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     args.out.mkdir(parents=True, exist_ok=True)
     marks = sorted(float(value) for value in args.minutes.split(","))
@@ -123,6 +122,3 @@ def _print_progress(status: dict | None, elapsed_s: float) -> None:
 def _px(value) -> str:
     return f"{value:.2f}" if isinstance(value, float) else "-"
 
-
-if __name__ == "__main__":
-    sys.exit(main())

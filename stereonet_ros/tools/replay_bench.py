@@ -1,4 +1,4 @@
-"""`stereonet_replay_bench`: frames/s of `stereonet_replay` next to the model alone, same run.
+"""`stereonet_bench replay`: frames/s of `stereonet_replay` next to the model alone, same run.
 
 For each size, writes a temporary bag of the bundled pair resized (raw mono8, mcap), replays it
 with the given variant and reports the replay's frames/s and ms per frame next to the model-only
@@ -51,8 +51,9 @@ from stereonet_ros.tools.common import model_only_ms, scaled_sample
 from stereonet_ros.training.baselines import sgbm_matcher
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="stereonet_replay_bench", description=__doc__)
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stereonet_bench replay", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="640x480,960x540")
     parser.add_argument("--frames", type=int, default=10)
     parser.add_argument("--k", type=int, default=3)
@@ -60,8 +61,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--precision", default="auto")
     parser.add_argument("--no-compile", action="store_true")
     parser.add_argument("--breakdown", action="store_true", help="also time each stage outside the network")
-    args = parser.parse_args(argv)
-    workdir = pathlib.Path(tempfile.mkdtemp(prefix="stereonet_replay_bench_"))
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    workdir = pathlib.Path(tempfile.mkdtemp(prefix="stereonet_bench_replay_"))
     weights, trained = shipped_or_random_weights(k=args.k, refinement_levels=args.refinement_levels, folder=workdir)
     rows = []
     for size in args.sizes.split(","):
@@ -71,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"replay failed at {size}", file=sys.stderr)
             return 1
         rows.append((size, *row))
-    print(f"stereonet_replay_bench: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}"
+    print(f"stereonet_bench replay: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}"
           f"{'' if args.no_compile else ' compiled'}, "
           f"{args.frames} frames per size, weights {'shipped' if trained else 'random (timing only)'}")
     print(f"{'size':>9} | {'model-only ms':>13} | {'replay frames/s':>15} | {'replay ms/frame':>15} | overhead | "
@@ -194,6 +198,3 @@ def _predict_stages(predictor: StereoPredictor, prepared) -> dict:
                               for t in (forward["disparity"], forward["confidence"])],
     }
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,4 @@
-"""`stereonet_train_bench`: the trainer's step speed for each option, in one process.
+"""`stereonet_bench train`: the trainer's step speed for each option, in one process.
 
 Every option runs the trainer's own step (``Trainer.train_step``: autocast, the hierarchical loss,
 backward, the optimiser) on the same generated crops, after warm-up (which is where torch.compile
@@ -9,7 +9,7 @@ torch's FlopCounterMode (convolutions and matrix products, forward and backward)
 FLOPs / median step time. torch.compile's gradients are compared with the eager ones on the same
 weights and inputs before it is timed (relative L2 difference of all gradients, at most 1e-3).
 
-    stereonet_train_bench --options threads1,threads2,batch2,channels-last,compile --precision fp32
+    stereonet_bench train --options threads1,threads2,batch2,channels-last,compile --precision fp32
 
 An option is a '+'-joined set of: threads1/threads2/threadsN, batchN, channels-last, compile
 (e.g. threads2+batch2+compile); what it leaves out is the baseline's (threads 1, batch 1, eager,
@@ -65,11 +65,19 @@ def parse_option(text: str) -> StepOption:
     return StepOption(**fields)
 
 
+def parse_options(text: str) -> list[StepOption]:
+    """--options: the comma list, each parsed by parse_option (argparse reports what is wrong)."""
+    options = [parse_option(part) for part in text.split(",") if part]
+    if not options:
+        raise argparse.ArgumentTypeError("names nothing")
+    return options
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stereonet_train_bench", description=__doc__,
+    parser = argparse.ArgumentParser(prog="stereonet_bench train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--options", default="threads1,threads2,threads2+batch2,threads2+channels-last,"
-                                              "threads2+compile",
+    parser.add_argument("--options", type=parse_options,
+                        default="threads1,threads2,threads2+batch2,threads2+channels-last,threads2+compile",
                         help="comma list; the first is the baseline of the ratios")
     parser.add_argument("--crop", default="128x320", metavar="HxW", help="the step's view size")
     parser.add_argument("--k", type=int, default=3)
@@ -136,19 +144,12 @@ def measure(option: StepOption, args, out: pathlib.Path, samples: list[dict]) ->
     return times
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        options = [parse_option(text) for text in args.options.split(",") if text]
-    except argparse.ArgumentTypeError as error:
-        parser.error(str(error))
-    if not options:
-        parser.error("--options names nothing")
+def run(args: argparse.Namespace) -> int:
+    options = args.options
     height, width = (int(v) for v in args.crop.split("x"))
     views = 1 if not args.both_views else 2
     rows, flops_by_batch = [], {}
-    with tempfile.TemporaryDirectory(prefix="stereonet_train_bench_") as folder:
+    with tempfile.TemporaryDirectory(prefix="stereonet_bench_train_") as folder:
         out = pathlib.Path(folder)
         for index, option in enumerate(options):
             torch.set_num_threads(option.threads)
@@ -161,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
                 difference = gradient_difference(option, args, out, samples)
                 check = f"gradients vs eager: relative difference {difference:.1e}"
                 if not math.isfinite(difference) or difference > 1e-3:
-                    print(f"stereonet_train_bench: {option.name}: compiled gradients differ from eager "
+                    print(f"stereonet_bench train: {option.name}: compiled gradients differ from eager "
                           f"({difference:.2e}); not timed", file=sys.stderr)
                     return 1
             times = measure(option, args, out / f"run{index}", samples)
@@ -182,6 +183,3 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.steps} timed steps after {args.warmup}; torch {torch.__version__}")
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

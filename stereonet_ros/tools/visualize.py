@@ -31,3 +31,16 @@ def colorize_confidence(confidence: np.ndarray) -> np.ndarray:
 def side_by_side(*images_bgr: np.ndarray) -> np.ndarray:
     """Concatenate same-height images horizontally (grey ones converted to BGR)."""
     return np.hstack([cv2.cvtColor(i, cv2.COLOR_GRAY2BGR) if i.ndim == 2 else i for i in images_bgr])
+
+
+def beside_sgbm(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, confidence: np.ndarray, *,
+                max_disparity: int) -> np.ndarray:
+    """The demo's picture of one pair: left | the network's disparity | OpenCV SGBM's on the same
+    colour scale, holes black | confidence. left, right: (H, W) or (H, W, 3) uint8 views;
+    disparity (px), confidence (0..1): (H, W) float32. Returns (H, 4 W, 3) uint8 BGR."""
+    from stereonet_ros.training.baselines import sgbm_matcher
+    sgbm = sgbm_matcher(max_disparity).compute(left, right).astype(np.float32) / 16.0
+    scale = float(np.percentile(disparity, 99))
+    return side_by_side(left, colorize_disparity(disparity, max_disparity=scale),
+                        colorize_disparity(np.where(sgbm > 0, sgbm, np.nan), max_disparity=scale),
+                        colorize_confidence(confidence))

@@ -2,7 +2,12 @@
 
 The frames of the recording get the teacher's labels (data/teacher.py: SGBM's confident pixels);
 the network is fine-tuned on them with the trainer's pieces (the paper's robust loss with c = 0.5
-on the kept pixels, scale and photometric augmentation, random crops, frozen batch norm, AdamW).
+on the kept pixels, scale and photometric augmentation, random crops, frozen batch norm, AdamW),
+a batch of ``batch_size`` frames a step, each cropped on its own (the trainer's training_views),
+channels-last: on a CPU torch's fp32 3D convolution falls to its reference kernel at batch 1, so
+two crops a step cost about what one does. Optional terms where the teacher is silent (off by
+default unless measured to pay): a photometric term (the right view warped into the left) and a
+second teacher, a moving average of the network, used where its left and right views agree.
 Some frames, spread over the recording, are held back: every evaluation measures on them the
 agreement with the teacher on its confident pixels (EPE, px) and the photometric error of the
 right view warped into the left (mean absolute grey-level difference, 0..255). The weights with
@@ -27,19 +32,27 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from stereonet_ros.core.loss import hierarchical_loss, valid_ground_truth, warp_right_to_left
+from stereonet_ros.core.fast import to_channels_last
+from stereonet_ros.core.loss import (
+    hierarchical_loss,
+    masked_photometric_loss,
+    valid_ground_truth,
+    visible_in_right_view,
+    warp_right_to_left,
+)
 from stereonet_ros.core.model import StereoNet, upsample_disparity
 from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import MixedStereo
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
 from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teacher_labels
-from stereonet_ros.training.train import autocast_context, pad_batch, random_crop, set_training_mode
+from stereonet_ros.training.train import autocast_context, pad_batch, set_training_mode, training_views
 
 STATE_FORMAT = "stereonet_ros.adapt_state"
 # What an adapted checkpoint's metadata says taught it (the teacher's settings, data/teacher.py).
 TEACHER_DESCRIPTION = "OpenCV SGBM's confident pixels (uniqueness 15, left-right check 1 px)"
 MIN_FRAMES = 4
 MAX_GRADIENT_NORM = 10.0
+AVERAGE_TEACHER_AGREEMENT_PX = 1.0  # the moving average labels a pixel where its two views agree this well
 
 
 class AdaptationError(ValueError):
@@ -49,14 +62,21 @@ class AdaptationError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class AdaptationSettings:
     """minutes: wall-clock budget of this call; max_steps: 0 = no step limit; crop: (H, W) of the
-    training crops, shrunk to fit small frames; lr: AdamW learning rate; loss_scale: the robust
+    training crops, shrunk to fit small frames; batch_size: crops a step (each from its own
+    frame draw); channels_last: NHWC convolutions; lr: AdamW learning rate; loss_scale: the robust
     loss's c in px; scale_range: random rescaling of a frame (disparities scale with it);
     evaluate_every: steps between held-back evaluations; patience: evaluations without a better
-    held-back figure before stopping; hold_out_every: one frame in this many is held back."""
+    held-back figure before stopping; hold_out_every: one frame in this many is held back;
+    photometric_weight: weight of the photometric term on the pixels the teacher left unlabelled
+    and the network shows visible in the right view (0 = off); average_teacher_decay: decay of the
+    network's moving average whose left-right-consistent disparities label what SGBM left
+    unlabelled (0 = off)."""
 
     minutes: float = 10.0
     max_steps: int = 0
     crop: tuple[int, int] = (128, 320)
+    batch_size: int = 2
+    channels_last: bool = True
     lr: float = 1e-4
     loss_scale: float = 0.5
     scale_range: tuple[float, float] = (0.8, 1.25)
@@ -66,6 +86,8 @@ class AdaptationSettings:
     seed: int = 0
     precision: str = "auto"
     teacher: TeacherSettings = TeacherSettings()
+    photometric_weight: float = 0.0
+    average_teacher_decay: float = 0.0
 
 
 @dataclasses.dataclass
@@ -110,11 +132,14 @@ class Adaptation:
                  settings: AdaptationSettings, *, cache: TeacherCache | None = None,
                  state_path: pathlib.Path | None = None, device: torch.device = torch.device("cpu")) -> None:
         self.model, self.settings, self.device, self.state_path = model.to(device), settings, device, state_path
+        if settings.channels_last:
+            to_channels_last(self.model)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=settings.lr)
+        self.average = _moving_average(self.model, settings.average_teacher_decay)
         self.dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[
             resolve_precision(settings.precision, device)]
         self.crop_generator = torch.Generator().manual_seed(settings.seed)
-        self.step, self.elapsed_s, self.history = 0, 0.0, []
+        self.step, self.elapsed_s, self.history, self.pixels = 0, 0.0, [], 0
         self.skipped_steps, self.restores = 0, 0  # non-finite steps skipped; returns to the best weights
         self.best_state, self.best_figure, self.best_step, self.before = None, float("inf"), 0, None
         self.training_indices, self.held_indices, self.names, self.fingerprint = [], [], [], ""
@@ -172,18 +197,30 @@ class Adaptation:
                 "photometric_error": float(torch.cat(photometric).mean()), "teacher_pixels": kept}
 
     def train_step(self) -> float:
+        """One step on ``batch_size`` training frames, each cropped on its own; returns the loss
+        (NaN for a skipped, non-finite step)."""
         set_training_mode(self.model, frozen_batchnorm=True)
-        sample = self.samples[self.step]
-        batch = random_crop({key: value[None] if torch.is_tensor(value) and value.dim() >= 1 else value
-                             for key, value in sample.items()}, self.crop, self.crop_generator)
-        left, right, target = (t.to(self.device) for t in pad_batch(batch["left"], batch["right"], batch["disparity"],
-                                                                    self.model.config.downsample_factor))
+        size = self.settings.batch_size
+        samples = [self.samples[self.step * size + index] for index in range(size)]
+        left, right, target, _, _ = (t.to(self.device) for t in training_views(
+            samples, crop=self.crop, both_views=False, factor=self.model.config.downsample_factor,
+            generator=self.crop_generator))
+        if self.settings.channels_last:
+            left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
+        if self.average is not None:
+            target = self._average_teacher_labels(left, right, target)
         with autocast_context(self.device, self.dtype):
             output = self.model(left, right)
         loss = hierarchical_loss(output["disparities"], target, max_disparity=self.model.config.max_disparity,
                                  scale=self.settings.loss_scale)
+        if self.settings.photometric_weight:
+            finest = upsample_disparity(output["disparities"][-1].detach().float(), tuple(target.shape[-2:]))
+            silent = ~valid_ground_truth(target, self.model.config.max_disparity) & visible_in_right_view(finest)
+            loss = loss + self.settings.photometric_weight * masked_photometric_loss(
+                output["disparities"], left.float(), right.float(), silent)
         self.optimizer.zero_grad(set_to_none=True)
         self.step += 1
+        self.pixels += left.shape[0] * left.shape[-2] * left.shape[-1]
         if not torch.isfinite(loss):  # a bf16 overflow: this step must not touch the weights
             self.skipped_steps += 1
             return float("nan")
@@ -196,7 +233,24 @@ class Adaptation:
             self.skipped_steps += 1
             return float("nan")
         self.optimizer.step()
+        if self.average is not None:
+            self.average.update_parameters(self.model)
         return float(loss.detach())
+
+    @torch.no_grad()
+    def _average_teacher_labels(self, left: torch.Tensor, right: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """``target`` (B, 1, H, W) with its unlabelled pixels filled where the moving average's
+        left disparity and its right one (from the swapped, mirrored pair) agree within 1 px."""
+        network = self.average.module
+        network.eval()
+        with autocast_context(self.device, self.dtype):
+            left_disparity = network(left, right)["disparity"].float()
+            right_disparity = torch.flip(network(torch.flip(right, dims=[-1]), torch.flip(left, dims=[-1]))
+                                         ["disparity"].float(), dims=[-1])
+        seen_from_right, inside = warp_right_to_left(right_disparity, left_disparity)
+        agree = inside & ((left_disparity - seen_from_right).abs() < AVERAGE_TEACHER_AGREEMENT_PX)
+        silent = ~valid_ground_truth(target, self.model.config.max_disparity)
+        return torch.where(silent & agree, left_disparity, target)
 
     def run(self, *, on_progress: Callable[[int, dict | None], None] = lambda step, figures: None,
             resume: bool = True) -> AdaptationResult:
@@ -251,6 +305,7 @@ class Adaptation:
         non-finite evaluation the moments are as suspect as the weights."""
         self.model.load_state_dict(state)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.settings.lr)
+        self.average = _moving_average(self.model, self.settings.average_teacher_decay)
         self.restores += 1
 
     def _save_state(self, elapsed_s: float) -> None:
@@ -280,6 +335,14 @@ class Adaptation:
         self.elapsed_s = float(state["elapsed_s"])
         self.crop_generator.set_state(state["crop_rng"])
         self.skipped_steps, self.restores = int(state.get("skipped_steps", 0)), int(state.get("restores", 0))
+
+
+def _moving_average(model: StereoNet, decay: float) -> torch.optim.swa_utils.AveragedModel | None:
+    """The second teacher: an exponential moving average of the weights (None when decay is 0)."""
+    if not decay:
+        return None
+    return torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay),
+                                               use_buffers=True)
 
 
 def rgb_view(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:

@@ -12,10 +12,13 @@ run-time switch and writes them.
   with probability capacity / views seen (reservoir sampling: the kept views stay spread over the
   whole run). Every ``hold_out_every``-th slot is held back, as stereonet_adapt holds back frames.
 - The worker: the teacher's labels (SGBM's confident pixels, one label map per kept frame, dropped
-  with it), Adaptation.train_step and evaluate, the non-finite guard. It never stops on patience.
-  At every evaluation it compares the weights it trains with the weights being served, both on the
-  current held-back frames; when they are better by MIN_GAIN or more, it hands them back and they
-  become the served ones. A non-finite evaluation sends the weights back to the served ones.
+  with it), Adaptation.train_step and evaluate, the non-finite guard. At every evaluation it
+  compares the weights it trains with the weights being served, both on the current held-back
+  frames; when they are better by MIN_GAIN or more, it hands them back and they become the served
+  ones. A non-finite evaluation sends the weights back to the served ones.
+- It knows when to stop: after ``patience`` evaluations in a row that found nothing MIN_GAIN
+  better than the served weights ("converged"), or at its wall-clock ``deadline`` ("budget"), it
+  says so and ends; the served weights stay.
 """
 
 from __future__ import annotations
@@ -152,7 +155,10 @@ class FrameReservoir:
 class WorkerSettings:
     """What the worker process needs (picklable). weights: the served checkpoint it starts from;
     threads: torch CPU threads of the worker; precision: its training precision (auto, fp32, bf16);
-    evaluate_every: steps between held-back evaluations (each may hand weights back)."""
+    evaluate_every: steps between held-back evaluations (each may hand weights back); patience:
+    evaluations in a row without a hand-back before it ends as converged (0 = never); deadline:
+    time.time() at which it ends on its budget (0 = none); batch_size, crop, photometric_weight,
+    average_teacher_decay: Adaptation's (AdaptationSettings)."""
 
     weights: str
     max_disparity: int
@@ -163,12 +169,23 @@ class WorkerSettings:
     evaluate_every: int = AdaptationSettings.evaluate_every
     handoff_dir: str = ""  # where handed-back weights are written (the supervisor's folder)
     crop: tuple[int, int] = AdaptationSettings.crop
+    batch_size: int = AdaptationSettings.batch_size
     lr: float = AdaptationSettings.lr
     seed: int = 0
+    patience: int = 0
+    deadline: float = 0.0
+    photometric_weight: float = AdaptationSettings.photometric_weight
+    average_teacher_decay: float = AdaptationSettings.average_teacher_decay
+
+
+# A worker that ends by itself says why in its exit code too: its last message may not leave a
+# process that exits without waiting for its queue (cancel_join_thread).
+ENDED_EXIT_CODES = {"converged": 3, "budget": 4}
 
 
 def worker_main(settings: WorkerSettings, inbox, outbox) -> None:
-    """The worker process's entry point: adapt until told to stop (or the node is gone)."""
+    """The worker process's entry point: adapt until told to stop, the node is gone, or it ends by
+    itself (exit code ENDED_EXIT_CODES[state])."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C in the node's terminal is the node's to handle
     outbox.cancel_join_thread()  # never wait at exit for a node that no longer reads
     try:
@@ -177,10 +194,13 @@ def worker_main(settings: WorkerSettings, inbox, outbox) -> None:
         torch.set_num_threads(settings.threads)
         torch.set_num_interop_threads(1)
         cv2.setNumThreads(settings.threads)
-        OnlineWorker(settings, inbox, outbox, device=device).run()
+        ended = OnlineWorker(settings, inbox, outbox, device=device).run()
     except BaseException as error:
         outbox.put(("failed", f"{type(error).__name__}: {error}"))
         raise SystemExit(1) from None
+    if ended:
+        time.sleep(0.5)  # give the queue's feeder thread the "finished" message
+        raise SystemExit(ENDED_EXIT_CODES[ended])
 
 
 class OnlineWorker:
@@ -198,8 +218,10 @@ class OnlineWorker:
         self.precision = training_precision(settings.precision, device)
         self.teacher = TeacherSettings(max_disparity=settings.max_disparity)
         self.adaptation = Adaptation(model, None, AdaptationSettings(
-            crop=settings.crop, lr=settings.lr, evaluate_every=settings.evaluate_every, seed=settings.seed,
-            precision=self.precision, teacher=self.teacher), device=device)
+            crop=settings.crop, batch_size=settings.batch_size, lr=settings.lr, evaluate_every=settings.evaluate_every,
+            seed=settings.seed, precision=self.precision, teacher=self.teacher,
+            photometric_weight=settings.photometric_weight,
+            average_teacher_decay=settings.average_teacher_decay), device=device)
         self.served_state = _cpu_copy(model.state_dict())
         self.start_state = self.served_state
         self.frames: dict[int, tuple[bool, StereoSample]] = {}
@@ -207,17 +229,26 @@ class OnlineWorker:
         self.unlabelled = 0  # frames skipped: the teacher kept too few of their pixels
         self.figures: dict[str, dict | None] = {"start": None, "served": None, "now": None}
         self.handed_back, self.started = 0, time.monotonic()
+        self.adapting_since: float | None = None  # the first step's time: rates are over the adapting time
+        self.without_gain = 0  # evaluations in a row that handed nothing back
         self.step_seconds: collections.deque = collections.deque(maxlen=50)
         self._last_status = 0.0
 
-    def run(self) -> None:
+    def run(self) -> str | None:
+        """Adapt until told to stop (None) or until it ends by itself ("converged" or "budget")."""
         while self._receive(block=not self._enough()):
+            ended = self._ended()
+            if ended:
+                self.outbox.put(("finished", *ended, self._report()))
+                return ended[0]
             if not self._enough():
                 self._status("waiting")
                 continue
             if self.frames_changed and not self.adaptation.held:  # the first frames: later ones at evaluations
                 self._use_frames()
             started = time.perf_counter()
+            if self.adapting_since is None:
+                self.adapting_since = time.monotonic()
             self.adaptation.train_step()
             self.step_seconds.append(time.perf_counter() - started)
             if self._evaluation_due():
@@ -225,6 +256,17 @@ class OnlineWorker:
                     self._use_frames()
                 self._evaluate()
             self._status("adapting")
+        return None
+
+    def _ended(self) -> tuple[str, str] | None:
+        """("budget" | "converged", why) once the worker should end, else None."""
+        settings = self.settings
+        if settings.deadline and time.time() >= settings.deadline:
+            return "budget", "its time budget (adapt_minutes) is spent"
+        if settings.patience and self.without_gain >= settings.patience:
+            return "converged", (f"{self.without_gain} evaluations in a row found nothing {MIN_GAIN:.0%} better than "
+                                 "the served weights on the held-back frames")
+        return None
 
     def _enough(self) -> bool:
         held = sum(is_held for is_held, _ in self.frames.values())
@@ -277,9 +319,11 @@ class OnlineWorker:
         figures = self.adaptation.evaluate()
         self.figures["now"] = figures
         served = self.figures["served"]["teacher_epe_px"]
+        self.without_gain += 1
         if not np.isfinite(figures["teacher_epe_px"]):  # diverged: back to the weights being served
             self.adaptation.restore(self.served_state)
         elif figures["teacher_epe_px"] <= (1.0 - MIN_GAIN) * served:
+            self.without_gain = 0
             self.handed_back += 1
             report = {**self._report(), "held_back_before": self.figures["served"], "held_back_after": figures}
             folder = pathlib.Path(self.settings.handoff_dir or tempfile.gettempdir())
@@ -296,9 +340,19 @@ class OnlineWorker:
                 "restores": self.adaptation.restores, "handed_back": self.handed_back,
                 "minutes": round((time.monotonic() - self.started) / 60, 2), "device": str(self.device),
                 "precision": self.precision, "threads": self.settings.threads, "crop": self.adaptation.crop,
+                "batch_size": self.adaptation.settings.batch_size,
                 "step_ms_median": round(statistics.median(self.step_seconds) * 1e3, 1) if self.step_seconds else None,
+                **self._rates(), "evaluations_without_gain": self.without_gain,
                 "start_teacher_epe_px": epe["start"], "served_teacher_epe_px": epe["served"],
                 "teacher_epe_px": epe["now"]}
+
+    def _rates(self) -> dict[str, float | None]:
+        """Steps a minute and training pixels a second since the first step (evaluations included)."""
+        if self.adapting_since is None:
+            return {"steps_per_minute": None, "kpixels_per_second": None}
+        seconds = max(time.monotonic() - self.adapting_since, 1e-6)
+        return {"steps_per_minute": round(self.adaptation.step * 60 / seconds, 2),
+                "kpixels_per_second": round(self.adaptation.pixels / seconds / 1e3, 2)}
 
     def _status(self, state: str) -> None:
         now = time.monotonic()
@@ -338,6 +392,7 @@ class AdaptationSupervisor:
         self.process = None
         self.inbox = self.outbox = None
         self.restarts, self.failure, self.worker_state = 0, "", {}
+        self.finished: tuple[str, str] | None = None  # ("converged" | "budget", why): the worker ended by itself
         self.handoff_dir = pathlib.Path(tempfile.mkdtemp(prefix="stereonet_adapt_"))
         # offer() runs on the node's inference thread, poll() and status() on its executor thread
         self.lock = threading.RLock()
@@ -412,7 +467,16 @@ class AdaptationSupervisor:
                                                              if not key.startswith("held_back_")}}
             elif message[0] == "failed":
                 self.failure = message[1]
+            elif message[0] == "finished":
+                self.finished = (message[1], message[2])
+                self.worker_state = {**self.worker_state, **message[3], "worker": message[1]}
         if self.process.exitcode is None:
+            return handed, ""
+        ended = {code: state for state, code in ENDED_EXIT_CODES.items()}.get(self.process.exitcode)
+        if ended is not None:  # ended by itself: nothing to restart
+            self.finished = self.finished or (ended, f"the worker ended: {ended}")
+            self.process = None
+            self._close_queues()
             return handed, ""
         code = self.process.exitcode
         how = (f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit code {code}")
@@ -448,13 +512,16 @@ class AdaptationSupervisor:
     def _status(self) -> dict[str, Any]:
         worker = dict(self.worker_state)
         frames = len(self.reservoir.frames)
-        if self.process is None:
+        if self.finished is not None:
+            state = self.finished[0]
+        elif self.process is None:
             state = "failed" if self.failure else "stopped"
         elif worker.get("worker") == "adapting":
             state = "adapting"
         else:
             state = "collecting"
         return {"state": state, "frames": frames, "capacity": self.reservoir.capacity,
+                "ended": self.finished[1] if self.finished else "",
                 "held_back": self.reservoir.held_count, "needed": MIN_FRAMES, "offered": self.reservoir.offered,
                 "too_alike": self.reservoir.too_alike, "restarts": self.restarts, "failure": self.failure,
                 "worker_pid": self.pid, **{key: value for key, value in worker.items() if key != "worker"}}

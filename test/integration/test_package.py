@@ -54,6 +54,10 @@ def check_layout(prefix: pathlib.Path) -> None:
                                 timeout=120)
         assert result.returncode == 0, result.stderr
         assert name in result.stdout
+    # `ros2 run stereonet_ros stereonet_bench model --help`: the launcher hands the subcommand on.
+    bench = subprocess.run([str(prefix / "lib" / "stereonet_ros" / "stereonet_bench"), "model", "--help"], env=env,
+                           capture_output=True, text=True, cwd="/", timeout=120)
+    assert bench.returncode == 0 and "usage: stereonet_bench model" in bench.stdout, bench.stderr
     installed = subprocess.run([sys.executable, "-c", "import stereonet_ros, pathlib; p = pathlib.Path("
                                 "stereonet_ros.__file__).parent; print(p); "
                                 "assert (p / 'sample_data' / 'bedroom_chair_left.png').is_file()"],

@@ -1,7 +1,7 @@
 """The shipped Fast DDS profile: what it declares, and that Fast DDS loads it and moves large
 images with it between processes.
 
-How many best-effort images it saves from loss is a measurement, not a test: `stereonet_dds_bench`.
+How many best-effort images it saves from loss is a measurement, not a test: `stereonet_bench dds`.
 """
 
 import pathlib

@@ -94,8 +94,8 @@ def test_onnx_export_round_trip(tmp_path, k, levels):
 
 def test_benchmark_runs_end_to_end_at_a_tiny_size(tmp_path, capsys):
     out = tmp_path / "bench.json"
-    assert bench.main(["--sizes", "160x96", "--variants", "k4_single,k3_l2", "--repeats", "1", "--warmup", "0",
-                       "--options", "reference-fp32,fp32,bf16", "--max-disparity", "63", "--breakdown",
+    assert bench.main(["model", "--sizes", "160x96", "--variants", "k4_single,k3_l2", "--repeats", "1", "--warmup",
+                       "0", "--options", "reference-fp32,fp32,bf16", "--max-disparity", "63", "--breakdown",
                        "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     options = {(row["variant"], row["option"]) for row in result["rows"]}

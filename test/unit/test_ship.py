@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import pathlib
+import tempfile
 
 import cv2
 import numpy as np
@@ -15,7 +16,7 @@ from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint, ship
 from stereonet_ros.core.confidence import ConfidenceCalibration
 from stereonet_ros.core.model import build_stereonet
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
-from stereonet_ros.training import ship
+from stereonet_ros.tools import ship
 
 
 def labelled_folder(root):
@@ -96,17 +97,27 @@ def test_calibrate_rewrites_a_shipped_file_with_its_calibration(tmp_path, shared
     assert not list(tmp_path.glob(".*calibrating"))
 
 
-def test_readme_confidence_tables_are_the_shipped_files_figures():
-    """The README's threshold and decile tables are rendered from the shipped K=3 multi's metadata
-    (`stereonet_ship_weights --readme README.md`), so they cannot drift from the file."""
-    readme = (pathlib.Path(__file__).resolve().parents[2] / "README.md").read_text()
-    metrics = load_checkpoint(shipped_weights_path(k=3, refinement_levels=3)).metadata["metrics"]
-    for name, table in ship.readme_tables(metrics).items():
-        assert f"<!-- {name} -->\n{table}\n<!-- /{name} -->" in readme, f"README's '{name}' is not the shipped file's"
+def test_the_docs_confidence_tables_and_the_readme_picture_are_the_shipped_defaults():
+    """docs/node.md's threshold and decile tables are rendered from the shipped K=3 multi's
+    metadata, and the README's picture is the demo's picture with that file (what
+    `stereonet_ship_weights` writes when it ships the default), so neither can drift from the file."""
+    import cv2
+    repo = pathlib.Path(__file__).resolve().parents[2]
+    page = (repo / "docs" / "node.md").read_text()
+    shipped = shipped_weights_path(k=3, refinement_levels=3)
+    metrics = load_checkpoint(shipped).metadata["metrics"]
+    for name, table in ship.doc_tables(metrics).items():
+        assert f"<!-- {name} -->\n{table}\n<!-- /{name} -->" in page, f"docs/node.md's '{name}' is stale"
+    committed = cv2.imread(str(repo / "docs" / "images" / "bedroom_chair_k3_multi.jpg")).astype(np.float32)
+    assert "docs/images/bedroom_chair_k3_multi.jpg" in (repo / "README.md").read_text()
+    with tempfile.TemporaryDirectory() as folder:
+        rendered = cv2.imread(str(ship.write_picture(shipped, pathlib.Path(folder) / "p.jpg"))).astype(np.float32)
+    assert rendered.shape == committed.shape
+    assert float(np.abs(rendered - committed).mean()) < 3.0, "the README's picture is not the shipped default's"
 
 
 def test_a_run_ships_its_best_validated_weights_unless_asked_for_the_latest(tmp_path):
-    from stereonet_ros.training.ship import run_checkpoint
+    from stereonet_ros.tools.ship import run_checkpoint
     (tmp_path / "model.pt").write_bytes(b"latest")
     assert run_checkpoint(tmp_path, "best") == tmp_path / "model.pt"  # a run from before best.pt was kept
     (tmp_path / "best.pt").write_bytes(b"best")

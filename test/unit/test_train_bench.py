@@ -1,4 +1,4 @@
-"""stereonet_train_bench: the trainer's own step timed per option, FLOPs counted, ratios printed."""
+"""stereonet_bench train: the trainer's own step timed per option, FLOPs counted, ratios printed."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from stereonet_ros.tools import train_bench
+from stereonet_ros.tools import bench, train_bench
 
 
 def test_options_parse_into_what_the_trainer_is_asked():
@@ -19,9 +19,19 @@ def test_options_parse_into_what_the_trainer_is_asked():
             train_bench.parse_option(wrong)
 
 
+@pytest.mark.parametrize("options, message", [("threads1,fast", "unknown option part 'fast'"),
+                                               (",", "--options: names nothing")])
+def test_a_wrong_options_list_is_a_usage_error(options, message, capsys):
+    with pytest.raises(SystemExit) as stop:
+        bench.main(["train", "--options", options])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert "usage: stereonet_bench train" in err and message in err
+
+
 def test_table_has_a_row_per_option_and_flops_that_scale_with_the_batch(capsys):
-    assert train_bench.main(["--crop", "32x64", "--options", "threads1,threads1+batch2", "--warmup", "1",
-                             "--steps", "2", "--precision", "fp32", "--k", "3", "--refinement-levels", "1"]) == 0
+    assert bench.main(["train", "--crop", "32x64", "--options", "threads1,threads1+batch2", "--warmup", "1",
+                       "--steps", "2", "--precision", "fp32", "--k", "3", "--refinement-levels", "1"]) == 0
     out = capsys.readouterr().out
     rows = [line for line in out.splitlines() if line.startswith("| threads1")]
     assert len(rows) == 2 and "1.00x" in rows[0]

@@ -16,6 +16,11 @@ training pairs (``--calibration-data``, default the pairs.csv of ../shared/data/
 figures and the node's confidence_threshold are in those units. ``--calibrate FILE`` fits and
 measures only that, for a file already shipped, and rewrites it.
 
+With ``--docs`` (default: the checkout's docs/ folder, where there is one), the reference pages
+follow the shipped default: docs/node.md's confidence tables are rendered from the K = 3 multi
+file's metrics, and docs/images/bedroom_chair_k3_multi.jpg is the demo's picture of the bundled
+pair with it (left | StereoNet | SGBM | confidence, half size), the README's picture.
+
     stereonet_ship_weights --run runs/k3_multi --stage "real + synthetic mix" --hardware "2-core EPYC, fp32"
 """
 
@@ -45,6 +50,8 @@ from stereonet_ros.training import calibration, evaluate, train
 
 # What the node's confidence_threshold buys, measured per file; calibrated: P(error <= 2 px)
 CONFIDENCE_THRESHOLDS = (0.5, 0.7, 0.8, 0.9)
+CHECKOUT_DOCS = pathlib.Path(__file__).resolve().parents[2] / "docs"
+DEFAULT_VARIANT = {"k": 3, "refinement_levels": 3}  # the file whose figures and picture the docs show
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,7 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--synthetic-count", type=int, default=20, help="synthetic test scenes")
     parser.add_argument("--output", type=pathlib.Path, help="default: the shipped file of the run's variant")
     parser.add_argument("--json", type=pathlib.Path, help="also write both evaluations, scene by scene, here")
-    parser.add_argument("--readme", type=pathlib.Path, help="rewrite this README's confidence tables from the file")
+    parser.add_argument("--docs", type=pathlib.Path, default=None,
+                        help="docs folder to bring up to date when the default (K = 3 multi) is shipped: node.md's "
+                             "confidence tables and images/bedroom_chair_k3_multi.jpg (default: the checkout's docs/ "
+                             "when the file goes to the package's weights, i.e. without --output)")
+    parser.add_argument("--no-docs", action="store_true", help="leave the docs as they are")
     return parser
 
 
@@ -256,8 +267,8 @@ def _status(metrics: dict) -> str:
             f"{metrics['sgbm_shared_real_bad2_pct']:.1f} %)")
 
 
-def readme_tables(metrics: dict) -> dict[str, str]:
-    """The README's confidence tables (marker name -> markdown) from a shipped file's metrics."""
+def doc_tables(metrics: dict) -> dict[str, str]:
+    """docs/node.md's confidence tables (marker name -> markdown) from a shipped file's metrics."""
     thresholds = ["| confidence_threshold | ground-truth pixels kept | EPE over them px | bad-2 over them % |",
                   "|---|---|---|---|",
                   f"| 0 (off) | 100.0 % | {metrics['shared_real_epe_px']:.2f} | "
@@ -275,16 +286,53 @@ def readme_tables(metrics: dict) -> dict[str, str]:
     return {"confidence table": "\n".join(thresholds), "confidence deciles": "\n".join(deciles)}
 
 
-def update_readme(readme: pathlib.Path, metrics: dict) -> None:
-    """Rewrite the blocks between ``<!-- NAME -->`` and ``<!-- /NAME -->`` from the metrics."""
-    text = readme.read_text()
-    for name, table in readme_tables(metrics).items():
+def update_tables(page: pathlib.Path, metrics: dict) -> None:
+    """Rewrite the blocks between ``<!-- NAME -->`` and ``<!-- /NAME -->`` of ``page`` from the metrics."""
+    text = page.read_text()
+    for name, table in doc_tables(metrics).items():
         start, end = f"<!-- {name} -->", f"<!-- /{name} -->"
         if start not in text or end not in text:
-            raise ValueError(f"{readme} has no '{start}' ... '{end}' block")
+            raise ValueError(f"{page} has no '{start}' ... '{end}' block")
         head, rest = text.split(start, 1)
         text = f"{head}{start}\n{table}\n{end}{rest.split(end, 1)[1]}"
-    readme.write_text(text)
+    page.write_text(text)
+
+
+def update_docs(docs: pathlib.Path, shipped: pathlib.Path) -> list[pathlib.Path]:
+    """The docs that follow the shipped default (``shipped``, when it is the K = 3 multi file):
+    node.md's confidence tables and the README's picture. Returns what was written."""
+    checkpoint = load_checkpoint(shipped)
+    if {"k": checkpoint.config.k, "refinement_levels": checkpoint.config.refinement_levels} != DEFAULT_VARIANT:
+        return []
+    update_tables(docs / "node.md", checkpoint.metadata["metrics"])
+    return [docs / "node.md", write_picture(shipped, docs / "images" / "bedroom_chair_k3_multi.jpg")]
+
+
+def _follow_in_docs(args, shipped: pathlib.Path) -> None:
+    docs = args.docs or (CHECKOUT_DOCS if args.output is None and args.calibrate is None and CHECKOUT_DOCS.is_dir()
+                         else None)
+    if args.no_docs or docs is None:
+        return
+    for written in update_docs(docs, shipped):
+        print(f"stereonet_ship_weights: updated {written}", file=sys.stderr)
+
+
+def write_picture(weights: pathlib.Path, path: pathlib.Path) -> pathlib.Path:
+    """The demo's picture of the bundled pair with ``weights`` (fp32), at half size, as JPEG."""
+    import cv2
+
+    from stereonet_ros.data.sample import load_sample_pair
+    from stereonet_ros.tools.visualize import beside_sgbm
+    sample = load_sample_pair()
+    predictor = StereoPredictor.from_checkpoint(weights, device="cpu", precision="fp32")
+    prediction = predictor.predict(sample.left, sample.right)
+    picture = beside_sgbm(sample.left, sample.right, prediction.disparity, prediction.confidence,
+                          max_disparity=predictor.config.max_disparity)
+    picture = cv2.resize(picture, (picture.shape[1] // 2, picture.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), picture, [cv2.IMWRITE_JPEG_QUALITY, 90]):
+        raise OSError(f"could not write {path}")
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -295,12 +343,10 @@ def main(argv: list[str] | None = None) -> int:
             metrics = load_checkpoint(target).metadata["metrics"]
             print(f"calibrated {target}: confidence AUROC against bad-2 {metrics['confidence_auroc_bad2']:.3f}, "
                   f"calibration error {metrics['confidence_calibration_error']:.3f} on the development set")
-            if args.readme is not None:
-                update_readme(args.readme, metrics)
+            _follow_in_docs(args, target)
             return 0
         target = ship(args)
-        if args.readme is not None:
-            update_readme(args.readme, load_checkpoint(target).metadata["metrics"])
+        _follow_in_docs(args, target)
     except (CheckpointError, evaluate.EvaluationError, ValueError, OSError) as error:
         print(f"stereonet_ship_weights: error: {error}", file=sys.stderr)
         return 2

@@ -1,0 +1,200 @@
+"""Online adaptation knows when to stop, and what it costs the node, over real DDS with a real
+spawned worker: the worker takes its core from inference and gives it back when its budget is
+spent or when it stops improving; a worker killed more often than the restart limit leaves
+`failed` with an ERROR; a node killed during a switch restarts serving a complete file."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from ros_helpers import RELIABLE, Collector, Rig, Spinner, make_image, make_info, wait_until, write_constant_checkpoint
+from sensor_msgs.msg import CameraInfo, Image
+from test_adapt_node import FAST, Watcher, _alive, feed_until, scene, send_scene
+
+from stereonet_ros.core.checkpoint import load_checkpoint
+from stereonet_ros.training.online import MAX_RESTARTS
+
+ERROR, WARN = bytes([2]), bytes([1])
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return write_constant_checkpoint(tmp_path_factory.mktemp("weights") / "constant_k3_single.pt")
+
+
+def test_the_worker_takes_a_core_from_inference_and_gives_it_back_when_its_budget_is_spent(context, checkpoint,
+                                                                                          tmp_path):
+    rig = Rig(context, checkpoint, adapt=True, adapt_output=str(tmp_path / "adapted.pt"), adapt_minutes=0.75,
+              adapt_patience=0, status_period=0.2, precision="fp32", **FAST)
+    try:
+        watcher = Watcher(rig)
+        cores = rig.node.threads.cores
+        assert feed_until(rig, lambda: rig.node.adaptation_status().get("state") == "adapting", timeout=40)
+        # The frame after adapting began ran on every core but the worker's (one thread).
+        assert feed_until(rig, lambda: rig.node.status()["inference_threads"] == max(1, cores - 1), timeout=20)
+        assert rig.node.adaptation_status()["worker_pid"] is not None
+        worker = rig.node.adaptation.pid
+        # The budget ends it: adapt goes back to false, the worker is gone, inference has every core again.
+        assert feed_until(rig, lambda: rig.node.adaptation_status()["state"] == "budget", timeout=90), \
+            rig.node.adaptation_status()
+        assert wait_until(lambda: rig.node.get_parameter("adapt").value is False, timeout=10)
+        assert wait_until(lambda: not _alive(worker), timeout=20), "the finished worker is still running"
+        assert feed_until(rig, lambda: rig.node.status()["inference_threads"] == cores, timeout=20)
+        status = rig.node.adaptation_status()
+        assert status["state"] == "budget" and "budget" in status["why"] and not status["enabled"]
+        summary = lambda: [value.value for entry in watcher.diagnostics for value in entry.values  # noqa: E731
+                           if value.key == "adaptation"]
+        assert wait_until(lambda: any(text.startswith("budget: ") for text in summary()), timeout=10), summary()[-3:]
+        # adapt may be set again: a fresh budget, from what is served
+        assert rig.node.set_parameters([Parameter("adapt", value=True)])[0].successful
+        assert wait_until(lambda: rig.node.adaptation_status()["state"] in ("collecting", "adapting"), timeout=20)
+    finally:
+        rig.close()
+
+
+def test_the_worker_ends_as_converged_once_evaluations_stop_finding_better_weights(context, checkpoint, tmp_path):
+    output = tmp_path / "adapted.pt"
+    rig = Rig(context, checkpoint, adapt=True, adapt_output=str(output), adapt_patience=2, status_period=0.2,
+              precision="fp32", **FAST)
+    try:
+        assert feed_until(rig, lambda: rig.node.adaptation_status()["state"] == "converged", timeout=300), \
+            rig.node.adaptation_status()
+        assert wait_until(lambda: rig.node.get_parameter("adapt").value is False, timeout=10)
+        status = rig.node.adaptation_status()
+        assert "2 evaluations in a row" in status["why"]
+        # what it last handed back was switched in before it ended: the served weights are the file's
+        if status["switches"]:
+            assert rig.node.status()["weights"] == str(output)
+            load_checkpoint(output, expected={"k": 3, "refinement_levels": 1})
+    finally:
+        rig.close()
+
+
+def test_a_worker_killed_more_often_than_the_restart_limit_leaves_failed_with_an_error(context, checkpoint, tmp_path):
+    rig = Rig(context, checkpoint, adapt=True, adapt_output=str(tmp_path / "adapted.pt"), status_period=0.2,
+              **{**FAST, "adapt_evaluate_every": 100000})
+    try:
+        watcher = Watcher(rig)
+        for kill in range(MAX_RESTARTS + 1):
+            assert wait_until(lambda: rig.node.adaptation is not None and rig.node.adaptation.pid is not None,
+                              timeout=20)
+            os.kill(rig.node.adaptation.pid, signal.SIGKILL)
+            assert wait_until(lambda: rig.node.adaptation_status()["restarts"] == min(kill + 1, MAX_RESTARTS)
+                              and (kill < MAX_RESTARTS or rig.node.adaptation_status()["state"] == "failed"),
+                              timeout=20), rig.node.adaptation_status()
+        assert wait_until(lambda: any(s.level == ERROR and "not restarted" in s.message for s in watcher.diagnostics),
+                          timeout=10)
+        # the node serves on with its last good weights
+        before = rig.out.count()
+        send_scene(rig, 1_700_000_000_000_000_000, 1)
+        assert rig.out.wait_for(before + 1)
+        assert rig.node.status()["weights"] == str(checkpoint)
+    finally:
+        rig.close()
+
+
+class Driver:
+    """Stands in for a camera driver beside a node running as its own process."""
+
+    def __init__(self, context) -> None:
+        self.peer = Node("test_driver", context=context)
+        self.pubs = {name: self.peer.create_publisher(kind, name, RELIABLE) for name, kind in
+                     (("left/image_rect", Image), ("right/image_rect", Image),
+                      ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
+        self.out = Collector(self.peer)
+        self.spinner = Spinner(self.peer, context=context)
+
+    def send(self, stamp: int, seed: int) -> None:
+        left, right = scene(seed)
+        for side, view in (("left", left), ("right", right)):
+            self.pubs[f"{side}/camera_info"].publish(make_info(stamp, side=side))
+            self.pubs[f"{side}/image_rect"].publish(make_image(stamp, encoding="rgb8", frame_id=f"{side}_optical",
+                                                               data=view.tobytes()))
+
+    def close(self) -> None:
+        self.spinner.stop()
+        self.peer.destroy_node()
+
+
+def _node_process(checkpoint: pathlib.Path, output: pathlib.Path, **params) -> tuple[subprocess.Popen, queue.Queue]:
+    values = {"k": 3, "refinement_levels": 1, "max_disparity": 63, "weights": str(checkpoint), "device": "cpu",
+              "compile": False, "precision": "fp32", "qos_reliability": "reliable", "adapt_output": str(output),
+              **FAST, **params}
+    arguments = [item for name, value in values.items()
+                 for item in ("-p", f"{name}:={str(value).lower() if isinstance(value, bool) else value}")]
+    process = subprocess.Popen([sys.executable, "-m", "stereonet_ros.ros.node", "--ros-args", *arguments],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy())
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(line) for line in process.stdout], daemon=True).start()
+    return process, lines
+
+
+def _wait_for_line(lines: queue.Queue, text: str, *, driver: Driver, timeout: float) -> str:
+    """Feed scenes until the node prints a line containing ``text``; that line."""
+    stamp, seed, seen = 1_700_000_000_000_000_000, 0, []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        driver.send(stamp, seed % 6)
+        stamp, seed = stamp + 100_000_000, seed + 1
+        try:
+            while True:
+                line = lines.get(timeout=0.3)
+                seen.append(line)
+                if text in line:
+                    return line
+        except queue.Empty:
+            pass
+    raise AssertionError(f"the node never said {text!r}; last lines: {seen[-10:]}")
+
+
+def load_checkpoint_metadata_steps(data: bytes) -> int:
+    import io
+
+    import torch
+    return int(torch.load(io.BytesIO(data), weights_only=True)["metadata"]["adaptation"]["steps"])
+
+
+def test_a_node_killed_during_a_switch_restarts_serving_a_complete_file(context, checkpoint, tmp_path):
+    """SIGKILL once the second switch has begun: adapt_output is a complete checkpoint (the first
+    switch's, or the second's where its write landed first) and the restarted node serves it.
+
+    The checkpoint writer renames a finished temporary file over the old one, so a kill during
+    the write itself leaves the old file whole.
+    """
+    output = tmp_path / "adapted.pt"
+    driver = Driver(context)
+    process, lines = _node_process(checkpoint, output, adapt=True)
+    try:
+        assert wait_until(lambda: driver.pubs["left/image_rect"].get_subscription_count() > 0, timeout=60)
+        _wait_for_line(lines, "switched to adapted weights", driver=driver, timeout=240)
+        first = output.read_bytes()
+        _wait_for_line(lines, "switching to adapted weights", driver=driver, timeout=240)
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+        driver.close()
+    written = load_checkpoint(output, expected={"k": 3, "refinement_levels": 1})  # complete, or this raises
+    assert written.metadata["adaptation"]["online"]
+    if output.read_bytes() != first:  # the second switch's write landed before the kill: complete too
+        assert written.metadata["adaptation"]["steps"] > load_checkpoint_metadata_steps(first)
+    restarted = Rig(context, checkpoint, weights="", adapt_output=str(output), precision="fp32")
+    try:
+        assert restarted.node.weights_source == "adapt_output"
+        assert restarted.node.status()["weights"] == str(output)
+        before = restarted.out.count()
+        send_scene(restarted, 1_900_000_000_000_000_000, 3)
+        assert restarted.out.wait_for(before + 1)
+    finally:
+        restarted.close()
