@@ -35,6 +35,7 @@
     adapt_frames: 24        # frames kept, spread over time and views; one in four held back to judge
     adapt_threads: 1        # CPU threads of the adaptation worker (lower priority than inference)
     adapt_precision: auto   # the worker's training precision: auto (bf16 where native, else fp32) | fp32 | bf16
+    adapt_batch_size: 2     # crops a worker step (two cost about what one does on a CPU)
     adapt_evaluate_every: 50  # steps between held-back evaluations (each may hand better weights back)
     adapt_minutes: 0.0      # budget from each 'adapt: true' (0 = until set false); then the cores go back
     adapt_patience: 10      # evaluations without a 2 % gain before the worker ends as converged (0 = never)

@@ -133,6 +133,9 @@ PARAMETERS = (
     ParameterSpec("adapt_precision", "auto", "the adaptation worker's training precision: auto = bf16 on CPUs with "
                   "native bf16, else fp32 (independent of precision)",
                   choices=("auto", "fp32", "bf16"), node_only=True),
+    ParameterSpec("adapt_batch_size", 2, "crops a step of the adaptation worker, each from its own frame (on a CPU, "
+                  "two cost about what one does: measured 2.1x the pixels a second of one, docs/adaptation.md)",
+                  integer_range=(1, 16), node_only=True),
     ParameterSpec("adapt_evaluate_every", 50, "adaptation steps between evaluations on the held-back frames (each may "
                   "hand better weights back)", integer_range=(1, 100000), node_only=True),
     ParameterSpec("adapt_minutes", 0.0, "adaptation's time budget in minutes from each time adapt is switched on "

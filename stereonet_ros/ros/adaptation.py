@@ -157,7 +157,7 @@ class NodeAdaptation:
             return WorkerSettings(weights=served.metadata["path"], max_disparity=served.config.max_disparity,
                                   device=str(served.device), precision=p["adapt_precision"],
                                   threads=p["adapt_threads"], evaluate_every=p["adapt_evaluate_every"],
-                                  patience=p["adapt_patience"], deadline=deadline)
+                                  batch_size=p["adapt_batch_size"], patience=p["adapt_patience"], deadline=deadline)
         self.supervisor = AdaptationSupervisor(worker_settings, capacity=p["adapt_frames"],
                                                input_scale=p["input_scale"])
         self.supervisor.start()

@@ -69,6 +69,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="steps between evaluations on the held-back frames")
     parser.add_argument("--patience", type=int, default=AdaptationSettings.patience,
                         help="stop after this many evaluations without a better held-back figure")
+    parser.add_argument("--batch-size", type=int, default=AdaptationSettings.batch_size,
+                        help="crops a step, each from its own frame draw")
+    parser.add_argument("--crop", default="x".join(map(str, AdaptationSettings.crop)), metavar="HxW",
+                        help="training crop (shrunk to fit small frames)")
+    parser.add_argument("--photometric-weight", type=float, default=AdaptationSettings.photometric_weight,
+                        help="a photometric term on the pixels the teacher leaves unlabelled (0 = off)")
+    parser.add_argument("--average-teacher-decay", type=float, default=AdaptationSettings.average_teacher_decay,
+                        help="label the teacher's unlabelled pixels with the network's moving average (this decay) "
+                             "where its left and right views agree (0 = off)")
     parser.add_argument("--restart", action="store_true", help="ignore a saved state and start afresh")
     parser.add_argument("--precision", default=None, choices=("auto", "fp32", "bf16", "fp16"),
                         help="training precision (default: the YAML's; auto = bf16 where the CPU has it natively)")
@@ -106,9 +115,7 @@ def adapt(args: argparse.Namespace) -> int:
     pairs, damage = read_pairs(args.input, params, predictor, limit=args.frames,
                                topics={"left_image": args.left_image, "right_image": args.right_image})
     device = resolve_device(params["device"])
-    settings = AdaptationSettings(minutes=args.minutes, max_steps=args.max_steps, seed=args.seed, lr=args.lr,
-                                  evaluate_every=args.evaluate_every, patience=args.patience,
-                                  precision=params["precision"])
+    settings = _settings(args, params)
     state_path = output.with_name(output.name + ".adapt_state.pt")
     try:
         adaptation = Adaptation(source.build_model(max_disparity=params["max_disparity"]), pairs, settings,
@@ -137,6 +144,18 @@ def adapt(args: argparse.Namespace) -> int:
     if result.stopped == "interrupted":
         return 130
     return 3 if damage else 0
+
+
+def _settings(args, params: dict) -> AdaptationSettings:
+    try:
+        crop = tuple(int(v) for v in args.crop.split("x"))
+    except ValueError:
+        raise AdaptError(2, f"--crop {args.crop}: expected HxW") from None
+    return AdaptationSettings(minutes=args.minutes, max_steps=args.max_steps, seed=args.seed, lr=args.lr,
+                              evaluate_every=args.evaluate_every, patience=args.patience,
+                              precision=params["precision"], batch_size=args.batch_size, crop=crop,
+                              photometric_weight=args.photometric_weight,
+                              average_teacher_decay=args.average_teacher_decay)
 
 
 def _params(args) -> dict:

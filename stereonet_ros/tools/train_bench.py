@@ -14,6 +14,15 @@ weights and inputs before it is timed (relative L2 difference of all gradients, 
 An option is a '+'-joined set of: threads1/threads2/threadsN, batchN, channels-last, compile
 (e.g. threads2+batch2+compile); what it leaves out is the baseline's (threads 1, batch 1, eager,
 contiguous). Run it with nothing else on the machine.
+
+``--loop adaptation`` times the adaptation's step instead (``Adaptation.train_step``: what
+`stereonet_adapt` and the node's online worker run) on the teacher's labels of real frames
+(``--frames``, a folder of left/right pairs) or generated scenes, with two more option parts:
+photometric (the photometric term where the teacher is silent) and average-teacher (the moving
+average's labels there):
+
+    stereonet_bench train --loop adaptation --frames ../shared/data/adapt/drivingstereo \
+        --options threads1,threads1+batch2+channels-last --crop 128x320
 """
 
 from __future__ import annotations
@@ -44,6 +53,8 @@ class StepOption:
     batch: int = 1
     channels_last: bool = False
     compile: bool = False
+    photometric: bool = False
+    average_teacher: bool = False
 
 
 def parse_option(text: str) -> StepOption:
@@ -55,11 +66,11 @@ def parse_option(text: str) -> StepOption:
             fields["batch"] = int(part[5:])
         elif part == "channels-last":
             fields["channels_last"] = True
-        elif part == "compile":
-            fields["compile"] = True
+        elif part in ("compile", "photometric", "average-teacher"):
+            fields[part.replace("-", "_")] = True
         else:
             raise argparse.ArgumentTypeError(f"unknown option part {part!r} in {text!r} (threadsN, batchN, "
-                                             "channels-last, compile)")
+                                             "channels-last, compile, photometric, average-teacher)")
     if fields.get("threads", 1) < 1 or fields.get("batch", 1) < 1:
         raise argparse.ArgumentTypeError(f"{text}: threads and batch must be at least 1")
     return StepOption(**fields)
@@ -86,6 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the trainer's autocast (auto: bf16 on CPUs with native bf16, else fp32)")
     parser.add_argument("--both-views", action="store_true",
                         help="add each pair's swapped, mirrored view (the recipe trains with --no-both-views)")
+    parser.add_argument("--loop", choices=("trainer", "adaptation"), default="trainer",
+                        help="whose step: stereonet_train's, or the adaptation's (stereonet_adapt, the online worker)")
+    parser.add_argument("--frames", type=pathlib.Path, default=None,
+                        help="with --loop adaptation: real pairs to adapt on (left.*/right.* per folder; default: "
+                             "generated scenes twice the crop)")
     parser.add_argument("--warmup", type=int, default=3, help="untimed steps first (compilation happens here)")
     parser.add_argument("--steps", type=int, default=10, help="timed steps per option")
     return parser
@@ -144,7 +160,65 @@ def measure(option: StepOption, args, out: pathlib.Path, samples: list[dict]) ->
     return times
 
 
+def adaptation_pairs(args) -> list[tuple[str, object, object]]:
+    """(name, left, right) RGB uint8 views the adaptation step trains on."""
+    from stereonet_ros.data.readers import read_frame_folders
+    from stereonet_ros.training.adapt import image_pairs_from_samples
+    if args.frames is not None:
+        pairs = image_pairs_from_samples([found.load() for found in read_frame_folders(args.frames)])
+        if len(pairs) < 4:
+            raise SystemExit(f"stereonet_bench train: {args.frames} holds {len(pairs)} pairs; the adaptation needs 4")
+        return pairs
+    height, width = (2 * int(v) for v in args.crop.split("x"))
+    scenes = [SyntheticStereo(length=8, seed=11, config=SceneConfig(height=height, width=width, max_disparity=120),
+                              augment=False)[index] for index in range(8)]
+    to_uint8 = lambda t: ((t.permute(1, 2, 0).numpy() + 1) * 127.5).clip(0, 255).astype("uint8")  # noqa: E731
+    return [(f"generated_{index}", to_uint8(scene["left"]), to_uint8(scene["right"]))
+            for index, scene in enumerate(scenes)]
+
+
+def run_adaptation(args: argparse.Namespace) -> int:
+    """--loop adaptation: the adaptation's step for each option, ratios to the first."""
+    from stereonet_ros.core.checkpoint import load_checkpoint, shipped_or_random_weights
+    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    height, width = (int(v) for v in args.crop.split("x"))
+    pairs = adaptation_pairs(args)
+    levels = args.k if args.refinement_levels is None else args.refinement_levels
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="stereonet_bench_adapt_") as folder:
+        weights, _ = shipped_or_random_weights(k=args.k, refinement_levels=levels, folder=pathlib.Path(folder))
+        for option in args.options:
+            torch.set_num_threads(option.threads)
+            settings = AdaptationSettings(crop=(height, width), batch_size=option.batch,
+                                          channels_last=option.channels_last, precision=args.precision,
+                                          photometric_weight=1.0 if option.photometric else 0.0,
+                                          average_teacher_decay=0.99 if option.average_teacher else 0.0)
+            adaptation = Adaptation(load_checkpoint(weights).build_model(), pairs, settings)
+            for _ in range(args.warmup):
+                adaptation.train_step()
+            times = []
+            for _ in range(args.steps):
+                started = time.perf_counter()
+                adaptation.train_step()
+                times.append(time.perf_counter() - started)
+            median = statistics.median(times)
+            rows.append((option, median, min(times), max(times), option.batch * height * width / median / 1e3))
+            print(f"{option.name}: {median:.3f} s/step", file=sys.stderr, flush=True)
+    baseline = rows[0][4]
+    print(f"| option | s/step (median, min-max) | kpixel/s | vs {rows[0][0].name} | steps a minute |")
+    print("|---|---|---|---|---|")
+    for option, median, low, high, rate in rows:
+        print(f"| {option.name} | {median:.3f} ({low:.3f}-{high:.3f}) | {rate:.1f} | {rate / baseline:.2f}x | "
+              f"{60 / median:.1f} |")
+    source = f"frames of {args.frames}" if args.frames else "generated scenes"
+    print(f"the adaptation's step on {len(pairs)} {source}, crop {args.crop}, K = {args.k}, precision "
+          f"{args.precision}, {args.steps} timed steps after {args.warmup}; torch {torch.__version__}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.loop == "adaptation":
+        return run_adaptation(args)
     options = args.options
     height, width = (int(v) for v in args.crop.split("x"))
     views = 1 if not args.both_views else 2

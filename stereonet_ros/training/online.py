@@ -524,4 +524,5 @@ class AdaptationSupervisor:
                 "ended": self.finished[1] if self.finished else "",
                 "held_back": self.reservoir.held_count, "needed": MIN_FRAMES, "offered": self.reservoir.offered,
                 "too_alike": self.reservoir.too_alike, "restarts": self.restarts, "failure": self.failure,
+                "handoff_files": sum(1 for _ in self.handoff_dir.glob("*")) if self.handoff_dir.is_dir() else 0,
                 "worker_pid": self.pid, **{key: value for key, value in worker.items() if key != "worker"}}

@@ -198,3 +198,23 @@ def test_a_node_killed_during_a_switch_restarts_serving_a_complete_file(context,
         assert restarted.out.wait_for(before + 1)
     finally:
         restarted.close()
+
+
+def test_the_hour_long_measurement_watches_memory_handoff_files_and_rewrites(tmp_path):
+    """`stereonet_bench online-adapt`'s per-minute watch: resident memory from /proc, the hand-off
+    files the status counts, and a rewrite counted each time adapt_output's file changes."""
+    from stereonet_ros.tools.online_adapt_bench import Health, _rss_mb
+    assert _rss_mb(os.getpid()) > 10 and _rss_mb(None) is None and _rss_mb(2 ** 22 + 12345) is None
+    output = tmp_path / "adapted.pt"
+    health = Health(output)
+    status = {"adaptation": {"worker_pid": os.getpid(), "handoff_files": 0, "switches": 1, "steps": 50,
+                             "state": "adapting"}, "frames": 1, "fps": 1.0, "inference_ms_median": 1.0}
+    health.watch(os.getpid(), status, 30.0)  # no file yet, not a minute yet
+    output.write_bytes(b"one")
+    health.watch(os.getpid(), status, 61.0)
+    os.utime(output, ns=(1, 2))
+    health.watch(os.getpid(), status, 65.0)
+    health.watch(os.getpid(), status, 121.0)
+    assert [sample["minute"] for sample in health.minutes] == [1.0, 2.0]
+    assert [sample["output_rewrites"] for sample in health.minutes] == [1, 2]
+    assert health.minutes[0]["node_rss_mb"] > 10 and health.minutes[0]["handoff_files"] == 0

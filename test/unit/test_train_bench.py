@@ -37,3 +37,17 @@ def test_table_has_a_row_per_option_and_flops_that_scale_with_the_batch(capsys):
     assert len(rows) == 2 and "1.00x" in rows[0]
     flops = {int(batch): float(giga) for batch, giga in re.findall(r"batch (\d+): ([\d.]+) G", out)}
     assert set(flops) == {1, 2} and flops[2] == pytest.approx(2 * flops[1], rel=0.01) and flops[1] > 0
+
+
+def test_the_adaptation_loop_times_the_adaptation_step_per_option(capsys):
+    """--loop adaptation: a row per option for Adaptation.train_step (the online worker's step),
+    its extra option parts parsed, the ratio to the first."""
+    assert bench.main(["train", "--loop", "adaptation", "--options", "threads1,threads1+batch2+photometric",
+                       "--crop", "32x128", "--k", "3", "--refinement-levels", "1", "--steps", "1", "--warmup", "0",
+                       "--precision", "fp32"]) == 0
+    table = capsys.readouterr().out
+    rows = [line for line in table.splitlines() if line.startswith("| threads1")]
+    assert len(rows) == 2 and rows[0].split("|")[4].strip() == "1.00x"
+    assert "the adaptation's step on 8 generated scenes, crop 32x128" in table
+    option = train_bench.parse_option("threads1+batch2+average-teacher")
+    assert option.average_teacher and option.batch == 2 and not option.photometric
