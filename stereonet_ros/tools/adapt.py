@@ -259,3 +259,7 @@ def _print_result(result, output: pathlib.Path) -> None:
     for key, label in (("teacher_epe_px", "EPE vs teacher (px)"), ("teacher_bad2", "bad-2 vs teacher (%)"),
                        ("photometric_error", "photometric error")):
         print(f"  {label:21} {result.before[key]:7.2f} {result.after[key]:7.2f}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -11,9 +11,9 @@ weights and inputs before it is timed (relative L2 difference of all gradients, 
 
     stereonet_bench train --options threads1,threads2,batch2,channels-last,compile --precision fp32
 
-An option is a '+'-joined set of: threads1/threads2/threadsN, batchN, channels-last, compile
-(e.g. threads2+batch2+compile); what it leaves out is the baseline's (threads 1, batch 1, eager,
-contiguous). Run it with nothing else on the machine.
+An option is a '+'-joined set of: threads1/threads2/threadsN, batchN, channels-last, compile, fp32
+or bf16 (e.g. threads2+batch2+compile, threads2+batch2+bf16); what it leaves out is the baseline's
+(threads 1, batch 1, eager, contiguous, --precision). Run it with nothing else on the machine.
 
 ``--loop adaptation`` times the adaptation's step instead (``Adaptation.train_step``: what
 `stereonet_adapt` and the node's online worker run) on the teacher's labels of real frames
@@ -55,6 +55,7 @@ class StepOption:
     compile: bool = False
     photometric: bool = False
     average_teacher: bool = False
+    precision: str | None = None  # None: --precision's
 
 
 def parse_option(text: str) -> StepOption:
@@ -68,9 +69,11 @@ def parse_option(text: str) -> StepOption:
             fields["channels_last"] = True
         elif part in ("compile", "photometric", "average-teacher"):
             fields[part.replace("-", "_")] = True
+        elif part in ("fp32", "bf16"):
+            fields["precision"] = part
         else:
             raise argparse.ArgumentTypeError(f"unknown option part {part!r} in {text!r} (threadsN, batchN, "
-                                             "channels-last, compile, photometric, average-teacher)")
+                                             "channels-last, compile, photometric, average-teacher, fp32, bf16)")
     if fields.get("threads", 1) < 1 or fields.get("batch", 1) < 1:
         raise argparse.ArgumentTypeError(f"{text}: threads and batch must be at least 1")
     return StepOption(**fields)
@@ -110,7 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
 def trainer_for(option: StepOption, args, out: pathlib.Path) -> train.Trainer:
     """The trainer as `stereonet_train` builds it for this option, on generated scenes at the crop
     size, batch norm frozen as in every fine-tune (--finetune, --init-from)."""
-    argv = ["--out", str(out), "--k", str(args.k), "--synthetic-size", args.crop, "--precision", args.precision,
+    argv = ["--out", str(out), "--k", str(args.k), "--synthetic-size", args.crop,
+            "--precision", option.precision or args.precision,
             "--batch-size", str(option.batch), "--channels-last", "on" if option.channels_last else "off",
             "--validation-size", "1", "--freeze-bn-after", "0", "--seed", "0"]
     if args.refinement_levels is not None:
@@ -190,7 +194,8 @@ def run_adaptation(args: argparse.Namespace) -> int:
         for option in args.options:
             torch.set_num_threads(option.threads)
             settings = AdaptationSettings(crop=(height, width), batch_size=option.batch,
-                                          channels_last=option.channels_last, precision=args.precision,
+                                          channels_last=option.channels_last,
+                                          precision=option.precision or args.precision,
                                           photometric_weight=1.0 if option.photometric else 0.0,
                                           average_teacher_decay=0.99 if option.average_teacher else 0.0)
             adaptation = Adaptation(load_checkpoint(weights).build_model(), pairs, settings)

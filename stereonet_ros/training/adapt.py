@@ -77,7 +77,7 @@ class AdaptationSettings:
     crop: tuple[int, int] = (128, 320)
     batch_size: int = 2
     channels_last: bool = True
-    lr: float = 1e-4
+    lr: float = 3e-4  # measured: 1.31 px against 1.40 at 1e-4 (and 1e-3) after 10 min on one AVX2 core
     loss_scale: float = 0.5
     scale_range: tuple[float, float] = (0.8, 1.25)
     evaluate_every: int = 50

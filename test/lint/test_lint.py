@@ -1,6 +1,6 @@
 """Lint in the suite, as ROS packages run ament_flake8 and ament_pep257: ruff with the repository's
 ruff.toml (pyflakes, pycodestyle, import order, pep257 docstring rules), clean on the whole tree;
-and no function longer than about a screen."""
+and no function longer than 50 lines."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import sys
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
-MAX_FUNCTION_LINES = 60
+MAX_FUNCTION_LINES = 50  # issue 35: a function reads on one screen
 
 
 def _ruff() -> list[str]:

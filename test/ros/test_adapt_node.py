@@ -118,15 +118,20 @@ def test_adaptation_switches_to_better_weights_writes_them_and_a_restarted_node_
     assert np.abs(offline - 28.0).max() > 1e-2, "the adapted network still outputs the constant"
 
     # A restarted node with the same adapt_output and no weights serves the adapted file.
+    np.testing.assert_allclose(restarted_disparity(context, checkpoint, output, seed=9), served, atol=1e-4)
+
+
+def restarted_disparity(context, checkpoint, output, *, seed: int) -> np.ndarray:
+    """A node started anew with ``output`` as adapt_output and no weights: it serves that file
+    (said in its status); its disparity of scene ``seed``."""
     restarted = Rig(context, checkpoint, weights="", adapt_output=str(output), precision="fp32")
     try:
         assert restarted.node.weights_source == "adapt_output"
         assert restarted.node.status()["weights"] == str(output)
         before = restarted.out.count()
-        send_scene(restarted, 1_900_000_000_000_000_000, 9)
+        send_scene(restarted, 1_900_000_000_000_000_000, seed)
         assert restarted.out.wait_for(before + 1)
-        again = np.frombuffer(restarted.out.messages["disparity"][-1].image.data, np.float32).reshape(HEIGHT, WIDTH)
-        np.testing.assert_allclose(again, served, atol=1e-4)
+        return np.frombuffer(restarted.out.messages["disparity"][-1].image.data, np.float32).reshape(HEIGHT, WIDTH)
     finally:
         restarted.close()
 

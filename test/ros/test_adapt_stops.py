@@ -14,12 +14,13 @@ import sys
 import threading
 import time
 
+import numpy as np
 import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import RELIABLE, Collector, Rig, Spinner, make_image, make_info, wait_until, write_constant_checkpoint
 from sensor_msgs.msg import CameraInfo, Image
-from test_adapt_node import FAST, Watcher, _alive, feed_until, scene, send_scene
+from test_adapt_node import FAST, Watcher, _alive, feed_until, restarted_disparity, scene, send_scene
 
 from stereonet_ros.core.checkpoint import load_checkpoint
 from stereonet_ros.training.online import MAX_RESTARTS
@@ -189,15 +190,7 @@ def test_a_node_killed_during_a_switch_restarts_serving_a_complete_file(context,
     assert written.metadata["adaptation"]["online"]
     if output.read_bytes() != first:  # the second switch's write landed before the kill: complete too
         assert written.metadata["adaptation"]["steps"] > load_checkpoint_metadata_steps(first)
-    restarted = Rig(context, checkpoint, weights="", adapt_output=str(output), precision="fp32")
-    try:
-        assert restarted.node.weights_source == "adapt_output"
-        assert restarted.node.status()["weights"] == str(output)
-        before = restarted.out.count()
-        send_scene(restarted, 1_900_000_000_000_000_000, 3)
-        assert restarted.out.wait_for(before + 1)
-    finally:
-        restarted.close()
+    assert np.isfinite(restarted_disparity(context, checkpoint, output, seed=3)).all()
 
 
 def test_the_hour_long_measurement_watches_memory_handoff_files_and_rewrites(tmp_path):

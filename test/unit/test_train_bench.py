@@ -14,6 +14,8 @@ def test_options_parse_into_what_the_trainer_is_asked():
     option = train_bench.parse_option("threads2+batch4+channels-last+compile")
     assert (option.threads, option.batch, option.channels_last, option.compile) == (2, 4, True, True)
     assert train_bench.parse_option("threads1") == train_bench.StepOption(name="threads1")
+    assert train_bench.parse_option("threads2+bf16").precision == "bf16"  # one option's autocast, not the run's
+    assert train_bench.parse_option("threads2").precision is None
     for wrong in ("threads0", "batch", "fast"):
         with pytest.raises(argparse.ArgumentTypeError):
             train_bench.parse_option(wrong)
