@@ -38,5 +38,5 @@
     adapt_batch_size: 2     # crops a worker step (two cost about what one does on a CPU)
     adapt_evaluate_every: 50  # steps between held-back evaluations (each may hand better weights back)
     adapt_minutes: 0.0      # budget from each 'adapt: true' (0 = until set false); then the cores go back
-    adapt_patience: 10      # evaluations without a 2 % gain before the worker ends as converged (0 = never)
+    adapt_patience: 20      # evaluations without a 2 % gain before the worker ends as converged (0 = never)
     adapt_switch_period: 60.0  # least seconds between two switches to adapted weights

@@ -141,7 +141,7 @@ PARAMETERS = (
     ParameterSpec("adapt_minutes", 0.0, "adaptation's time budget in minutes from each time adapt is switched on "
                   "(0 = until adapt is set to false); when it is spent the worker ends, its cores go back to inference "
                   "and the served weights stay", float_range=(0.0, 100000.0), node_only=True),
-    ParameterSpec("adapt_patience", 10, "held-back evaluations in a row that find nothing 2 % better than the served "
+    ParameterSpec("adapt_patience", 20, "held-back evaluations in a row that find nothing 2 % better than the served "
                   "weights before the worker ends as converged (0 = never)", integer_range=(0, 1000), node_only=True),
     ParameterSpec("adapt_switch_period", 60.0, "least seconds between two switches to adapted weights (each switch "
                   "rebuilds, and recompiles, the network)", float_range=(1.0, 86400.0), node_only=True),
