@@ -137,12 +137,13 @@ PARAMETERS = (
                   "two cost about what one does: measured 2.1x the pixels a second of one, docs/adaptation.md)",
                   integer_range=(1, 16), node_only=True),
     ParameterSpec("adapt_evaluate_every", 50, "adaptation steps between evaluations on the held-back frames (each may "
-                  "hand better weights back)", integer_range=(1, 100000), node_only=True),
+                  "hand back weights 0.5 % better than the served ones)", integer_range=(1, 100000), node_only=True),
     ParameterSpec("adapt_minutes", 0.0, "adaptation's time budget in minutes from each time adapt is switched on "
                   "(0 = until adapt is set to false); when it is spent the worker ends, its cores go back to inference "
                   "and the served weights stay", float_range=(0.0, 100000.0), node_only=True),
-    ParameterSpec("adapt_patience", 20, "held-back evaluations in a row that find nothing 2 % better than the served "
-                  "weights before the worker ends as converged (0 = never)", integer_range=(0, 1000), node_only=True),
+    ParameterSpec("adapt_patience", 20, "held-back evaluations in a row without a 2 % gain on the last one before the "
+                  "worker ends as converged (0 = never); weights 0.5 % better than the served ones are still handed "
+                  "back", integer_range=(0, 1000), node_only=True),
     ParameterSpec("adapt_switch_period", 60.0, "least seconds between two switches to adapted weights (each switch "
                   "rebuilds, and recompiles, the network)", float_range=(1.0, 86400.0), node_only=True),
 )

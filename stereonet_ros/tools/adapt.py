@@ -78,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--average-teacher-decay", type=float, default=AdaptationSettings.average_teacher_decay,
                         help="label the teacher's unlabelled pixels with the network's moving average (this decay) "
                              "where its left and right views agree (0 = off)")
+    parser.add_argument("--weight-average-decay", type=float, default=AdaptationSettings.weight_average_decay,
+                        help="evaluate, keep and write the weights' moving average of this decay a step "
+                             "(0 = the trained weights)")
     parser.add_argument("--restart", action="store_true", help="ignore a saved state and start afresh")
     parser.add_argument("--precision", default=None, choices=("auto", "fp32", "bf16", "fp16"),
                         help="training precision (default: the YAML's; auto = bf16 where the CPU has it natively)")
@@ -155,7 +158,8 @@ def _settings(args, params: dict) -> AdaptationSettings:
                               evaluate_every=args.evaluate_every, patience=args.patience,
                               precision=params["precision"], batch_size=args.batch_size, crop=crop,
                               photometric_weight=args.photometric_weight,
-                              average_teacher_decay=args.average_teacher_decay)
+                              average_teacher_decay=args.average_teacher_decay,
+                              weight_average_decay=args.weight_average_decay)
 
 
 def _params(args) -> dict:

@@ -70,7 +70,8 @@ class AdaptationSettings:
     photometric_weight: weight of the photometric term on the pixels the teacher left unlabelled
     and the network shows visible in the right view (0 = off); average_teacher_decay: decay of the
     network's moving average whose left-right-consistent disparities label what SGBM left
-    unlabelled (0 = off)."""
+    unlabelled (0 = off); weight_average_decay: decay a step of the weights' moving average, which
+    is what is evaluated, kept and handed back (0 = the trained weights themselves)."""
 
     minutes: float = 10.0
     max_steps: int = 0
@@ -88,6 +89,10 @@ class AdaptationSettings:
     teacher: TeacherSettings = TeacherSettings()
     photometric_weight: float = 0.0
     average_teacher_decay: float = 0.0
+    # Measured (docs/adaptation.md): at AdamW 3e-4 the trained weights' held-back EPE went 1.61 ->
+    # 1.63 px from step 100 to 150; their average with 0.95 a step 1.54 at 150 (ground truth 1.33
+    # px against the best raw weights' 1.46), 0.98 lagged (1.55).
+    weight_average_decay: float = 0.95
 
 
 @dataclasses.dataclass
@@ -136,6 +141,7 @@ class Adaptation:
             to_channels_last(self.model)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=settings.lr)
         self.average = _moving_average(self.model, settings.average_teacher_decay)
+        self.weight_average = _moving_average(self.model, settings.weight_average_decay)
         self.dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[
             resolve_precision(settings.precision, device)]
         self.crop_generator = torch.Generator().manual_seed(settings.seed)
@@ -173,18 +179,27 @@ class Adaptation:
             raise AdaptationError(f"frames of {size[1]}x{size[0]} are too small to adapt on")
         return height, width
 
+    @property
+    def candidate(self) -> StereoNet:
+        """The network that is evaluated, kept and handed back: the weights' moving average when
+        weight_average_decay is on (it follows the trained weights without their step-to-step
+        noise), else the trained network itself."""
+        return self.weight_average.module if self.weight_average is not None else self.model
+
     @torch.no_grad()
-    def evaluate(self) -> dict[str, float]:
-        """Held-back figures of the current weights: teacher_epe_px and teacher_bad2 (% of the
-        teacher's confident pixels more than 2 px off), photometric_error (0..255 grey levels)."""
-        self.model.eval()
+    def evaluate(self, network: StereoNet | None = None) -> dict[str, float]:
+        """Held-back figures of ``network`` (the candidate by default): teacher_epe_px and
+        teacher_bad2 (% of the teacher's confident pixels more than 2 px off), photometric_error
+        (0..255 grey levels)."""
+        network = network or self.candidate
+        network.eval()
         absolute, photometric, kept = [], [], 0
         for sample in self.held:
             left, right, target = pad_batch(sample["left"][None], sample["right"][None], sample["disparity"][None],
                                             self.model.config.downsample_factor)
             left, right, target = left.to(self.device), right.to(self.device), target.to(self.device)
             with autocast_context(self.device, self.dtype):
-                disparity = self.model(left, right)["disparities"][-1].float()
+                disparity = network(left, right)["disparities"][-1].float()
             disparity = upsample_disparity(disparity, tuple(target.shape[-2:]))
             mask = valid_ground_truth(target, self.model.config.max_disparity)
             absolute.append((disparity - target).abs()[mask])
@@ -233,8 +248,9 @@ class Adaptation:
             self.skipped_steps += 1
             return float("nan")
         self.optimizer.step()
-        if self.average is not None:
-            self.average.update_parameters(self.model)
+        for average in (self.average, self.weight_average):
+            if average is not None:
+                average.update_parameters(self.model)
         return float(loss.detach())
 
     @torch.no_grad()
@@ -272,8 +288,8 @@ class Adaptation:
                     figures = self.evaluate()
                     self.history.append({"step": self.step, **figures})
                     since_best = 0 if self._keep_if_best(figures) else since_best + 1
-                    if not np.isfinite(figures["teacher_epe_px"]):  # diverged anyway: back to the best weights
-                        self.restore(self.best_state)
+                    if not np.isfinite(figures["teacher_epe_px"]) or not self.trained_weights_finite():
+                        self.restore(self.best_state)  # diverged anyway: back to the best weights
                     self._save_state(self.elapsed_s + time.monotonic() - started)
                 on_progress(self.step, figures)
                 if since_best >= settings.patience:
@@ -297,8 +313,14 @@ class Adaptation:
         if not np.isfinite(figures["teacher_epe_px"]) or figures["teacher_epe_px"] >= self.best_figure:
             return False
         self.best_figure, self.best_step = figures["teacher_epe_px"], self.step
-        self.best_state = copy.deepcopy(self.model.state_dict())
+        self.best_state = copy.deepcopy(self.candidate.state_dict())
         return True
+
+    @torch.no_grad()
+    def trained_weights_finite(self) -> bool:
+        """False once a step has left non-finite trained weights: every later step would be skipped,
+        while the moving average (the candidate) keeps evaluating finite."""
+        return all(bool(torch.isfinite(value).all()) for value in self.model.parameters())
 
     def restore(self, state: dict[str, torch.Tensor]) -> None:
         """Back to ``state`` (weights that evaluated finite) with a fresh optimiser: after a
@@ -306,6 +328,7 @@ class Adaptation:
         self.model.load_state_dict(state)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.settings.lr)
         self.average = _moving_average(self.model, self.settings.average_teacher_decay)
+        self.weight_average = _moving_average(self.model, self.settings.weight_average_decay)
         self.restores += 1
 
     def _save_state(self, elapsed_s: float) -> None:
@@ -316,7 +339,8 @@ class Adaptation:
                  "best_state": self.best_state, "best_figure": self.best_figure, "best_step": self.best_step,
                  "before": self.before, "history": self.history, "elapsed_s": elapsed_s,
                  "crop_rng": self.crop_generator.get_state(), "skipped_steps": self.skipped_steps,
-                 "restores": self.restores}
+                 "restores": self.restores,
+                 "weight_average": self.weight_average.state_dict() if self.weight_average is not None else None}
         temporary = self.state_path.with_name(self.state_path.name + ".tmp")
         torch.save(state, temporary)
         os.replace(temporary, self.state_path)
@@ -335,10 +359,13 @@ class Adaptation:
         self.elapsed_s = float(state["elapsed_s"])
         self.crop_generator.set_state(state["crop_rng"])
         self.skipped_steps, self.restores = int(state.get("skipped_steps", 0)), int(state.get("restores", 0))
+        if self.weight_average is not None and state.get("weight_average") is not None:
+            self.weight_average.load_state_dict(state["weight_average"])
 
 
 def _moving_average(model: StereoNet, decay: float) -> torch.optim.swa_utils.AveragedModel | None:
-    """The second teacher: an exponential moving average of the weights (None when decay is 0)."""
+    """An exponential moving average of the weights (None when decay is 0): the second teacher,
+    or the candidate (Adaptation.candidate)."""
     if not decay:
         return None
     return torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay),

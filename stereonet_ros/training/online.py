@@ -14,11 +14,13 @@ run-time switch and writes them.
 - The worker: the teacher's labels (SGBM's confident pixels, one label map per kept frame, dropped
   with it), Adaptation.train_step and evaluate, the non-finite guard. At every evaluation it
   compares the weights it trains with the weights being served, both on the current held-back
-  frames; when they are better by MIN_GAIN or more, it hands them back and they become the served
-  ones. A non-finite evaluation sends the weights back to the served ones.
-- It knows when to stop: after ``patience`` evaluations in a row that found nothing MIN_GAIN
-  better than the served weights ("converged"), or at its wall-clock ``deadline`` ("budget"), it
-  says so and ends; the served weights stay.
+  frames; when they are better by MIN_SWITCH_GAIN or more, it hands them back and they become the
+  served ones (a small gate: the served weights follow the trained ones closely). A non-finite
+  evaluation sends the weights back to the served ones.
+- It knows when to stop: after ``patience`` evaluations in a row none of which was MIN_GAIN
+  better than the figure of the last such gain ("converged": small steps that add up to 2 % count,
+  a slow drift below it does not), or at its wall-clock ``deadline`` ("budget"), it says so and
+  ends; the served weights stay.
 """
 
 from __future__ import annotations
@@ -55,7 +57,11 @@ from stereonet_ros.training.adapt import MIN_FRAMES, Adaptation, AdaptationSetti
 # sigma 4 grey levels, 0.12 for the same view shifted by 8 px, 0.11 for a 20 % brighter one).
 THUMBNAIL_SIZE = (32, 24)
 MIN_VIEW_DIFFERENCE = 0.15
-MIN_GAIN = 0.02  # handed back only when at least 2 % better on the held-back frames than the served weights
+MIN_GAIN = 0.02  # progress: an evaluation 2 % better than the last progress resets the patience
+# Handed back when this much better on the held-back frames than the served weights. Measured on the
+# 12 DrivingStereo frames (docs/adaptation.md): with a 2 % gate the node served step 200 of 341 at
+# 20 minutes; the held-back figure falls monotonically with the frames' ground truth there.
+MIN_SWITCH_GAIN = 0.005
 MIN_LABELLED_FRACTION = 0.02  # a frame the teacher labels less than this of is not kept (nothing to learn or measure)
 WORKER_NICE = 10  # on a CPU, inference comes first
 STATUS_PERIOD_S = 2.0
@@ -176,6 +182,7 @@ class WorkerSettings:
     deadline: float = 0.0
     photometric_weight: float = AdaptationSettings.photometric_weight
     average_teacher_decay: float = AdaptationSettings.average_teacher_decay
+    weight_average_decay: float = AdaptationSettings.weight_average_decay
 
 
 # A worker that ends by itself says why in its exit code too: its last message may not leave a
@@ -203,6 +210,24 @@ def worker_main(settings: WorkerSettings, inbox, outbox) -> None:
         raise SystemExit(ENDED_EXIT_CODES[ended])
 
 
+class Progress:
+    """The stop rule's count: ``without_gain``, evaluations in a row none of which was MIN_GAIN
+    better (held-back EPE, px) than ``reference``, the figure of the last one that was (the served
+    weights' figure on the current held-back frames at first)."""
+
+    def __init__(self) -> None:
+        self.without_gain = 0
+        self.reference: float | None = None
+
+    def update(self, epe: float, *, served: float) -> None:
+        if self.reference is None:
+            self.reference = served
+        if epe <= (1.0 - MIN_GAIN) * self.reference:
+            self.without_gain, self.reference = 0, epe
+        else:
+            self.without_gain += 1
+
+
 class OnlineWorker:
     """The worker's loop (module docstring); messages in: ("frame", slot, held, left, right),
     ("stop",); out: ("status", dict), ("weights", path, report dict), ("failed", reason). Weights
@@ -221,7 +246,8 @@ class OnlineWorker:
             crop=settings.crop, batch_size=settings.batch_size, lr=settings.lr, evaluate_every=settings.evaluate_every,
             seed=settings.seed, precision=self.precision, teacher=self.teacher,
             photometric_weight=settings.photometric_weight,
-            average_teacher_decay=settings.average_teacher_decay), device=device)
+            average_teacher_decay=settings.average_teacher_decay,
+            weight_average_decay=settings.weight_average_decay), device=device)
         self.served_state = _cpu_copy(model.state_dict())
         self.start_state = self.served_state
         self.frames: dict[int, tuple[bool, StereoSample]] = {}
@@ -230,7 +256,7 @@ class OnlineWorker:
         self.figures: dict[str, dict | None] = {"start": None, "served": None, "now": None}
         self.handed_back, self.started = 0, time.monotonic()
         self.adapting_since: float | None = None  # the first step's time: rates are over the adapting time
-        self.without_gain = 0  # evaluations in a row that handed nothing back
+        self.progress = Progress()
         self.step_seconds: collections.deque = collections.deque(maxlen=50)
         self._last_status = 0.0
 
@@ -263,9 +289,9 @@ class OnlineWorker:
         settings = self.settings
         if settings.deadline and time.time() >= settings.deadline:
             return "budget", "its time budget (adapt_minutes) is spent"
-        if settings.patience and self.without_gain >= settings.patience:
-            return "converged", (f"{self.without_gain} evaluations in a row found nothing {MIN_GAIN:.0%} better than "
-                                 "the served weights on the held-back frames")
+        if settings.patience and self.progress.without_gain >= settings.patience:
+            return "converged", (f"{self.progress.without_gain} evaluations in a row found nothing {MIN_GAIN:.0%} "
+                                 "better than the last gain of that size on the held-back frames")
         return None
 
     def _enough(self) -> bool:
@@ -307,10 +333,11 @@ class OnlineWorker:
         self.adaptation.use_frames(BenchmarkDataset(files(False), cache=True),
                                    [held_set[index] for index in range(len(held_set))], size=size)
         self.frames_changed = False
+        self.progress.reference = None  # figures on other frames do not compare
         current = _cpu_copy(self.adaptation.model.state_dict())
         for name, state in (("start", self.start_state), ("served", self.served_state)):
             self.adaptation.model.load_state_dict(state)
-            self.figures[name] = self.adaptation.evaluate()
+            self.figures[name] = self.adaptation.evaluate(self.adaptation.model)
         self.adaptation.model.load_state_dict(current)
         if self.figures["now"] is None:
             self.figures["now"] = self.figures["served"]
@@ -318,19 +345,24 @@ class OnlineWorker:
     def _evaluate(self) -> None:
         figures = self.adaptation.evaluate()
         self.figures["now"] = figures
-        served = self.figures["served"]["teacher_epe_px"]
-        self.without_gain += 1
-        if not np.isfinite(figures["teacher_epe_px"]):  # diverged: back to the weights being served
+        epe, served = figures["teacher_epe_px"], self.figures["served"]["teacher_epe_px"]
+        if not np.isfinite(epe) or not self.adaptation.trained_weights_finite():  # diverged: back to the served
+            self.progress.without_gain += 1
             self.adaptation.restore(self.served_state)
-        elif figures["teacher_epe_px"] <= (1.0 - MIN_GAIN) * served:
-            self.without_gain = 0
-            self.handed_back += 1
-            report = {**self._report(), "held_back_before": self.figures["served"], "held_back_after": figures}
-            folder = pathlib.Path(self.settings.handoff_dir or tempfile.gettempdir())
-            path = save_checkpoint(folder / f"handed_{os.getpid()}_{self.handed_back}.pt", self.adaptation.model)
-            self.outbox.put(("weights", str(path), report))
-            self.served_state, self.figures["served"] = _cpu_copy(self.adaptation.model.state_dict()), figures
-            self._last_status = 0.0  # say so at once
+            return
+        self.progress.update(epe, served=served)
+        if epe <= (1.0 - MIN_SWITCH_GAIN) * served:
+            self._hand_back(figures)
+
+    def _hand_back(self, figures: dict[str, float]) -> None:
+        """Write the trained weights for the node to switch to; they become the served ones."""
+        self.handed_back += 1
+        report = {**self._report(), "held_back_before": self.figures["served"], "held_back_after": figures}
+        folder = pathlib.Path(self.settings.handoff_dir or tempfile.gettempdir())
+        path = save_checkpoint(folder / f"handed_{os.getpid()}_{self.handed_back}.pt", self.adaptation.candidate)
+        self.outbox.put(("weights", str(path), report))
+        self.served_state, self.figures["served"] = _cpu_copy(self.adaptation.candidate.state_dict()), figures
+        self._last_status = 0.0  # say so at once
 
     def _report(self) -> dict[str, Any]:
         held = sum(is_held for is_held, _ in self.frames.values())
@@ -342,7 +374,7 @@ class OnlineWorker:
                 "precision": self.precision, "threads": self.settings.threads, "crop": self.adaptation.crop,
                 "batch_size": self.adaptation.settings.batch_size,
                 "step_ms_median": round(statistics.median(self.step_seconds) * 1e3, 1) if self.step_seconds else None,
-                **self._rates(), "evaluations_without_gain": self.without_gain,
+                **self._rates(), "evaluations_without_gain": self.progress.without_gain,
                 "start_teacher_epe_px": epe["start"], "served_teacher_epe_px": epe["served"],
                 "teacher_epe_px": epe["now"]}
 

@@ -139,15 +139,19 @@ def test_sample_bag_tool_reads_one_folder_per_frame(tmp_path):
         find_pairs(tmp_path / "frames")
 
 
-def test_weights_that_go_non_finite_are_not_kept_and_the_best_come_back():
+@pytest.mark.parametrize("weight_average_decay", [0.0, 0.95])
+def test_weights_that_go_non_finite_are_not_kept_and_the_best_come_back(weight_average_decay):
     """A bf16 run once went to NaN weights near step 400: such steps are skipped, a NaN held-back
-    figure never counts as the best, and the weights return to the best ones."""
+    figure never counts as the best, and the weights return to the best ones. With the moving
+    average as the candidate (it skips the skipped steps, so it stays finite) the trained weights'
+    own check sends them back."""
     from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
     torch.manual_seed(0)
     model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
     pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
     adaptation = Adaptation(model, pairs, AdaptationSettings(max_steps=12, evaluate_every=4, patience=100,
-                                                             lr=5e-4, precision="fp32"))
+                                                             lr=5e-4, precision="fp32",
+                                                             weight_average_decay=weight_average_decay))
 
     def poison(step, figures):
         if step == 5:  # as a diverging step would leave them
@@ -156,7 +160,37 @@ def test_weights_that_go_non_finite_are_not_kept_and_the_best_come_back():
     result = adaptation.run(on_progress=poison, resume=False)
     assert result.restores >= 1 and result.skipped_steps >= 1
     assert all(torch.isfinite(p).all() for p in adaptation.model.parameters())
+    assert result.skipped_steps == 3  # steps 6-8; back to the best weights at 8, then training again
     poisoned = next(entry for entry in result.history if entry["step"] == 8)
-    assert np.isnan(poisoned["teacher_epe_px"]) and result.best_step != 8
+    if not weight_average_decay:
+        assert np.isnan(poisoned["teacher_epe_px"]) and result.best_step != 8
     after, before = result.after["teacher_epe_px"], result.before["teacher_epe_px"]
     assert np.isfinite(after) and after < before
+
+
+def test_the_weights_moving_average_is_what_is_evaluated_kept_and_returned():
+    """With weight_average_decay, every step moves the average by (1 - decay) towards the trained
+    weights (the first copies them); the held-back figures are the average's, and the weights the
+    run ends with reproduce the best figure it recorded."""
+    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    torch.manual_seed(0)
+    model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
+    pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
+    decay = 0.8
+    adaptation = Adaptation(model, pairs, AdaptationSettings(max_steps=12, evaluate_every=3, patience=100,
+                                                             lr=5e-4, precision="fp32", weight_average_decay=decay))
+    expected = {}
+
+    def follow(step, figures):
+        for name, value in adaptation.model.named_parameters():
+            value = value.detach().clone()
+            expected[name] = value if step == 1 else decay * expected[name] + (1 - decay) * value
+    result = adaptation.run(on_progress=follow, resume=False)
+    average = dict(adaptation.weight_average.module.named_parameters())
+    trained = dict(adaptation.model.named_parameters())  # the best average's, loaded at the end
+    assert any(not torch.equal(average[name], value) for name, value in trained.items()) or result.best_step == 12
+    for name, value in expected.items():
+        torch.testing.assert_close(average[name], value, rtol=1e-5, atol=1e-6)
+    assert result.best_step > 0
+    best = adaptation.evaluate(adaptation.model)["teacher_epe_px"]
+    assert best == pytest.approx(result.after["teacher_epe_px"], rel=1e-5)

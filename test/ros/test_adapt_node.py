@@ -17,7 +17,7 @@ from std_msgs.msg import String
 from stereonet_ros.core.checkpoint import load_checkpoint
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
-from stereonet_ros.training.online import MIN_GAIN
+from stereonet_ros.training.online import MIN_SWITCH_GAIN
 
 WIDTH, HEIGHT = 96, 64
 # A tiny reservoir and evaluations every few steps: the constant network is far from the teacher's
@@ -89,11 +89,11 @@ def test_adaptation_switches_to_better_weights_writes_them_and_a_restarted_node_
         assert status["state"] == "adapting" and status["frames"] >= 4 and status["held_back"] >= 1
         assert rig.node.status()["weights"] == str(output) and rig.node.weights_source == "adapted online"
         switch = status["last_switch"]
-        assert switch["held_back_after"] <= (1 - MIN_GAIN) * switch["held_back_before"]
+        assert switch["held_back_after"] <= (1 - MIN_SWITCH_GAIN) * switch["held_back_before"]
         written = load_checkpoint(output, expected={"k": 3, "refinement_levels": 1})
         block = written.metadata["adaptation"]
         assert block["online"] and block["node"] == "/stereonet_node" and block["started_from"] == str(checkpoint)
-        assert block["after"]["teacher_epe_px"] <= (1 - MIN_GAIN) * block["before"]["teacher_epe_px"]
+        assert block["after"]["teacher_epe_px"] <= (1 - MIN_SWITCH_GAIN) * block["before"]["teacher_epe_px"]
         assert "adapted online" in written.metadata["data"]
         summary = lambda: [value.value for entry in watcher.diagnostics for value in entry.values  # noqa: E731
                            if value.key == "adaptation"]

@@ -19,7 +19,7 @@ from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 from stereonet_ros.pipeline import parameters
 from stereonet_ros.pipeline.health import ERROR, OK, WARN, HealthMonitor
 from stereonet_ros.training import online
-from stereonet_ros.training.online import MIN_GAIN, FrameReservoir, OnlineWorker, WorkerSettings
+from stereonet_ros.training.online import MIN_SWITCH_GAIN, FrameReservoir, OnlineWorker, Progress, WorkerSettings
 
 
 def noise(seed: int, shape=(48, 64, 3), dtype=np.uint8) -> np.ndarray:
@@ -109,6 +109,21 @@ def test_worker_precision_is_bf16_only_where_the_cpu_has_it(monkeypatch):
     assert online.training_precision("fp32", torch.device("cpu")) == "fp32"
 
 
+def test_the_stop_rule_counts_small_gains_that_add_up_but_not_a_slow_drift():
+    """Hand-backs need 0.5 %, progress 2 % since the last progress: gains of 1 % an evaluation
+    reset the count every third one (0.99^3 < 0.98), 0.5 % every fifth; a 0.1 % drift never does."""
+    for step, resets_every in ((0.01, 3), (0.005, 5), (0.001, None)):
+        progress, epe, counts = Progress(), 2.0, []
+        for _ in range(8):
+            served, epe = epe, epe * (1 - step)
+            progress.update(epe, served=served)
+            counts.append(progress.without_gain)
+        if resets_every is None:
+            assert counts == list(range(1, 9))
+        else:
+            assert counts == [(index + 1) % resets_every for index in range(8)], (step, counts)
+
+
 def scene(seed: int):
     pair = generate_pair(seed, SceneConfig(height=64, width=96, max_disparity=24))
     return pair.left, pair.right
@@ -116,7 +131,7 @@ def scene(seed: int):
 
 def test_the_worker_waits_for_frames_then_hands_back_only_better_weights(tmp_path):
     """The worker's loop in this process: with too few frames it waits (and says so); fed frames,
-    every weights it hands back beat the served ones by MIN_GAIN on the same held-back frames;
+    every weights it hands back beat the served ones by MIN_SWITCH_GAIN on the same held-back frames;
     its labels are one per slot, so replacing slots keeps them bounded."""
     checkpoint = write_constant_checkpoint(tmp_path / "constant.pt")
     inbox, outbox = queue.Queue(), queue.Queue()
@@ -136,7 +151,7 @@ def test_the_worker_waits_for_frames_then_hands_back_only_better_weights(tmp_pat
     thread.join(timeout=60)
     assert not thread.is_alive()
     for path, report in handed:
-        assert report["held_back_after"]["teacher_epe_px"] <= (1 - MIN_GAIN) * report["held_back_before"][
+        assert report["held_back_after"]["teacher_epe_px"] <= (1 - MIN_SWITCH_GAIN) * report["held_back_before"][
             "teacher_epe_px"]
         state = load_checkpoint(path).state_dict  # weights go through a file: the messages stay small
         assert pathlib.Path(path).parent == tmp_path and set(state) == set(worker.adaptation.model.state_dict())
