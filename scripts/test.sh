@@ -6,7 +6,8 @@ repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$repo/scripts/setup_env.sh"
 source "$repo/scripts/ros_env.sh"
 cd "$repo"
-pytest_cmd=("$venv/bin/python" -m pytest -q -p no:cacheprovider test "$@")
+# --durations: every run says where its time goes (the suite is kept well under 20 minutes)
+pytest_cmd=("$venv/bin/python" -m pytest -q -p no:cacheprovider --durations=25 test "$@")
 if unshare -n true 2>/dev/null; then
   echo "[test] running in a private network namespace (loopback only)"
   exec unshare -n bash -c 'ip link set lo up && exec "$@"' bash "${pytest_cmd[@]}"

@@ -58,9 +58,9 @@ from stereonet_ros.training.adapt import MIN_FRAMES, Adaptation, AdaptationSetti
 THUMBNAIL_SIZE = (32, 24)
 MIN_VIEW_DIFFERENCE = 0.15
 MIN_GAIN = 0.02  # progress: an evaluation 2 % better than the last progress resets the patience
-# Handed back when this much better on the held-back frames than the served weights. Measured on the
-# 12 DrivingStereo frames (docs/adaptation.md): with a 2 % gate the node served step 200 of 341 at
-# 20 minutes; the held-back figure falls monotonically with the frames' ground truth there.
+# Handed back when this much better on the held-back frames than the served weights: with a 2 % gate
+# the node served step 200 of the 341 trained at 20 minutes (12 DrivingStereo frames, docs/adaptation.md),
+# while the served copies' ground truth improved at every switch.
 MIN_SWITCH_GAIN = 0.005
 MIN_LABELLED_FRACTION = 0.02  # a frame the teacher labels less than this of is not kept (nothing to learn or measure)
 WORKER_NICE = 10  # on a CPU, inference comes first
