@@ -73,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="crops a step, each from its own frame draw")
     parser.add_argument("--crop", default="x".join(map(str, AdaptationSettings.crop)), metavar="HxW",
                         help="training crop (shrunk to fit small frames)")
+    parser.add_argument("--scale-range", default="-".join(f"{v:g}" for v in AdaptationSettings.scale_range),
+                        metavar="MIN-MAX", help="random rescaling of a frame for each crop (1-1: none)")
     parser.add_argument("--photometric-weight", type=float, default=AdaptationSettings.photometric_weight,
                         help="a photometric term on the pixels the teacher leaves unlabelled (0 = off)")
     parser.add_argument("--average-teacher-decay", type=float, default=AdaptationSettings.average_teacher_decay,
@@ -108,6 +110,7 @@ def adapt(args: argparse.Namespace) -> int:
     if args.frames < 4:
         raise AdaptError(2, f"--frames {args.frames}: at least 4 are needed")
     params = _params(args)
+    settings = _settings(args, params)  # bad options fail before any frame is read
     try:
         predictor = predictor_from_params(params)  # checks the variant and its weights as the node does
         source = load_checkpoint(resolve_weights(params["weights"], k=params["k"],
@@ -118,7 +121,6 @@ def adapt(args: argparse.Namespace) -> int:
     pairs, damage = read_pairs(args.input, params, predictor, limit=args.frames,
                                topics={"left_image": args.left_image, "right_image": args.right_image})
     device = resolve_device(params["device"])
-    settings = _settings(args, params)
     state_path = output.with_name(output.name + ".adapt_state.pt")
     try:
         adaptation = Adaptation(source.build_model(max_disparity=params["max_disparity"]), pairs, settings,
@@ -154,9 +156,16 @@ def _settings(args, params: dict) -> AdaptationSettings:
         crop = tuple(int(v) for v in args.crop.split("x"))
     except ValueError:
         raise AdaptError(2, f"--crop {args.crop}: expected HxW") from None
+    try:
+        low, high = (float(v) for v in args.scale_range.split("-"))
+    except ValueError:
+        raise AdaptError(2, f"--scale-range {args.scale_range}: expected MIN-MAX, e.g. 0.8-1.25") from None
+    if not 0 < low <= high:
+        raise AdaptError(2, f"--scale-range {args.scale_range}: expected 0 < MIN <= MAX")
     return AdaptationSettings(minutes=args.minutes, max_steps=args.max_steps, seed=args.seed, lr=args.lr,
                               evaluate_every=args.evaluate_every, patience=args.patience,
                               precision=params["precision"], batch_size=args.batch_size, crop=crop,
+                              scale_range=(low, high),
                               photometric_weight=args.photometric_weight,
                               average_teacher_decay=args.average_teacher_decay,
                               weight_average_decay=args.weight_average_decay)

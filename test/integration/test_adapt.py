@@ -104,6 +104,8 @@ def test_bad_inputs_give_their_errors_and_leave_no_output(recording, tmp_path, c
         ([str(tmp_path / "short_pairs" / "left"), "--output", str(output), "--params-file", str(yaml)], 1,
          "no stereo pairs"),
     ]
+    cases.append(([str(root / "bag"), "--output", str(output), "--params-file", str(yaml), "--scale-range", "1.2-0.8"],
+                  2, "expected 0 < MIN <= MAX"))
     variant_yaml = tmp_path / "variant.yaml"
     variant_yaml.write_text("/**:\n  ros__parameters:\n    k: 3\n    refinement_levels: 2\n")
     cases.append(([str(root / "bag"), "--output", str(output), "--params-file", str(variant_yaml)], 2,
