@@ -170,7 +170,7 @@ class Adaptation:
         self.crop = f"{crop[0]}x{crop[1]}"
         self.held = held
         self.samples = MixedStereo(real=training, synthetic=None, real_fraction=1.0, seed=self.settings.seed,
-                                   scale_range=self.settings.scale_range, min_size=crop)
+                                   scale_range=self.settings.scale_range, min_size=crop, crop=True)
 
     def _crop(self, size: tuple[int, int]) -> tuple[int, int]:
         factor = self.model.config.downsample_factor

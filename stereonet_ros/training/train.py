@@ -53,7 +53,7 @@ from stereonet_ros.core.loss import (
 )
 from stereonet_ros.core.model import StereoNet, StereoNetConfig, pad_to_multiple, pad_to_size, upsample_disparity
 from stereonet_ros.core.predictor import resolve_precision
-from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, swap_and_flip
+from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo, crop_sample, swap_and_flip
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
 from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teacher_labels, without_labelled_images
 from stereonet_ros.training.validation import (
@@ -289,7 +289,8 @@ def make_dataset(args, config: StereoNetConfig, held_out: HeldOut | None = None)
                        unlabelled_fraction=args.unlabelled_fraction, teacher=teacher,
                        teacher_fraction=args.teacher_fraction,
                        # The photometric term compares the two views: one photometric change for both.
-                       teacher_same_change=bool(args.photometric_weight))
+                       teacher_same_change=bool(args.photometric_weight),
+                       crop=bool(args.crop))  # the loader cuts the crops (random_crop then keeps them whole)
 
 
 def _synthetic_dataset(args, config: StereoNetConfig) -> SyntheticStereo:
@@ -422,8 +423,7 @@ def random_crop(batch: dict, crop: str, generator: torch.Generator) -> dict:
         raise TrainingError(f"--crop {crop} is larger than the images ({full_w}x{full_h})")
     y = int(torch.randint(0, full_h - height + 1, (1,), generator=generator))
     x = int(torch.randint(0, full_w - width + 1, (1,), generator=generator))
-    return {key: value[..., y:y + height, x:x + width] if torch.is_tensor(value) and value.dim() >= 3 else value
-            for key, value in batch.items()}
+    return crop_sample(batch, y, x, height, width)
 
 
 def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: int,
@@ -565,9 +565,16 @@ def parse_arguments(argv: list[str] | None) -> argparse.Namespace:
     except (OSError, RuntimeError, pickle.UnpicklingError) as error:
         parser.error(f"--resume {args.resume}: cannot read it ({error})")
     known = vars(args).keys()
+    defaults = {key: parser.get_default(key) for key in known}
     parser.set_defaults(**{key: value for key, value in saved.items()
                            if key in known and key not in INVOCATION_OPTIONS})
-    return parser.parse_args(argv)
+    resumed = parser.parse_args(argv)
+    # An append option given again (--teacher-data) would be added to the saved entries, each pair
+    # then twice (validation too): the command line's entries replace them.
+    for key, value in vars(args).items():
+        if isinstance(value, list) and value != defaults[key] and key in saved:
+            setattr(resumed, key, value)
+    return resumed
 
 
 def main(argv: list[str] | None = None) -> int:

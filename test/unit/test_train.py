@@ -212,6 +212,34 @@ def test_mixed_dataset_is_deterministic_and_mixes_as_asked(tmp_path):
     assert all(mixed[i]["left"].shape[-2] >= 32 and mixed[i]["left"].shape[-1] >= 64 for i in range(20))
 
 
+def test_mixed_dataset_crops_before_the_photometric_change_as_the_trainer_would(tmp_path):
+    from stereonet_ros.data.datasets import MixedStereo
+    from stereonet_ros.data.readers import open_dataset
+    _write_pairs_csv(tmp_path)
+    real = open_dataset("pairs_csv", tmp_path, cache=True)
+    kwargs = dict(real=real, synthetic=None, real_fraction=1.0, seed=5, scale_range=(0.8, 1.25), min_size=(16, 40))
+    whole, cropped = MixedStereo(**kwargs), MixedStereo(**kwargs, crop=True)
+    found = 0
+    for index in range(12):
+        full, cut = whole[index], cropped[index]
+        assert cut["left"].shape[-2:] == cut["right"].shape[-2:] == cut["disparity"].shape[-2:] == (16, 40)
+        assert cut["name"] == full["name"]
+        # The scale is drawn before the crop: the crop's disparity is a window of the whole sample's.
+        target, window = torch.nan_to_num(full["disparity"][0], nan=-1.0), torch.nan_to_num(cut["disparity"][0], nan=-1.0)
+        windows = target.unfold(0, 16, 1).unfold(1, 40, 1)
+        matches = (windows == window).flatten(2).all(-1).nonzero()
+        assert len(matches) >= 1, index
+        # The same view there, changed photometrically on its own: alike (gain, gamma, noise), not equal.
+        def likeness(y: int, x: int) -> float:
+            return float(torch.corrcoef(torch.stack([cut["left"].flatten(), full["left"][:, y:y + 16, x:x + 40].flatten()]))[0, 1])
+        y, x = max(((int(a), int(b)) for a, b in matches), key=lambda place: likeness(*place))
+        assert likeness(y, x) > 0.9 and not torch.equal(cut["left"], full["left"][:, y:y + 16, x:x + 40])
+        found += (y, x) != (0, 0)
+    assert found >= 6  # the windows are spread over the frame, not all at its corner
+    with_crop = MixedStereo(**kwargs, crop=True)
+    assert torch.equal(with_crop[3]["left"], cropped[3]["left"])  # deterministic by index
+
+
 def _write_unlabelled(root: pathlib.Path) -> pathlib.Path:
     pair = generate_pair(9, SceneConfig(height=48, width=96, max_disparity=20.0))
     (root / "unlabelled" / "u0").mkdir(parents=True)
@@ -275,6 +303,19 @@ def test_resume_with_a_new_learning_rate_scales_the_schedule_from_where_it_is(tm
     rates = [float(row["lr"]) for row in log_rows(out)]
     # 1e-3 halving every 2 steps, then a tenth of where it was, halving every step.
     assert rates == pytest.approx([1e-3 * 0.5 ** 0.5, 1e-3 * 0.5, 1e-4 * 0.25, 1e-4 * 0.125], rel=1e-3)
+
+
+def test_a_resume_that_repeats_teacher_data_does_not_count_each_source_twice(tmp_path):
+    state = tmp_path / "train_state.pt"
+    sources = ["unlabelled:/data/unlabelled", "sequences:/data/sequences"]
+    torch.save({"args": {**train._plain_args(train.parse_arguments(["--out", "x"])), "teacher_data": sources,
+                         "teacher_fraction": 0.6}}, state)
+    repeated = [item for source in sources for item in ("--teacher-data", source)]
+    again = train.parse_arguments(["--out", "y", "--resume", str(state), *repeated])
+    assert again.teacher_data == sources and again.teacher_fraction == 0.6
+    assert train.parse_arguments(["--out", "y", "--resume", str(state)]).teacher_data == sources
+    other = train.parse_arguments(["--out", "y", "--resume", str(state), "--teacher-data", sources[0]])
+    assert other.teacher_data == sources[:1]  # given again, the command line's entries are the run's
 
 
 def test_moving_average_is_what_model_pt_holds(tmp_path):
