@@ -633,7 +633,7 @@ class Trainer:
         self.dataset = make_dataset(args, self.config, held_out)
         self.validation = make_validation(args, self.dataset, held_out)
         args.out.mkdir(parents=True, exist_ok=True)
-        self.log = _Log(args.out, enabled=runtime.is_main, resume=bool(args.resume))
+        self.log = _Log(args.out, enabled=runtime.is_main, resumed_at=self.step if args.resume else None)
 
     def _initial_weights(self) -> None:
         args = self.args
@@ -867,15 +867,31 @@ def _report_checksums(out: pathlib.Path, model: StereoNet, runtime: Runtime) -> 
         (out / "rank_checksums.txt").write_text("\n".join(f"{g[0].item():.17g} {g[1].item():.17g}" for g in gathered))
 
 
+def _drop_rows_after(path: pathlib.Path, step: int) -> None:
+    """Keep the log's rows up to ``step``: rows past it came from a run stopped between two
+    checkpoints, whose steps the resumed run makes again (each step once in the log)."""
+    with open(path, newline="") as handle:
+        rows = list(csv.reader(handle))
+    kept = rows[:1] + [row for row in rows[1:] if row and row[0].isdigit() and int(row[0]) <= step]
+    if len(kept) < len(rows):
+        temporary = path.with_name(path.name + ".tmp")
+        with open(temporary, "w", newline="") as handle:
+            csv.writer(handle).writerows(kept)
+        os.replace(temporary, path)  # never a half-written log
+
+
 class _Log:
     """CSV log (and TensorBoard when installed), rank 0 only."""
 
-    def __init__(self, out: pathlib.Path, *, enabled: bool, resume: bool) -> None:
+    def __init__(self, out: pathlib.Path, *, enabled: bool, resumed_at: int | None) -> None:
+        """resumed_at: the step a resumed run starts from (None: a new run, a new log)."""
         self.enabled, self.last_epe, self.writer, self.file = enabled, None, None, None
         if not enabled:
             return
         path = out / "log.csv"
-        new = not (resume and path.exists())
+        new = resumed_at is None or not path.exists()
+        if not new:
+            _drop_rows_after(path, resumed_at)
         self.file = open(path, "w" if new else "a", newline="")
         self.csv = csv.writer(self.file)
         if new:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import os
 import pathlib
+import shutil
 import subprocess
 import sys
 
@@ -316,6 +317,21 @@ def test_a_resume_that_repeats_teacher_data_does_not_count_each_source_twice(tmp
     assert train.parse_arguments(["--out", "y", "--resume", str(state)]).teacher_data == sources
     other = train.parse_arguments(["--out", "y", "--resume", str(state), "--teacher-data", sources[0]])
     assert other.teacher_data == sources[:1]  # given again, the command line's entries are the run's
+
+
+def test_a_run_stopped_between_checkpoints_and_resumed_logs_each_step_once(tmp_path):
+    out = tmp_path / "run"
+    common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--validate-every", "1000",
+              "--log-every", "1", "--checkpoint-every", "2", "--precision", "fp32", *TINY]
+    assert train.main(["--out", str(out), "--steps", "2", *common]) == 0
+    shutil.copy(out / "train_state.pt", tmp_path / "step2.pt")
+    assert train.main(["--out", str(out), "--steps", "4", "--resume", str(out / "train_state.pt")]) == 0
+    stale = [row["loss"] for row in log_rows(out)]
+    # As if that second run had been killed before its checkpoint at step 4: resume from step 2.
+    assert train.main(["--out", str(out), "--steps", "4", "--resume", str(tmp_path / "step2.pt")]) == 0
+    rows = log_rows(out)
+    assert [int(row["step"]) for row in rows] == [1, 2, 3, 4]
+    assert [row["loss"] for row in rows] == stale  # the same steps again: a resume is exact
 
 
 def test_moving_average_is_what_model_pt_holds(tmp_path):
