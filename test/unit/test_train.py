@@ -226,13 +226,14 @@ def test_mixed_dataset_crops_before_the_photometric_change_as_the_trainer_would(
         assert cut["left"].shape[-2:] == cut["right"].shape[-2:] == cut["disparity"].shape[-2:] == (16, 40)
         assert cut["name"] == full["name"]
         # The scale is drawn before the crop: the crop's disparity is a window of the whole sample's.
-        target, window = torch.nan_to_num(full["disparity"][0], nan=-1.0), torch.nan_to_num(cut["disparity"][0], nan=-1.0)
+        target, window = (torch.nan_to_num(sample["disparity"][0], nan=-1.0) for sample in (full, cut))
         windows = target.unfold(0, 16, 1).unfold(1, 40, 1)
         matches = (windows == window).flatten(2).all(-1).nonzero()
         assert len(matches) >= 1, index
         # The same view there, changed photometrically on its own: alike (gain, gamma, noise), not equal.
         def likeness(y: int, x: int) -> float:
-            return float(torch.corrcoef(torch.stack([cut["left"].flatten(), full["left"][:, y:y + 16, x:x + 40].flatten()]))[0, 1])
+            there = full["left"][:, y:y + 16, x:x + 40]
+            return float(torch.corrcoef(torch.stack([cut["left"].flatten(), there.flatten()]))[0, 1])
         y, x = max(((int(a), int(b)) for a, b in matches), key=lambda place: likeness(*place))
         assert likeness(y, x) > 0.9 and not torch.equal(cut["left"], full["left"][:, y:y + 16, x:x + 40])
         found += (y, x) != (0, 0)
