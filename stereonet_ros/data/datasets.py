@@ -12,6 +12,8 @@ Every sample is a dict of tensors:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from torch.utils.data import Dataset
@@ -103,7 +105,9 @@ class MixedStereo(Dataset):
     disparity is the teacher's labels, NaN where it kept none), a share ``teacher_fraction`` of
     what remains is drawn from them next, scaled, changed and later cropped exactly like a labelled
     real pair (``labelled`` True: the same robust loss on the kept pixels; ``teacher`` True), with
-    one photometric change for both views when ``teacher_same_change`` (for a photometric term).
+    one photometric change for both views when ``teacher_same_change`` (for a photometric term);
+    ``teacher_weights`` (one non-negative number per teacher pair) draws pair j with probability
+    weight j / sum of weights instead of uniformly (to weight a kind of scene up).
     With ``crop``, every real, teacher and unlabelled pair is cut to ``min_size`` at a place drawn
     from the same generator, after its scaling and before its photometric change: the change is per
     pixel, so changing the crop alone gives what changing the frame and then cropping gives, at a
@@ -114,7 +118,8 @@ class MixedStereo(Dataset):
                  length: int = 10_000_000, scale_range: tuple[float, float] = (1.0, 1.0),
                  min_size: tuple[int, int] = (0, 0), unlabelled: Dataset | None = None,
                  unlabelled_fraction: float = 0.0, teacher: Dataset | None = None,
-                 teacher_fraction: float = 0.0, teacher_same_change: bool = False, crop: bool = False) -> None:
+                 teacher_fraction: float = 0.0, teacher_same_change: bool = False,
+                 teacher_weights: Sequence[float] | None = None, crop: bool = False) -> None:
         if not 0.0 < real_fraction <= 1.0 or (synthetic is None and real_fraction < 1.0):
             raise ValueError(f"real_fraction {real_fraction} must be in (0, 1], and 1 without synthetic data")
         if not 0.0 <= unlabelled_fraction < 1.0 or (unlabelled is None and unlabelled_fraction > 0.0):
@@ -125,6 +130,13 @@ class MixedStereo(Dataset):
             raise ValueError(f"teacher_fraction {teacher_fraction} must be in [0, 1], and 0 without teacher pairs")
         self.unlabelled, self.unlabelled_fraction = unlabelled, unlabelled_fraction
         self.teacher, self.teacher_fraction, self.teacher_same_change = teacher, teacher_fraction, teacher_same_change
+        self.teacher_p = None
+        if teacher_weights is not None:
+            weights = np.asarray(teacher_weights, dtype=np.float64)
+            if teacher is None or weights.shape != (len(teacher),) or (weights < 0).any() or not weights.sum() > 0:
+                raise ValueError(f"teacher_weights: one non-negative weight per teacher pair, not all 0 (got "
+                                 f"{weights.shape[0] if weights.ndim else 0} for {len(teacher) if teacher else 0})")
+            self.teacher_p = weights / weights.sum()
         self.seed, self.length, self.scale_range, self.min_size = seed, length, scale_range, min_size
         self.crop = crop and min(min_size) > 0
         self.config = getattr(synthetic, "config", None)
@@ -139,7 +151,9 @@ class MixedStereo(Dataset):
             # The same photometric change in both views: the self-supervised loss compares them.
             return {**self._rescaled_and_changed(sample, rng, same_change=True), "labelled": torch.tensor(False)}
         if self.teacher_fraction and rng.random() < self.teacher_fraction:
-            sample = self.teacher[int(rng.integers(len(self.teacher)))]
+            choice = rng.integers(len(self.teacher)) if self.teacher_p is None else rng.choice(len(self.teacher),
+                                                                                                p=self.teacher_p)
+            sample = self.teacher[int(choice)]
             return {**self._rescaled_and_changed(sample, rng, same_change=self.teacher_same_change),
                     "labelled": torch.tensor(True), "teacher": torch.tensor(True)}
         if rng.random() >= self.real_fraction:

@@ -32,6 +32,7 @@ import math
 import os
 import pathlib
 import pickle
+import re
 import sys
 import time
 
@@ -97,6 +98,8 @@ def _model_and_schedule_arguments(parser) -> None:
     parser.add_argument("--optimizer", choices=("rmsprop", "adamw"), default="rmsprop", help="paper: RMSProp")
     parser.add_argument("--schedule", choices=("exponential", "onecycle"), default="exponential",
                         help="exponential decay (paper; --lr-half-life) or one-cycle over --steps")
+    parser.add_argument("--refinement-lr-scale", type=float, default=1.0, metavar="FACTOR",
+                        help="the refinement networks' learning rate is --lr times this (default 1: one rate)")
     parser.add_argument("--weight-decay", type=float, default=0.0, help="AdamW weight decay")
     parser.add_argument("--lr-half-life", type=int, default=50_000, help="steps for the exponential decay to halve "
                                                                           "the learning rate")
@@ -163,6 +166,10 @@ def _teacher_and_validation_arguments(parser) -> None:
                              "whose left image is also a labelled pair's are left out (ground truth wins)")
     parser.add_argument("--teacher-fraction", type=float, default=0.0,
                         help="share of samples drawn from the teacher's pairs (before the real/synthetic mix)")
+    parser.add_argument("--teacher-weight", action="append", default=[], metavar="REGEX=WEIGHT",
+                        help="draw the teacher's pairs whose names match REGEX WEIGHT times as often as the others "
+                             "(default 1; the first matching entry counts; repeatable), e.g. "
+                             "'kitti|libelas=3' to weight driving scenes up")
     parser.add_argument("--teacher-uniqueness", type=int, default=TeacherSettings.uniqueness,
                         help="SGBM uniqueness ratio (percent) of the teacher's labels")
     parser.add_argument("--teacher-cache", type=pathlib.Path, default=None,
@@ -275,6 +282,8 @@ def make_dataset(args, config: StereoNetConfig, held_out: HeldOut | None = None)
     if bool(args.teacher_fraction) != bool(args.teacher_data):
         raise TrainingError("--teacher-fraction and --teacher-data go together")
     teacher = make_teacher_dataset(args, training_files, held_out) if args.teacher_data else None
+    if args.teacher_weight and teacher is None:
+        raise TrainingError("--teacher-weight needs --teacher-data")
     if not args.synthetic_fraction and args.scale_range == "1-1" and unlabelled is None and teacher is None:
         return real
     crop = tuple(int(v) for v in args.crop.split("x")) if args.crop else (0, 0)
@@ -288,6 +297,7 @@ def make_dataset(args, config: StereoNetConfig, held_out: HeldOut | None = None)
                        scale_range=(low, high), min_size=crop, unlabelled=unlabelled,
                        unlabelled_fraction=args.unlabelled_fraction, teacher=teacher,
                        teacher_fraction=args.teacher_fraction,
+                       teacher_weights=teacher_sampling_weights(args.teacher_weight, teacher),
                        # The photometric term compares the two views: one photometric change for both.
                        teacher_same_change=bool(args.photometric_weight),
                        crop=bool(args.crop))  # the loader cuts the crops (random_crop then keeps them whole)
@@ -364,6 +374,35 @@ def make_teacher_dataset(args, labelled_files: list, held_out: HeldOut | None = 
     return BenchmarkDataset(dataset.files, cache=True)
 
 
+def teacher_sampling_weights(entries: list[str], teacher: Dataset | None) -> list[float] | None:
+    """Each teacher pair's sampling weight from --teacher-weight REGEX=WEIGHT entries (None: uniform)."""
+    if not entries:
+        return None
+    rules = []
+    for entry in entries:
+        pattern, _, weight = entry.rpartition("=")
+        try:
+            rules.append((re.compile(pattern), float(weight)))
+        except (re.error, ValueError) as error:
+            raise TrainingError(f"--teacher-weight {entry!r}: expected REGEX=WEIGHT ({error})") from error
+        if not pattern or rules[-1][1] < 0:
+            raise TrainingError(f"--teacher-weight {entry!r}: expected REGEX=WEIGHT with a weight of 0 or more")
+    names = [found.name for found in teacher.files]
+    # the rule each pair follows: its first match, else none (weight 1)
+    ruling = [next((index for index, (rule, _) in enumerate(rules) if rule.search(name)), None) for name in names]
+    weights = [1.0 if index is None else rules[index][1] for index in ruling]
+    if not sum(weights) > 0:
+        raise TrainingError("--teacher-weight: every teacher pair has weight 0")
+    for index, (rule, weight) in enumerate(rules):
+        matched = [name for name in names if rule.search(name)]
+        if not matched:
+            raise TrainingError(f"--teacher-weight {rule.pattern}={weight:g}: no teacher pair's name matches it")
+        share = sum(w for w, ruled in zip(weights, ruling) if ruled == index) / sum(weights)
+        print(f"stereonet_train: --teacher-weight {rule.pattern}={weight:g}: {len(matched)} of {len(names)} teacher "
+              f"pairs, {100 * share:.0f} % of the teacher's draws", flush=True)
+    return weights
+
+
 def make_held_out(args) -> HeldOut | None:
     """--validation-split resolved against --data-root (None without it)."""
     if not args.validation_split:
@@ -391,13 +430,23 @@ def parse_level_weights(text: str, levels: int) -> list[float] | None:
 
 
 def make_optimizer(args, model: torch.nn.Module):
-    """The paper's RMSProp with exponential decay, or AdamW with a one-cycle schedule."""
+    """The paper's RMSProp with exponential decay, or AdamW with a one-cycle schedule; with
+    --refinement-lr-scale the refinement networks are a second group at that share of the rate."""
+    scale = getattr(args, "refinement_lr_scale", 1.0)
+    if not scale > 0:
+        raise TrainingError(f"--refinement-lr-scale {scale}: must be above 0")
+    parameters = model.parameters()
+    if scale != 1.0:
+        refinement = {id(p) for p in model.refinements.parameters()}
+        parameters = [{"params": [p for p in model.parameters() if id(p) not in refinement], "lr": args.lr},
+                      {"params": list(model.refinements.parameters()), "lr": args.lr * scale}]
     if args.optimizer == "adamw":
-        optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+        optimizer = torch.optim.AdamW(parameters, lr=args.lr, weight_decay=args.weight_decay)
     else:
-        optimizer = torch.optim.RMSprop(model.parameters(), lr=args.lr)
+        optimizer = torch.optim.RMSprop(parameters, lr=args.lr)
     if args.schedule == "onecycle":
-        scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=args.lr, total_steps=args.steps + 1,
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(optimizer, max_lr=[g["lr"] for g in optimizer.param_groups],
+                                                        total_steps=args.steps + 1,
                                                         pct_start=0.05)
     else:
         scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=0.5 ** (1.0 / args.lr_half_life))

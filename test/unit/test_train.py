@@ -273,6 +273,67 @@ def test_mixed_dataset_draws_unlabelled_pairs_with_one_photometric_change(tmp_pa
         MixedStereo(real=real, synthetic=None, real_fraction=1.0, unlabelled_fraction=0.2)
 
 
+def test_teacher_weights_draw_the_weighted_pairs_that_much_more_often(tmp_path):
+    import types
+
+    from stereonet_ros.data.datasets import MixedStereo
+    from stereonet_ros.data.readers import open_dataset
+    _write_pairs_csv(tmp_path, count=3)
+    pairs = open_dataset("pairs_csv", tmp_path, cache=True)  # three pairs standing in for the teacher's
+    names = [found.name for found in pairs.files]
+    weights = train.teacher_sampling_weights([f"{names[0]}=4", f"{names[1]}|{names[0]}=0"], pairs)
+    assert weights == [4.0, 0.0, 1.0]  # the first matching entry counts; an unmatched pair keeps 1
+    mixed = MixedStereo(real=pairs, synthetic=None, real_fraction=1.0, seed=2, teacher=pairs, teacher_fraction=1.0,
+                        teacher_weights=weights)
+    drawn = [mixed[i]["name"] for i in range(300)]
+    assert names[1] not in drawn
+    assert 0.7 < drawn.count(names[0]) / len(drawn) < 0.9  # 4 of 5
+    uniform = MixedStereo(real=pairs, synthetic=None, real_fraction=1.0, seed=2, teacher=pairs, teacher_fraction=1.0)
+    assert 0.2 < [uniform[i]["name"] for i in range(300)].count(names[1]) / 300 < 0.47
+    assert train.teacher_sampling_weights([], pairs) is None
+    for entries, message in (([f"{names[0]}=x"], "REGEX=WEIGHT"), (["=2"], "REGEX=WEIGHT"),
+                             (["nothing_has_this=2"], "no teacher pair"), (["[=2"], "REGEX=WEIGHT"),
+                             ([".=0"], "weight 0")):
+        with pytest.raises(train.TrainingError, match=message):
+            train.teacher_sampling_weights(entries, pairs)
+    with pytest.raises(ValueError, match="teacher_weights"):
+        MixedStereo(real=pairs, synthetic=None, real_fraction=1.0, teacher=pairs, teacher_fraction=0.5,
+                    teacher_weights=[1.0, 1.0])
+    args = train.build_parser().parse_args(["--out", "x", "--data", "pairs_csv", "--data-root", str(tmp_path),
+                                            "--teacher-weight", ".=2", "--precision", "fp32", *TINY])
+    with pytest.raises(train.TrainingError, match="needs --teacher-data"):
+        train.make_dataset(args, types.SimpleNamespace(max_disparity=31, k=3))
+
+
+def test_refinement_networks_learn_at_their_own_share_of_the_rate(tmp_path):
+    model = build_stereonet(k=3, refinement_levels=2, channels=8, max_disparity=31)
+    parser = train.build_parser()
+    plain = parser.parse_args(["--out", "x", "--optimizer", "adamw", "--lr", "1e-3"])
+    optimizer, _ = train.make_optimizer(plain, model)
+    assert len(optimizer.param_groups) == 1
+    scaled = parser.parse_args(["--out", "x", "--optimizer", "adamw", "--lr", "1e-3", "--refinement-lr-scale", "0.25",
+                                "--lr-half-life", "1"])
+    optimizer, scheduler = train.make_optimizer(scaled, model)
+    coarse, refinement = optimizer.param_groups
+    assert {id(p) for p in refinement["params"]} == {id(p) for p in model.refinements.parameters()}
+    assert len(coarse["params"]) + len(refinement["params"]) == len(list(model.parameters()))
+    assert (coarse["lr"], refinement["lr"]) == pytest.approx((1e-3, 2.5e-4))
+    optimizer.step()
+    scheduler.step()  # the schedule halves both rates alike
+    assert [group["lr"] for group in optimizer.param_groups] == pytest.approx([5e-4, 1.25e-4])
+    with pytest.raises(train.TrainingError, match="refinement-lr-scale"):
+        train.make_optimizer(parser.parse_args(["--out", "x", "--refinement-lr-scale", "0"]), model)
+    # A run with it trains, and its state resumes into the same two groups.
+    out = tmp_path / "run"
+    common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--validate-every", "1000",
+              "--log-every", "1", "--checkpoint-every", "2", "--precision", "fp32", "--optimizer", "adamw", *TINY]
+    assert train.main(["--out", str(out), "--steps", "2", "--refinement-lr-scale", "0.1", *common]) == 0
+    assert train.main(["--out", str(out), "--steps", "3", "--resume", str(out / "train_state.pt")]) == 0
+    state = torch.load(out / "train_state.pt", map_location="cpu", weights_only=True)
+    assert [group["lr"] / state["optimizer"]["param_groups"][0]["lr"]
+            for group in state["optimizer"]["param_groups"]] == pytest.approx([1.0, 0.1])
+
+
 def test_self_supervised_term_trains_on_unlabelled_pairs(tmp_path):
     from stereonet_ros.data.readers import open_dataset
     _write_pairs_csv(tmp_path)
