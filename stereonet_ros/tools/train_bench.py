@@ -18,8 +18,10 @@ or bf16 (e.g. threads2+batch2+compile, threads2+batch2+bf16); what it leaves out
 ``--loop adaptation`` times the adaptation's step instead (``Adaptation.train_step``: what
 `stereonet_adapt` and the node's online worker run) on the teacher's labels of real frames
 (``--frames``, a folder of left/right pairs) or generated scenes, with two more option parts:
-photometric (the photometric term where the teacher is silent) and average-teacher (the moving
-average's labels there):
+photometric (the photometric term where the teacher is silent), average-teacher (the moving
+average's labels there) and band-gradient (the weight gradients as band products,
+training/conv_backward.py, as stereonet_adapt and the worker use them on a CPU in fp32; without it
+the step is torch's own convolution backward):
 
     stereonet_bench train --loop adaptation --frames ../shared/data/adapt/drivingstereo \
         --options threads1,threads1+batch2+channels-last --crop 128x320
@@ -55,6 +57,7 @@ class StepOption:
     compile: bool = False
     photometric: bool = False
     average_teacher: bool = False
+    band_gradient: bool = False
     precision: str | None = None  # None: --precision's
 
 
@@ -67,13 +70,14 @@ def parse_option(text: str) -> StepOption:
             fields["batch"] = int(part[5:])
         elif part == "channels-last":
             fields["channels_last"] = True
-        elif part in ("compile", "photometric", "average-teacher"):
+        elif part in ("compile", "photometric", "average-teacher", "band-gradient"):
             fields[part.replace("-", "_")] = True
         elif part in ("fp32", "bf16"):
             fields["precision"] = part
         else:
             raise argparse.ArgumentTypeError(f"unknown option part {part!r} in {text!r} (threadsN, batchN, "
-                                             "channels-last, compile, photometric, average-teacher, fp32, bf16)")
+                                             "channels-last, compile, photometric, average-teacher, band-gradient, "
+                                             "fp32, bf16)")
     if fields.get("threads", 1) < 1 or fields.get("batch", 1) < 1:
         raise argparse.ArgumentTypeError(f"{text}: threads and batch must be at least 1")
     return StepOption(**fields)
@@ -197,7 +201,8 @@ def run_adaptation(args: argparse.Namespace) -> int:
                                           channels_last=option.channels_last,
                                           precision=option.precision or args.precision,
                                           photometric_weight=1.0 if option.photometric else 0.0,
-                                          average_teacher_decay=0.99 if option.average_teacher else 0.0)
+                                          average_teacher_decay=0.99 if option.average_teacher else 0.0,
+                                          band_gradients=option.band_gradient)
             adaptation = Adaptation(load_checkpoint(weights).build_model(), pairs, settings)
             for _ in range(args.warmup):
                 adaptation.train_step()

@@ -5,9 +5,11 @@ the network is fine-tuned on them with the trainer's pieces (the paper's robust 
 on the kept pixels, scale and photometric augmentation, random crops, frozen batch norm, AdamW),
 a batch of ``batch_size`` frames a step, each cropped on its own (the trainer's training_views),
 channels-last: on a CPU torch's fp32 3D convolution falls to its reference kernel at batch 1, so
-two crops a step cost about what one does. Optional terms where the teacher is silent (off by
-default unless measured to pay): a photometric term (the right view warped into the left) and a
-second teacher, a moving average of the network, used where its left and right views agree.
+two crops a step cost about what one does; on a CPU in fp32 the refinement's weight gradients are
+band products (training/conv_backward.py: torch's take 3-5x the forward there). Optional terms
+where the teacher is silent (off by default unless measured to pay): a photometric term (the right
+view warped into the left) and a second teacher, a moving average of the network, used where its
+left and right views agree.
 Some frames, spread over the recording, are held back: every evaluation measures on them the
 agreement with the teacher on its confident pixels (EPE, px) and the photometric error of the
 right view warped into the left (mean absolute grey-level difference, 0..255). The weights with
@@ -45,6 +47,7 @@ from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import MixedStereo
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
 from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teacher_labels
+from stereonet_ros.training.conv_backward import use_band_gradients
 from stereonet_ros.training.train import autocast_context, pad_batch, set_training_mode, training_views
 
 STATE_FORMAT = "stereonet_ros.adapt_state"
@@ -71,7 +74,9 @@ class AdaptationSettings:
     and the network shows visible in the right view (0 = off); average_teacher_decay: decay of the
     network's moving average whose left-right-consistent disparities label what SGBM left
     unlabelled (0 = off); weight_average_decay: decay a step of the weights' moving average, which
-    is what is evaluated, kept and handed back (0 = the trained weights themselves)."""
+    is what is evaluated, kept and handed back (0 = the trained weights themselves); band_gradients:
+    the refinement's convolutions compute their weight gradient as band products when training on
+    a CPU in fp32 (training/conv_backward.py; the same gradients, faster)."""
 
     minutes: float = 10.0
     max_steps: int = 0
@@ -93,6 +98,9 @@ class AdaptationSettings:
     # 1.63 px from step 100 to 150; their average with 0.95 a step 1.54 at 150 (ground truth 1.33
     # px against the best raw weights' 1.46), 0.98 lagged (1.55).
     weight_average_decay: float = 0.95
+    # Measured (docs/adaptation.md): on one AVX2 core in fp32 torch's convolution weight gradient is
+    # 3-5x its forward; the band product (training/conv_backward.py) makes the step ~1.25x faster.
+    band_gradients: bool = True
 
 
 @dataclasses.dataclass
@@ -139,11 +147,13 @@ class Adaptation:
         self.model, self.settings, self.device, self.state_path = model.to(device), settings, device, state_path
         if settings.channels_last:
             to_channels_last(self.model)
+        self.dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[
+            resolve_precision(settings.precision, device)]
+        if settings.band_gradients and device.type == "cpu" and self.dtype is None:
+            use_band_gradients(self.model)  # before the moving averages copy the model
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=settings.lr)
         self.average = _moving_average(self.model, settings.average_teacher_decay)
         self.weight_average = _moving_average(self.model, settings.weight_average_decay)
-        self.dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[
-            resolve_precision(settings.precision, device)]
         self.crop_generator = torch.Generator().manual_seed(settings.seed)
         self.step, self.elapsed_s, self.history, self.pixels = 0, 0.0, [], 0
         self.skipped_steps, self.restores = 0, 0  # non-finite steps skipped; returns to the best weights

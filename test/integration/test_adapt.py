@@ -196,3 +196,31 @@ def test_the_weights_moving_average_is_what_is_evaluated_kept_and_returned():
     assert result.best_step > 0
     best = adaptation.evaluate(adaptation.model)["teacher_epe_px"]
     assert best == pytest.approx(result.after["teacher_epe_px"], rel=1e-5)
+
+
+def test_band_weight_gradients_train_as_torch_does():
+    """On a CPU in fp32 the adaptation's convolutions take their weight gradients as band products
+    (training/conv_backward.py), in the trained network and its moving average alike; from the same
+    start and seed the gradients are torch's own within float rounding, and so are the losses after."""
+    from torch import nn
+
+    from stereonet_ros.training import conv_backward
+    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
+    runs = {}
+    for band in (False, True):
+        torch.manual_seed(0)
+        model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
+        runs[band] = Adaptation(model, pairs, AdaptationSettings(max_steps=4, evaluate_every=100, lr=5e-4,
+                                                                 precision="fp32", band_gradients=band))
+    swapped = [type(m) is conv_backward.BandGradientConv2d for m in runs[True].model.modules()]
+    assert any(swapped) and not any(type(m) is conv_backward.BandGradientConv2d for m in runs[False].model.modules())
+    assert [type(m) for m in runs[True].candidate.modules() if isinstance(m, nn.Conv2d)] == \
+        [type(m) for m in runs[True].model.modules() if isinstance(m, nn.Conv2d)]
+    first = {band: run.train_step() for band, run in runs.items()}  # from the same weights and crops
+    assert first[True] == pytest.approx(first[False], rel=1e-5)
+    for (name, ours), (_, theirs) in zip(runs[True].model.named_parameters(), runs[False].model.named_parameters()):
+        scale = float(theirs.grad.abs().max())
+        torch.testing.assert_close(ours.grad, theirs.grad, rtol=1e-3, atol=1e-4 * scale + 1e-9, msg=name)
+    later = {band: [run.train_step() for _ in range(3)] for band, run in runs.items()}
+    np.testing.assert_allclose(later[True], later[False], rtol=1e-3)

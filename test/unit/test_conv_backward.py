@@ -1,0 +1,93 @@
+"""The band weight gradient (training/conv_backward.py) against torch's own convolution backward."""
+
+import copy
+
+import pytest
+import torch
+from torch import nn
+
+from stereonet_ros.core.fast import to_channels_last
+from stereonet_ros.core.model import StereoNet, StereoNetConfig
+from stereonet_ros.training import conv_backward
+from stereonet_ros.training.conv_backward import BandGradientConv2d, use_band_gradients, weight_gradient
+
+
+@pytest.mark.parametrize("kernel,dilation,channels,outputs", [(3, 1, 32, 32), (3, 4, 32, 32), (3, 2, 5, 7),
+                                                              (5, 1, 3, 8), (1, 1, 4, 6)])
+def test_weight_gradient_matches_torch(kernel, dilation, channels, outputs):
+    generator = torch.Generator().manual_seed(kernel * 10 + dilation)
+    inputs = torch.randn(2, channels, 37, 70, generator=generator).contiguous(memory_format=torch.channels_last)
+    grad_output = torch.randn(2, outputs, 37, 70, generator=generator).contiguous(memory_format=torch.channels_last)
+    weight = torch.randn(outputs, channels, kernel, kernel, generator=generator)
+    pad = dilation * (kernel // 2)
+    expected = torch.ops.aten.convolution_backward(grad_output, inputs, weight, None, [1, 1], [pad, pad],
+                                                   [dilation, dilation], False, [0, 0], 1, [False, True, False])[1]
+    got = weight_gradient(inputs, grad_output, kernel=kernel, dilation=dilation)
+    assert got.shape == expected.shape
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-3)
+
+
+def test_band_module_gradients_and_output_match_torch(monkeypatch):
+    monkeypatch.setattr(conv_backward, "MIN_PIXELS", 1)
+    torch.manual_seed(0)
+    reference = nn.Sequential(nn.Conv2d(4, 32, 3, padding=1), nn.LeakyReLU(0.2),
+                              nn.Conv2d(32, 32, 3, padding=2, dilation=2, bias=False), nn.LeakyReLU(0.2),
+                              nn.Conv2d(32, 1, 3, padding=1))
+    to_channels_last(reference)
+    band = copy.deepcopy(reference)
+    assert use_band_gradients(band) == 3
+    assert all(type(module) is BandGradientConv2d for module in band if isinstance(module, nn.Conv2d))
+    inputs = torch.randn(2, 4, 40, 72).contiguous(memory_format=torch.channels_last)
+    for network in (reference, band):
+        network(inputs.clone().requires_grad_(True)).square().mean().backward()
+    for (name, ours), (_, theirs) in zip(band.named_parameters(), reference.named_parameters()):
+        torch.testing.assert_close(ours.grad, theirs.grad, rtol=1e-4, atol=1e-6, msg=name)
+    with torch.no_grad():
+        torch.testing.assert_close(band(inputs), reference(inputs))
+    assert band.state_dict().keys() == reference.state_dict().keys()
+
+
+def test_band_module_input_gradient_matches_torch(monkeypatch):
+    monkeypatch.setattr(conv_backward, "MIN_PIXELS", 1)
+    conv = nn.Conv2d(8, 16, 3, padding=4, dilation=4).to(memory_format=torch.channels_last)
+    band = copy.deepcopy(conv)
+    use_band_gradients(band)
+    inputs = torch.randn(1, 8, 33, 50).contiguous(memory_format=torch.channels_last)
+    grads = []
+    for network in (conv, band):
+        leaf = inputs.clone().requires_grad_(True)
+        network(leaf).sum().backward()
+        grads.append(leaf.grad)
+    torch.testing.assert_close(grads[1], grads[0])
+
+
+def test_only_eligible_convolutions_change_and_the_model_trains_alike(monkeypatch):
+    monkeypatch.setattr(conv_backward, "MIN_PIXELS", 1)
+    torch.manual_seed(1)
+    model = StereoNet(StereoNetConfig(k=3, refinement_levels=3, max_disparity=48))
+    to_channels_last(model)
+    band = copy.deepcopy(model)
+    count = use_band_gradients(band)
+    strided = [m for m in band.modules() if isinstance(m, nn.Conv2d) and m.stride != (1, 1)]
+    assert strided and all(type(m) is nn.Conv2d for m in strided)  # the feature net's 5x5 stride-2 stay torch's
+    assert count == sum(type(m) is BandGradientConv2d for m in band.modules()) > 0
+    left, right = (torch.rand(2, 3, 32, 64).contiguous(memory_format=torch.channels_last) for _ in range(2))
+    for network in (model, band):
+        network.train()
+        outputs = network(left, right)["disparities"]
+        sum(level.mean() for level in outputs).backward()
+    for (name, ours), (_, theirs) in zip(band.named_parameters(), model.named_parameters()):
+        torch.testing.assert_close(ours.grad, theirs.grad, rtol=2e-3, atol=1e-5, msg=name)
+
+
+def test_torch_path_off_the_cpu_fp32_training_case():
+    conv = nn.Conv2d(4, 4, 3, padding=1)
+    use_band_gradients(conv)
+    assert type(conv) is BandGradientConv2d
+    big = torch.randn(1, 4, 80, 80).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():  # inference: torch's convolution, no custom node
+        assert conv(big).grad_fn is None
+    assert conv(big.contiguous()).grad_fn.name() != "_BandConvolutionBackward"  # not channels-last
+    assert conv(big).grad_fn.name() == "_BandConvolutionBackward"
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert conv(big).grad_fn.name() != "_BandConvolutionBackward"
