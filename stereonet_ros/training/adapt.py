@@ -99,7 +99,7 @@ class AdaptationSettings:
     # px against the best raw weights' 1.46), 0.98 lagged (1.55).
     weight_average_decay: float = 0.95
     # Measured (docs/adaptation.md): on one AVX2 core in fp32 torch's convolution weight gradient is
-    # 3-5x its forward; the band product (training/conv_backward.py) makes the step ~1.25x faster.
+    # 3-5x its forward; the band product (training/conv_backward.py) makes the step 1.44-1.60x faster.
     band_gradients: bool = True
 
 
