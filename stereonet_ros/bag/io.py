@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 from rosbags.highlevel import AnyReader
+from rosbags.rosbag2 import Reader as Rosbag2Reader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
@@ -32,6 +33,7 @@ STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 # The node's relative input names; a bag holds them under some namespace, e.g. /stereo/left/image_rect.
 DEFAULT_SUFFIXES = {"left_image": "left/image_rect", "right_image": "right/image_rect",
                     "left_info": "left/camera_info", "right_info": "right/camera_info"}
+TOPIC_FLAGS = tuple("--" + role.replace("_", "-") for role in DEFAULT_SUFFIXES)  # the commands' topic options
 OUTPUT_TOPICS = {"disparity": "stereo_msgs/msg/DisparityImage", "depth/image": "sensor_msgs/msg/Image",
                  "depth/camera_info": INFO_TYPE, "confidence": "sensor_msgs/msg/Image"}
 POINTS_TOPIC = ("points2", "sensor_msgs/msg/PointCloud2")  # written only when publish_points asks for it
@@ -59,17 +61,34 @@ def jazzy_typestore():
     return get_typestore(Stores.ROS2_JAZZY)
 
 
+class BagReader(AnyReader):
+    """rosbags' AnyReader on one bag, where a directory is always a rosbag2 recording, whatever
+    its name, and a file named *.bag a ROS 1 bag.
+
+    AnyReader decides by the name alone (a path ending in .bag is ROS 1), but `ros2 bag record -o
+    run.bag` makes a rosbag2 folder named run.bag. rosbags has no option for this, so after
+    AnyReader's own set-up the folder gets rosbags' rosbag2 Reader, as any other folder does; the
+    rest (type definitions from the bag, deserialisation) is AnyReader's, through ``is2``."""
+
+    def __init__(self, path: pathlib.Path, *, default_typestore=None) -> None:
+        super().__init__([path], default_typestore=default_typestore)
+        if path.is_dir() and not self.is2:
+            self.is2 = True
+            self.readers = [Rosbag2Reader(path)]
+
+
 @contextlib.contextmanager
 def bag_reader(path: str | pathlib.Path) -> Iterator[AnyReader]:
-    """The bag as rosbags' AnyReader, opened, closed when the ``with`` block ends. Types come
-    from the bag's stored definitions where it has them, else from ROS 2 Jazzy's, so bags recorded
-    with other message versions still decode. A bag that cannot be opened raises BagError."""
+    """The bag (a rosbag2 folder, a bare .mcap/.db3 file or a ROS 1 .bag file) as a BagReader,
+    opened, closed when the ``with`` block ends. Types come from the bag's stored definitions where
+    it has them, else from ROS 2 Jazzy's, so bags recorded with other message versions still
+    decode. A bag that cannot be opened raises BagError."""
     path = pathlib.Path(path)
     if not path.exists():
         raise BagError(f"input bag not found: {path}")
     with contextlib.ExitStack() as stack:
         try:
-            reader = stack.enter_context(AnyReader([path], default_typestore=jazzy_typestore()))
+            reader = stack.enter_context(BagReader(path, default_typestore=jazzy_typestore()))
         except Exception as error:  # rosbags raises several kinds for corrupt metadata or storage
             problem = f"cannot open bag {path}: {type(error).__name__}: {error}"
             reader = SalvagedMcap.open(path, problem)  # a recording cut short: keep what precedes the damage
@@ -101,7 +120,7 @@ class SalvagedMcap:
     def open(cls, path: pathlib.Path, problem: str) -> SalvagedMcap:
         """Salvage ``path`` (a bag folder or an .mcap file), or raise BagError(problem) when it
         is not an mcap recording or nothing at all can be read."""
-        files = [path] if path.suffix == ".mcap" else sorted(path.glob("*.mcap"))
+        files = sorted(path.glob("*.mcap")) if path.is_dir() else [path] if path.suffix == ".mcap" else []
         if len(files) != 1:
             raise BagError(problem)
         try:
@@ -223,6 +242,19 @@ def _listing(topics: dict[str, str]) -> str:
         lines.append(f"try: --left-image {left} --right-image {right} --left-info {left_info} "
                      f"--right-info {right_info}")
     return "\n".join(lines)
+
+
+def topic_counts(connections) -> dict[str, dict[str, int]]:
+    """{"image": {topic: messages}, "camera_info": {...}}: a bag's image and camera_info topics
+    (sorted) with their message counts as the bag's index gives them (a topic may span several
+    connections)."""
+    counts = {"image": collections.Counter(), "camera_info": collections.Counter()}
+    for connection in connections:
+        kind = "image" if connection.msgtype in IMAGE_TYPES else "camera_info" if connection.msgtype == INFO_TYPE \
+            else None
+        if kind is not None:
+            counts[kind][connection.topic] += connection.msgcount
+    return {kind: dict(sorted(counter.items())) for kind, counter in counts.items()}
 
 
 class MessageFactory:

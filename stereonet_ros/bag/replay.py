@@ -14,8 +14,10 @@ A damaged input loses as little as it can: a message that cannot be deserialised
 pair, and an mcap recording whose end is missing or damaged (a recorder killed, a full disk) is
 read from its start up to the damage.
 
-Exit codes: 0 done, 1 input bag unreadable or a fatal error, 2 bad arguments/parameters/weights,
-3 done with a damaged input (the output holds what preceded the damage), 130 interrupted.
+Exit codes: 0 done, 1 input bag unreadable or a fatal error, 2 bad arguments/parameters/weights
+or an input without a stereo pair (no such topics, no messages on them, or left and right never
+paired by the sync rule; nothing is written), 3 done with a damaged input (the output holds what
+preceded the damage), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from stereonet_ros.bag.io import (
     OUTPUT_TOPICS,
     POINTS_TOPIC,
     STORAGES,
+    TOPIC_FLAGS,
     BagError,
     MessageDecodeError,
     MessageFactory,
@@ -50,6 +53,7 @@ from stereonet_ros.bag.io import (
     bag_writer,
     decode_message,
     resolve_topics,
+    topic_counts,
 )
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.predictor import StereoPredictor
@@ -65,10 +69,12 @@ RECTIFIED_TOPICS = {"left/image_rect": "sensor_msgs/msg/Image", "right/image_rec
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_replay", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("input_bag", type=pathlib.Path, help="rosbag2 folder (mcap or sqlite3)")
+    parser.add_argument("input_bag", type=pathlib.Path, help="rosbag2 folder (mcap or sqlite3; a folder is "
+                                                             "rosbag2 whatever its name, run.bag included)")
     parser.add_argument("output_bag", type=pathlib.Path, help="rosbag2 folder to create")
     parser.add_argument("--params-file", type=pathlib.Path, help="the node's parameter YAML (k, refinement_levels, "
-                                                                 "weights, device, precision, sync, depth limits)")
+                                                                 "weights, device, precision, sync and slop: the "
+                                                                 "pairing tolerance, depth limits)")
     for role in ("left-image", "right-image", "left-info", "right-info"):
         parser.add_argument(f"--{role}", metavar="TOPIC", help=f"{role.replace('-', ' ')} topic (default: the one "
                                                                f"ending in the node's name, e.g. {role.split('-')[0]}/"
@@ -167,6 +173,8 @@ def replay(args: argparse.Namespace, *, params: dict | None = None, predictor: S
                         print(f"\nstereonet_replay: {signal_name} received, closing the bag of what was processed",
                               file=sys.stderr)
                         target.final = output.with_name(output.name + ".interrupted")
+                    if not summary.pairs_found and target.final == output:  # raised here: the staging goes
+                        raise _no_pairs_error(reader, stereo, summary, params, args.input_bag)
             except (BagError, OSError, RuntimeError, ValueError) as error:
                 raise ReplayError(1, f"{error} (no output written)") from error
             damage = getattr(reader, "damage", None)  # a salvaged recording: the part before the damage
@@ -205,6 +213,38 @@ def _topics(reader, args, params: dict) -> StereoTopics:
                               image_name="image_raw" if params["rectify"] else "image_rect")
     except BagError as error:
         raise ReplayError(2, str(error)) from error
+
+
+def sync_rule(params: dict) -> str:
+    """The pairing rule in words, e.g. 'approximate, slop 0.01 s'."""
+    return params["sync"] + (f", slop {params['slop']:g} s" if params["sync"] == "approximate" else " stamps")
+
+
+def _no_pairs_error(reader, stereo: StereoTopics, summary: Summary, params: dict,
+                    input_bag: pathlib.Path) -> ReplayError:
+    """Exit status 2 for a bag in which no stereo pair was found, saying why, which image and
+    camera_info topics the bag holds with their message counts, and the options to change."""
+    counts = topic_counts(reader.connections)
+    empty = [topic for topic in (stereo.left_image, stereo.right_image) if not counts["image"].get(topic)]
+    if empty:
+        why = f"{' and '.join(empty)} hold{'s' if len(empty) == 1 else ''} no message (a recording stopped " \
+              "as soon as it started?)"
+    elif summary.skipped.get("missing_camera_info"):
+        why = f"left and right images paired, but {summary.first_messages['missing_camera_info']}"
+    else:
+        why = f"{stereo.left_image} and {stereo.right_image} never paired within the sync rule ({sync_rule(params)})"
+    lines = [f"no stereo pair in {input_bag}: {why}"]
+    lines += [f"  skipped {count} x {kind}: e.g. {summary.first_messages.get(kind, '')}"
+              for kind, count in sorted(summary.skipped.items()) if kind != "missing_camera_info"]
+    damage = getattr(reader, "damage", None)
+    if damage:
+        lines.append(f"the input is damaged and was read up to the damage ({damage})")
+    for kind, topics in counts.items():
+        listed = ", ".join(f"{topic} ({count} messages)" for topic, count in topics.items())
+        lines.append(f"{kind} topics in the bag: {listed or 'none'}")
+    lines.append(f"pick the stereo topics with {', '.join(TOPIC_FLAGS)}; the pairing tolerance is sync and slop "
+                 "(seconds, with sync: approximate) in the YAML given with --params-file (no output written)")
+    return ReplayError(2, "\n".join(lines))
 
 
 def _announce(predictor: StereoPredictor, stereo: StereoTopics) -> None:
@@ -342,10 +382,8 @@ class _Replayer:
         self.run_batch()
         unmatched = self.sync.unmatched_images
         if unmatched:
-            rule = self.params["sync"] + (f", slop {self.params['slop']:g}s"
-                                          if self.params["sync"] == "approximate" else "")
             self.summary.note(self.summary.skipped, "unmatched_images",
-                              f"{unmatched} images had no partner within the sync rule ({rule})")
+                              f"{unmatched} images had no partner within the sync rule ({sync_rule(self.params)})")
             self.summary.skipped["unmatched_images"] = unmatched
 
 
@@ -449,7 +487,6 @@ def _write_outputs(writer, outputs, factory: MessageFactory, pipeline: StereoPip
 
 def _print_summary(summary: Summary, stereo: StereoTopics, final: pathlib.Path, wall_s: float, *,
                    interrupted: bool) -> None:
-    model_ms = statistics.median(summary.model_s) * 1e3 if summary.model_s else float("nan")
     print(f"{'INTERRUPTED: partial ' if interrupted else ''}output bag: {final}")
     print(f"pairs found: {summary.pairs_found}, processed: {summary.processed}, "
           f"skipped: {sum(summary.skipped.values())}")
@@ -458,7 +495,9 @@ def _print_summary(summary: Summary, stereo: StereoTopics, final: pathlib.Path, 
     for kind, count in sorted(summary.warnings.items()):
         print(f"  warning {count} x {kind}: e.g. {summary.first_messages.get(kind, '')}")
     frames_per_s = summary.processed / wall_s if wall_s > 0 else 0.0
-    print(f"model time per frame (median): {model_ms:.1f} ms; wall time {wall_s:.1f} s "
+    # No frame through the model (every pair skipped): no model time to give, rather than "nan ms".
+    model = f"{statistics.median(summary.model_s) * 1e3:.1f} ms" if summary.model_s else "none (no frame processed)"
+    print(f"model time per frame (median): {model}; wall time {wall_s:.1f} s "
           f"({frames_per_s:.2f} frames/s end to end)")
     print(f"topics written: {', '.join(stereo.output(name) for name in OUTPUT_TOPICS)}")
 

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from bag_helpers import right_camera_late, write_empty_recording, write_recording
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from ros_helpers import BASELINE, CONSTANT_D, CONSTANT_DISPARITY, write_constant_checkpoint
@@ -33,6 +34,26 @@ def weights(tmp_path_factory):
     return write_constant_checkpoint(tmp_path_factory.mktemp("w") / "const.pt", levels=3)  # the YAML default variant
 
 
+@pytest.fixture(scope="module")
+def large_pair(tmp_path_factory):
+    """One 320 x 240 grey pair, (name, left PNG, right PNG): ~150 kB a frame in a bag, so that a
+    few frames fill an mcap chunk (1 MiB) and weigh ~1 MB in memory with their outputs."""
+    folder = tmp_path_factory.mktemp("large")
+    image = np.random.default_rng(3).integers(0, 256, (240, 320), dtype=np.uint8)
+    cv2.imwrite(str(folder / "a_left.png"), image)
+    cv2.imwrite(str(folder / "a_right.png"), np.roll(image, -3, axis=1))
+    return [("a", folder / "a_left.png", folder / "a_right.png")]
+
+
+@pytest.fixture(scope="module")
+def unrefined(tmp_path_factory):
+    """(checkpoint, YAML) of the constant model without refinement: the cheapest frames, for
+    tests about the bag rather than the network."""
+    folder = tmp_path_factory.mktemp("unrefined")
+    (folder / "p.yaml").write_text("/**:\n  ros__parameters:\n    refinement_levels: 0\n")
+    return write_constant_checkpoint(folder / "const.pt", levels=0), folder / "p.yaml"
+
+
 def make_bag(path, pairs, **kwargs):
     kwargs.setdefault("frames", 5)
     write_bag(path, pairs, CALIBRATION, **kwargs)
@@ -46,6 +67,20 @@ def read_bag(path):
         for connection, timestamp, raw in reader.messages():
             out.setdefault(connection.topic, []).append((timestamp, reader.deserialize(raw, connection.msgtype), raw))
     return out
+
+
+def run_process(command, *, timeout, **kwargs) -> subprocess.CompletedProcess:
+    """subprocess.run, in a session of its own that is killed whole in a finally if the command
+    has not ended (a timeout, an error here): a shell's children go with it."""
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               start_new_session=True, **kwargs)
+    try:
+        stdout, stderr = process.communicate(timeout=timeout)
+    finally:
+        if process.returncode is None:  # not reaped yet, so its process group id is still its own
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    return subprocess.CompletedProcess(command, process.returncode, stdout, stderr)
 
 
 def run_replay(*args):
@@ -149,7 +184,10 @@ def test_staging_left_by_a_killed_replay_is_removed(tmp_path, pairs, weights):
     process is gone) and succeeds; a folder of a live process, or of a process on another host
     sharing the filesystem, is left alone."""
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
-    dead.wait()
+    try:
+        dead.wait(timeout=60)
+    finally:
+        dead.kill()  # a no-op once it has exited
     host = socket.gethostname()
     stale = tmp_path / f".out.partial-{host}-{dead.pid}"
     (stale / "out_0").mkdir(parents=True)
@@ -205,6 +243,88 @@ def test_existing_output_is_refused_unless_overwrite(tmp_path, pairs, weights, c
     assert not list(tmp_path.glob(".out*"))
 
 
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_a_rosbag2_folder_named_run_bag_replays(tmp_path, pairs, weights, storage, capsys):
+    """`ros2 bag record -o run.bag` makes a rosbag2 folder named run.bag (run.bag/run.bag_0.mcap):
+    a folder is rosbag2 whatever its name, so it replays in full (not as a ROS 1 file, nor as a
+    damaged mcap recording)."""
+    source = write_recording(tmp_path / "run.bag", pairs, CALIBRATION, frames=3, storage=storage)
+    suffix = ".mcap" if storage == "mcap" else ".db3"
+    assert sorted(p.name for p in source.iterdir()) == sorted(["metadata.yaml", f"run.bag_0{suffix}"])
+    assert run_replay(source, tmp_path / "out", "--weights", weights) == 0
+    assert "damaged" not in capsys.readouterr().out
+    assert [t for t, _, _ in read_bag(tmp_path / "out")["/stereo/disparity"]] == [START_NS + i * 100_000_000
+                                                                                  for i in range(3)]
+
+
+def test_a_file_named_bag_is_still_read_as_ros1(tmp_path):
+    """Only a folder is taken for rosbag2: a file named *.bag is a ROS 1 bag, read by rosbags'
+    ROS 1 reader and deserialised from ROS 1 serialisation."""
+    from rosbags.rosbag1 import Writer as Ros1Writer
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS1_NOETIC)
+    types = store.types
+    header = types["std_msgs/msg/Header"](seq=7, stamp=types["builtin_interfaces/msg/Time"](sec=3, nanosec=5),
+                                          frame_id="left")
+    image = types["sensor_msgs/msg/Image"](header=header, height=1, width=2, encoding="mono8", is_bigendian=0,
+                                           step=2, data=np.array([1, 2], np.uint8))
+    path = tmp_path / "old.bag"
+    with Ros1Writer(path) as writer:
+        connection = writer.add_connection("/left/image_rect", "sensor_msgs/msg/Image", typestore=store)
+        writer.write(connection, 3_000_000_005, store.serialize_ros1(image, "sensor_msgs/msg/Image"))
+    assert path.is_file()
+    with bag_reader(path) as reader:
+        assert not reader.is2
+        [(connection, timestamp, raw)] = list(reader.messages())
+        msg, stamp = decode_message(reader, raw, connection.msgtype)
+    assert (connection.topic, timestamp, stamp, msg.header.seq, bytes(msg.data)) == (
+        "/left/image_rect", 3_000_000_005, 3_000_000_005, 7, b"\x01\x02")
+
+
+def test_a_recording_with_no_message_exits_2_listing_the_topics_and_writes_nothing(tmp_path, pairs, weights,
+                                                                                     capsys):
+    """Started and stopped at once: the stereo topics are there, without a message. Exit 2 with
+    the bag's image and camera_info topics, their message counts and the options that pick
+    topics; no output bag (an existing one, with --overwrite, is left as it was), no staging."""
+    source = write_empty_recording(tmp_path / "empty.bag", pairs, CALIBRATION)
+    output = tmp_path / "out"
+    assert run_replay(source, output, "--weights", weights) == 2
+    out, err = capsys.readouterr()
+    assert "no stereo pair in" in err and "/stereo/left/image_rect and /stereo/right/image_rect hold no message" in err
+    assert ("image topics in the bag: /stereo/left/image_rect (0 messages), /stereo/right/image_rect (0 messages)"
+            in err)
+    assert "camera_info topics in the bag: /stereo/left/camera_info (0 messages)" in err
+    assert "--left-image" in err and "--right-image" in err and "no output written" in err
+    assert "nan" not in out + err and "pairs found" not in out
+    assert not output.exists() and not list(tmp_path.glob(".out*"))
+    output.mkdir()
+    (output / "earlier.txt").write_text("kept")
+    assert run_replay(source, output, "--weights", weights, "--overwrite") == 2
+    assert [p.name for p in output.iterdir()] == ["earlier.txt"] and not list(tmp_path.glob(".out*"))
+
+
+def test_cameras_that_never_pair_exit_2_naming_the_tolerance(tmp_path, pairs, weights, capsys):
+    """The right camera stamps every frame 30 ms after the left: exact sync (the default) finds no
+    pair; the error says so, with the counts, and names the tolerance (slop, sync in
+    --params-file); with that tolerance widened the same bag replays."""
+    source = right_camera_late(make_bag(tmp_path / "in", pairs, frames=4), tmp_path / "late", 30_000_000)
+    output = tmp_path / "out"
+    assert run_replay(source, output, "--weights", weights) == 2
+    out, err = capsys.readouterr()
+    assert ("/stereo/left/image_rect and /stereo/right/image_rect never paired within the sync rule (exact stamps)"
+            in err)
+    assert "/stereo/left/image_rect (4 messages), /stereo/right/image_rect (4 messages)" in err
+    assert "slop" in err and "sync: approximate" in err and "--params-file" in err
+    assert "nan" not in out + err and not output.exists() and not list(tmp_path.glob(".out*"))
+    params = tmp_path / "p.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    sync: approximate\n    slop: 0.02\n")
+    assert run_replay(source, output, "--weights", weights, "--params-file", params) == 2
+    assert "(approximate, slop 0.02 s)" in capsys.readouterr().err
+    params.write_text("/**:\n  ros__parameters:\n    sync: approximate\n    slop: 0.05\n")
+    assert run_replay(source, output, "--weights", weights, "--params-file", params) == 0
+    assert len(read_bag(output)["/stereo/disparity"]) == 4
+
+
 def test_missing_topics_are_listed_with_a_suggestion(tmp_path, pairs, weights, capsys):
     source = make_bag(tmp_path / "in", pairs, frames=1, namespace="/cam")
     assert run_replay(source, tmp_path / "out", "--weights", weights, "--left-image", "/nope") == 2
@@ -237,19 +357,21 @@ def test_a_bag_with_nothing_readable_fails_clearly_and_writes_nothing(tmp_path, 
     assert data.read_bytes() == before
 
 
-def test_a_recording_cut_short_keeps_everything_before_the_damage(tmp_path, pairs, weights, capsys):
+def test_a_recording_cut_short_keeps_everything_before_the_damage(tmp_path, large_pair, unrefined, capsys):
     """An mcap recording whose last 40 % is missing (a recorder killed mid-write): rosbags cannot
     open it, the replay streams it from the start, processes every pair before the damage, says
-    so and exits 3; the output is a complete bag of those pairs."""
-    source = make_bag(tmp_path / "in", pairs, frames=300)
+    so and exits 3; the output is a complete bag of those pairs. (20 large frames: three 1 MiB
+    chunks, of which the cut leaves the first whole: ~7 frames)."""
+    source = make_bag(tmp_path / "in", large_pair, frames=20)
     data = next(source.glob("*.mcap"))
     data.write_bytes(data.read_bytes()[: int(data.stat().st_size * 0.6)])
     output = tmp_path / "out"
-    assert run_replay(source, output, "--weights", weights) == 3
+    weights, params = unrefined
+    assert run_replay(source, output, "--weights", weights, "--params-file", params) == 3
     out = capsys.readouterr().out
     assert "WARNING: the input bag is damaged" in out
     stamps = [t for t, _, _ in read_bag(output)["/stereo/disparity"]]
-    assert 50 < len(stamps) < 300
+    assert 5 <= len(stamps) < 20
     assert stamps == [START_NS + i * 100_000_000 for i in range(len(stamps))]  # from the start, none missing
 
 
@@ -285,8 +407,7 @@ def test_full_disk_stops_with_the_cause_and_leaves_nothing(tmp_path, pairs, weig
     small.mkdir()
     script = (f"mount -t tmpfs -o size=256k tmpfs {small} && {sys.executable} -m stereonet_ros.bag.replay {source} "
               f"{small}/out --weights {weights} --no-progress --no-compile; code=$?; ls -A {small}; exit $code")
-    result = subprocess.run(["unshare", "-m", "sh", "-c", script], cwd=REPO, capture_output=True, text=True,
-                            timeout=120)
+    result = run_process(["unshare", "-m", "sh", "-c", script], cwd=REPO, timeout=120)
     assert result.returncode == 1, result.stdout + result.stderr
     assert "No space left on device" in result.stderr and "no output written" in result.stderr, result.stderr
     assert result.stdout.strip() == "", f"left on the full disk: {result.stdout}"
@@ -302,24 +423,25 @@ sys.exit(code)
 """
 
 
-def test_memory_stays_flat_on_long_bags(tmp_path, weights):
-    """The replay streams: the peak memory of a 1,500-frame bag is that of a 100-frame one."""
-    folder = tmp_path / "pairs"
-    folder.mkdir()
-    image = np.random.default_rng(3).integers(0, 256, (32, 48), dtype=np.uint8)
-    cv2.imwrite(str(folder / "a_left.png"), image)
-    cv2.imwrite(str(folder / "a_right.png"), np.roll(image, -3, axis=1))
+def test_memory_stays_flat_on_long_bags(tmp_path, large_pair, unrefined):
+    """The replay streams: the peak memory of a 35-frame bag is that of a 5-frame one. Frames of
+    320 x 240 weigh ~1 MB each in and out, so keeping the 30 extra frames would add ~30 MB, three
+    times the margin, in a few seconds of model time (no refinement). glibc's
+    malloc is told to map every large block on its own (MALLOC_MMAP_THRESHOLD_), so that freed
+    image buffers leave the process: the peak is then what was live, flat to ~1 MB between runs,
+    where its default heap growth varies by tens of MB."""
+    weights, params = unrefined
     peaks = {}
-    for frames in (100, 1500):
-        source = tmp_path / f"in{frames}"
-        write_bag(source, [("a", folder / "a_left.png", folder / "a_right.png")], CALIBRATION, frames=frames)
-        result = subprocess.run([sys.executable, "-c", PEAK_MEMORY, str(source), str(tmp_path / f"out{frames}"),
-                                 "--weights", str(weights), "--device", "cpu", "--no-progress", "--no-compile"],
-                                cwd=REPO, capture_output=True, text=True, timeout=300)
+    for frames in (5, 35):
+        source = make_bag(tmp_path / f"in{frames}", large_pair, frames=frames)
+        result = run_process([sys.executable, "-c", PEAK_MEMORY, str(source), str(tmp_path / f"out{frames}"),
+                              "--weights", str(weights), "--params-file", str(params), "--device", "cpu",
+                              "--no-progress", "--no-compile"], cwd=REPO, timeout=300,
+                             env={**os.environ, "MALLOC_MMAP_THRESHOLD_": "65536"})
         assert result.returncode == 0, result.stderr
         assert f"processed: {frames}" in result.stdout
         peaks[frames] = int(result.stdout.strip().splitlines()[-1]) / 1024
-    assert peaks[1500] - peaks[100] < 25, f"peak memory grows with the bag: {peaks} MiB"
+    assert peaks[35] - peaks[5] < 10, f"peak memory grows with the bag: {peaks} MiB"
 
 
 @pytest.fixture(scope="module")
@@ -375,6 +497,7 @@ def test_per_frame_problems_are_counted(tmp_path, weights, capsys):
     assert run_replay(tmp_path / "in", tmp_path / "out", "--weights", weights) == 0
     out = capsys.readouterr().out
     assert "pairs found: 2, processed: 0, skipped: 2" in out and "size_mismatch" in out
+    assert "model time per frame (median): none (no frame processed)" in out and "nan" not in out
     assert source == 2
 
 
@@ -407,12 +530,18 @@ def test_interrupted_run_keeps_a_valid_partial_bag(tmp_path, pairs, weights):
     process = subprocess.Popen([sys.executable, "-c", HELD_REPLAY, str(marker), str(source), str(output),
                                 "--weights", str(weights), "--device", "cpu", "--no-progress", "--no-compile"],
                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    deadline = time.monotonic() + 120
-    while not marker.exists() and process.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert marker.exists(), process.communicate(timeout=10)[0]
-    process.send_signal(signal.SIGINT)
-    log, _ = process.communicate(timeout=60)
+    try:
+        deadline = time.monotonic() + 120
+        while not marker.exists() and process.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not marker.exists():
+            process.kill()  # never reached the third frame: its log says why
+            pytest.fail(process.communicate(timeout=30)[0])
+        process.send_signal(signal.SIGINT)
+        log, _ = process.communicate(timeout=60)
+    finally:
+        process.kill()  # no-op once it has exited; a replay that hangs does not outlive the test
+        process.wait()
     assert process.returncode == 130, log
     partial = tmp_path / "out.interrupted"
     assert "INTERRUPTED: partial output bag" in log and partial.is_dir()
@@ -445,8 +574,8 @@ def test_play_into_running_node_gives_one_disparity_per_pair(tmp_path, pairs, we
         # 1 s between pairs: the node must see every pair even on a loaded machine (a pair arriving
         # while the model is busy replaces the waiting one, by design). Reliable both ways, and the
         # player waits for every acknowledgement before it goes: no pair can be lost in transit.
-        played = subprocess.run([sys.executable, "-m", "stereonet_ros.ros.play", str(source), "--rate", "0.1",
-                                 "--reliable"], cwd=REPO, capture_output=True, text=True, timeout=120)
+        played = run_process([sys.executable, "-m", "stereonet_ros.ros.play", str(source), "--rate", "0.1",
+                              "--reliable"], cwd=REPO, timeout=120)
         assert played.returncode == 0, played.stderr
         assert "published 24 messages" in played.stderr
         assert out.wait_for(6, timeout=30), (node.status(), [stamp_ns(m) for m in out.messages["disparity"]])
