@@ -3,7 +3,7 @@
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${STEREONET_VENV:-$repo/.venv}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST   # Jazzy's default multicasts on every interface
-export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( 100 + $$ % 100 ))}"
+export ROS_DOMAIN_ID="${ROS_DOMAIN_ID:-$(( 1 + $$ % 101 ))}"  # 1-101: ROS's safe range on Linux
 export ROS_LOG_DIR="${ROS_LOG_DIR:-$(mktemp -d -t stereonet_ros_log.XXXXXX)}"
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 export AMENT_PREFIX_PATH="$venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import array
+import contextlib
+import subprocess
 import threading
 import time
 
@@ -118,6 +120,19 @@ class Collector:
                 return True
             time.sleep(0.02)
         return False
+
+
+@contextlib.contextmanager
+def ended(process: subprocess.Popen, *, grace: float = 10.0):
+    """Yields ``process`` and makes sure it has ended on the way out, however the block is left
+    (a failed assert included): killed where it still runs, then reaped, so no test leaves a node
+    or a tool behind. A process the block ended itself (a signal, communicate) keeps its status."""
+    try:
+        yield process
+    finally:
+        if process.poll() is None:
+            process.kill()
+        process.wait(timeout=grace)  # reaped: no zombie (a reader thread of its output sees the end)
 
 
 def wait_until(predicate, timeout=10.0):

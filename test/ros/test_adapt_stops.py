@@ -1,7 +1,8 @@
 """Online adaptation knows when to stop, and what it costs the node, over real DDS with a real
 spawned worker: the worker takes its core from inference and gives it back when its budget is
 spent or when it stops improving; a worker killed more often than the restart limit leaves
-`failed` with an ERROR; a node killed during a switch restarts serving a complete file."""
+`failed` with an ERROR; a node killed while it writes adapted weights restarts serving the last
+complete file."""
 
 from __future__ import annotations
 
@@ -18,11 +19,25 @@ import numpy as np
 import pytest
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from ros_helpers import RELIABLE, Collector, Rig, Spinner, make_image, make_info, wait_until, write_constant_checkpoint
+from ros_helpers import (
+    CONSTANT_DISPARITY,
+    CX_LEFT,
+    CX_RIGHT,
+    RELIABLE,
+    Collector,
+    Rig,
+    Spinner,
+    ended,
+    make_image,
+    make_info,
+    wait_until,
+    write_constant_checkpoint,
+)
 from sensor_msgs.msg import CameraInfo, Image
 from test_adapt_node import FAST, Watcher, _alive, feed_until, restarted_disparity, scene, send_scene
 
-from stereonet_ros.core.checkpoint import load_checkpoint
+from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint
+from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.training.online import MAX_RESTARTS
 
 ERROR, WARN = bytes([2]), bytes([1])
@@ -127,13 +142,44 @@ class Driver:
         self.peer.destroy_node()
 
 
+# stereonet_node with the second write of adapted weights caught in the middle: the first file
+# torch.save writes for the node's second save_checkpoint call gets half its bytes, the node says
+# so on stdout, and that write blocks until the process is killed. Everything else is the real
+# node and checkpoint writer; the worker (a spawned process) is untouched.
+SLOW_SECOND_WRITE = """
+import io, sys, threading, torch
+from stereonet_ros.ros import adaptation
+real_torch_save, real_save_checkpoint, calls, state = torch.save, adaptation.save_checkpoint, [], threading.local()
+def save_checkpoint(*args, **kwargs):
+    calls.append(args[0])
+    state.call = len(calls)
+    try:
+        return real_save_checkpoint(*args, **kwargs)
+    finally:
+        state.call = 0
+def torch_save(payload, target, *args, **kwargs):
+    if getattr(state, "call", 0) != 2:
+        return real_torch_save(payload, target, *args, **kwargs)
+    data = io.BytesIO()
+    real_torch_save(payload, data, *args, **kwargs)
+    with open(target, "wb") as handle:
+        handle.write(data.getvalue()[: len(data.getvalue()) // 2])
+        handle.flush()
+        print(f"test: half written: {target}", flush=True)
+        threading.Event().wait()
+torch.save, adaptation.save_checkpoint = torch_save, save_checkpoint
+from stereonet_ros.ros.node import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
 def _node_process(checkpoint: pathlib.Path, output: pathlib.Path, **params) -> tuple[subprocess.Popen, queue.Queue]:
     values = {"k": 3, "refinement_levels": 1, "max_disparity": 63, "weights": str(checkpoint), "device": "cpu",
               "compile": False, "precision": "fp32", "qos_reliability": "reliable", "adapt_output": str(output),
               **FAST, **params}
     arguments = [item for name, value in values.items()
                  for item in ("-p", f"{name}:={str(value).lower() if isinstance(value, bool) else value}")]
-    process = subprocess.Popen([sys.executable, "-m", "stereonet_ros.ros.node", "--ros-args", *arguments],
+    process = subprocess.Popen([sys.executable, "-c", SLOW_SECOND_WRITE, "--ros-args", *arguments],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy())
     lines: queue.Queue = queue.Queue()
     threading.Thread(target=lambda: [lines.put(line) for line in process.stdout], daemon=True).start()
@@ -158,39 +204,37 @@ def _wait_for_line(lines: queue.Queue, text: str, *, driver: Driver, timeout: fl
     raise AssertionError(f"the node never said {text!r}; last lines: {seen[-10:]}")
 
 
-def load_checkpoint_metadata_steps(data: bytes) -> int:
-    import io
-
-    import torch
-    return int(torch.load(io.BytesIO(data), weights_only=True)["metadata"]["adaptation"]["steps"])
-
-
-def test_a_node_killed_during_a_switch_restarts_serving_a_complete_file(context, checkpoint, tmp_path):
-    """SIGKILL once the second switch has begun: adapt_output is a complete checkpoint (the first
-    switch's, or the second's where its write landed first) and the restarted node serves it.
-
-    The checkpoint writer renames a finished temporary file over the old one, so a kill during
-    the write itself leaves the old file whole.
-    """
+def test_a_node_killed_while_writing_adapted_weights_restarts_serving_the_last_complete_file(context, checkpoint,
+                                                                                            tmp_path):
+    """SIGKILL while the second switch writes adapt_output, half of it on disk: the checkpoint
+    writer writes a temporary file and renames it over the old one only once it is complete, so
+    adapt_output is still the first switch's file, byte for byte, and the restarted node serves it."""
     output = tmp_path / "adapted.pt"
     driver = Driver(context)
-    process, lines = _node_process(checkpoint, output, adapt=True)
     try:
-        assert wait_until(lambda: driver.pubs["left/image_rect"].get_subscription_count() > 0, timeout=60)
-        _wait_for_line(lines, "switched to adapted weights", driver=driver, timeout=240)
-        first = output.read_bytes()
-        _wait_for_line(lines, "switching to adapted weights", driver=driver, timeout=240)
-        process.send_signal(signal.SIGKILL)
-        process.wait(timeout=20)
-    finally:
-        if process.poll() is None:
+        process, lines = _node_process(checkpoint, output, adapt=True)
+        with ended(process):
+            assert wait_until(lambda: driver.pubs["left/image_rect"].get_subscription_count() > 0, timeout=60)
+            _wait_for_line(lines, "switched to adapted weights", driver=driver, timeout=240)
+            first = output.read_bytes()
+            torn = pathlib.Path(_wait_for_line(lines, "test: half written: ", driver=driver, timeout=240)
+                                .split("test: half written: ")[1].strip())
+            assert process.poll() is None and torn.is_file() and output.read_bytes() == first
             process.kill()
+            process.wait(timeout=20)
+    finally:
         driver.close()
-    written = load_checkpoint(output, expected={"k": 3, "refinement_levels": 1})  # complete, or this raises
+    # the torn write is left where it was killed, under its temporary name, and refused as a checkpoint
+    assert 0 < torn.stat().st_size < len(first) and torn.parent == output.parent
+    with pytest.raises(CheckpointError, match="not a readable torch checkpoint"):
+        load_checkpoint(torn)
+    assert output.read_bytes() == first
+    written = load_checkpoint(output, expected={"k": 3, "refinement_levels": 1})
     assert written.metadata["adaptation"]["online"]
-    if output.read_bytes() != first:  # the second switch's write landed before the kill: complete too
-        assert written.metadata["adaptation"]["steps"] > load_checkpoint_metadata_steps(first)
-    assert np.isfinite(restarted_disparity(context, checkpoint, output, seed=3)).all()
+    offline = StereoPredictor.from_checkpoint(output, device="cpu").predict(*scene(3)).disparity
+    assert np.abs(offline - CONSTANT_DISPARITY).max() > 1e-2, "the first switch's weights are still the constant"
+    served = restarted_disparity(context, checkpoint, output, seed=3)
+    np.testing.assert_allclose(served, offline - (CX_LEFT - CX_RIGHT), atol=1e-4)
 
 
 def test_the_hour_long_measurement_watches_memory_handoff_files_and_rewrites(tmp_path):

@@ -29,6 +29,7 @@ from ros_helpers import (
     Collector,
     Rig,
     Spinner,
+    ended,
     make_image,
     make_info,
     replaceable_publisher,
@@ -549,32 +550,33 @@ def test_entry_point_with_params_file_across_processes(tmp_path, context):
     params = tmp_path / "params.yaml"
     params.write_text(f"/**:\n  ros__parameters:\n    k: 3\n    refinement_levels: 2\n    max_disparity: {CONSTANT_D}\n"
                       f"    weights: {weights}\n    device: cpu\n    qos_reliability: reliable\n    compile: false\n")
-    process = run_node(["--ros-args", "--params-file", str(params), "-r", "__ns:=/cam"])
-    peer = Node("cross_process_peer", context=context)
-    try:
-        pubs = {name: peer.create_publisher(kind, f"/cam/{name}", RELIABLE) for name, kind in
-                (("left/image_rect", Image), ("right/image_rect", Image),
-                 ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
-        out = Collector(peer, prefix="/cam/")
-        spinner = Spinner(peer, context=context)
+    with ended(run_node(["--ros-args", "--params-file", str(params), "-r", "__ns:=/cam"])) as process:
+        peer = Node("cross_process_peer", context=context)
         try:
-            assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in pubs.values())
-                              and all(s.get_publisher_count() > 0 for s in out.subscriptions), timeout=60)
-            for index in range(3):
-                # One pair at a time: a pair arriving while the model is busy would (by design)
-                # replace the waiting one, and this test is about pairing across processes.
-                stamp = (70 + index) * 1_000_000_000
-                pubs["left/camera_info"].publish(make_info(stamp, side="left"))
-                pubs["right/camera_info"].publish(make_info(stamp, side="right"))
-                pubs["left/image_rect"].publish(make_image(stamp))
-                pubs["right/image_rect"].publish(make_image(stamp, seed=3))
-                assert out.wait_for(index + 1, timeout=60), f"no output for pair {index}"
-            assert [stamp_ns(m) for m in out.messages["disparity"]] == [70_000_000_000, 71_000_000_000, 72_000_000_000]
-            assert out.messages["disparity"][0].t == pytest.approx(BASELINE)
+            pubs = {name: peer.create_publisher(kind, f"/cam/{name}", RELIABLE) for name, kind in
+                    (("left/image_rect", Image), ("right/image_rect", Image),
+                     ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
+            out = Collector(peer, prefix="/cam/")
+            spinner = Spinner(peer, context=context)
+            try:
+                assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in pubs.values())
+                                  and all(s.get_publisher_count() > 0 for s in out.subscriptions), timeout=60)
+                for index in range(3):
+                    # One pair at a time: a pair arriving while the model is busy would (by design)
+                    # replace the waiting one, and this test is about pairing across processes.
+                    stamp = (70 + index) * 1_000_000_000
+                    pubs["left/camera_info"].publish(make_info(stamp, side="left"))
+                    pubs["right/camera_info"].publish(make_info(stamp, side="right"))
+                    pubs["left/image_rect"].publish(make_image(stamp))
+                    pubs["right/image_rect"].publish(make_image(stamp, seed=3))
+                    assert out.wait_for(index + 1, timeout=60), f"no output for pair {index}"
+                assert [stamp_ns(m) for m in out.messages["disparity"]] == [70_000_000_000, 71_000_000_000,
+                                                                            72_000_000_000]
+                assert out.messages["disparity"][0].t == pytest.approx(BASELINE)
+            finally:
+                spinner.stop()
         finally:
-            spinner.stop()
-    finally:
-        peer.destroy_node()
+            peer.destroy_node()
         process.send_signal(2)  # SIGINT: clean shutdown, no hang
         output, _ = process.communicate(timeout=20)
     assert process.returncode == 0, output
@@ -590,16 +592,16 @@ def test_entry_point_with_params_file_across_processes(tmp_path, context):
 def test_invalid_yaml_value_fails_start_up(tmp_path, yaml_line, message):
     params = tmp_path / "bad.yaml"
     params.write_text(f"/**:\n  ros__parameters:\n    {yaml_line}\n")
-    process = run_node(["--ros-args", "--params-file", str(params)])
-    output, _ = process.communicate(timeout=60)
+    with ended(run_node(["--ros-args", "--params-file", str(params)])) as process:
+        output, _ = process.communicate(timeout=60)
     assert process.returncode != 0
     assert "start-up failed" in output and message in output, output
 
 
 def test_mismatched_weights_fail_start_up_naming_both(tmp_path, checkpoint):
-    process = run_node(["--ros-args", "-p", "k:=4", "-p", "refinement_levels:=1", "-p", f"weights:={checkpoint}",
-                        "-p", "device:=cpu", "-p", "compile:=false"])
-    output, _ = process.communicate(timeout=60)
+    with ended(run_node(["--ros-args", "-p", "k:=4", "-p", "refinement_levels:=1", "-p", f"weights:={checkpoint}",
+                         "-p", "device:=cpu", "-p", "compile:=false"])) as process:
+        output, _ = process.communicate(timeout=60)
     assert process.returncode == 2
     assert "k=3 but k=4 was requested" in output, output
 
@@ -609,19 +611,20 @@ def test_sigterm_shuts_down_cleanly(tmp_path, checkpoint, when):
     """SIGTERM (what systemd, docker and launch send) ends the node through its own shutdown path,
     once it is ready and while it is still creating its topics: exit status 0, no traceback; death
     by the signal's default action would give -15 and fail here."""
-    process = run_node(["--ros-args", "-p", "k:=3", "-p", "refinement_levels:=1", "-p", f"weights:={checkpoint}",
-                        "-p", "device:=cpu", "-p", f"max_disparity:={CONSTANT_D}", "-p", "compile:=false"])
-    lines: queue.Queue = queue.Queue()
-    reader = threading.Thread(target=lambda: [lines.put(line) for line in process.stdout], daemon=True)
-    reader.start()
-    marker = "ready: waiting for /left/image_rect" if when == "ready" else "StereoNet k3_single"
-    seen = []
-    while not any(marker in line for line in seen):
-        seen.append(lines.get(timeout=60))  # queue.Empty fails the test if the node never gets there
-    assert process.poll() is None, "".join(seen)
-    process.terminate()
-    process.wait(timeout=20)
-    reader.join(timeout=10)  # it ends at the end of the node's output
+    arguments = ["--ros-args", "-p", "k:=3", "-p", "refinement_levels:=1", "-p", f"weights:={checkpoint}",
+                 "-p", "device:=cpu", "-p", f"max_disparity:={CONSTANT_D}", "-p", "compile:=false"]
+    with ended(run_node(arguments)) as process:
+        lines: queue.Queue = queue.Queue()
+        reader = threading.Thread(target=lambda: [lines.put(line) for line in process.stdout], daemon=True)
+        reader.start()
+        marker = "ready: waiting for /left/image_rect" if when == "ready" else "StereoNet k3_single"
+        seen = []
+        while not any(marker in line for line in seen):
+            seen.append(lines.get(timeout=60))  # queue.Empty fails the test if the node never gets there
+        assert process.poll() is None, "".join(seen)
+        process.terminate()
+        process.wait(timeout=20)
+        reader.join(timeout=10)  # it ends at the end of the node's output
     output = "".join(seen) + "".join(lines.queue)
     assert process.returncode == 0, output
     assert "Traceback" not in output, output

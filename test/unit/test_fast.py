@@ -82,7 +82,7 @@ def test_compiled_path_matches_eager():
 
 @pytest.mark.parametrize("k,levels", [(3, 3), (4, 1)])
 def test_onnx_export_round_trip(tmp_path, k, levels):
-    pytest.importorskip("onnxruntime")
+    import onnxruntime  # noqa: F401  (pinned in requirements.txt: its absence fails here, never skips)
     path = save_checkpoint(tmp_path / "w.pt", random_model(k, levels))
     wrapper = export_onnx(path, tmp_path / "m.onnx")
     assert (tmp_path / "m.onnx").stat().st_size > 10_000

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from ros_helpers import CONSTANT_D, make_image, make_info, write_constant_checkpoint
@@ -55,7 +57,14 @@ def _frame(stamp=1_000):
 def test_cloud_z_is_the_depth_and_nan_where_depth_is(pipeline):
     prepared = pipeline.prepare(_frame())
     (prediction,), _ = pipeline.infer([prepared])
-    outputs = pipeline.outputs(prepared, prediction, points=True, max_depth=1.5)
+    # The constant network's 28 px is 2.0 m here (f*T / (d - (cx_left - cx_right)) = 48 / 24); its
+    # right half set to 10 px (8 m) is beyond a 3 m limit: one half kept, the other NaN.
+    disparity = prediction.disparity.copy()
+    disparity[:, 48:] = 10.0
+    outputs = pipeline.outputs(prepared, dataclasses.replace(prediction, disparity=disparity), points=True,
+                               max_depth=3.0)
+    np.testing.assert_allclose(outputs.depth[:, :48], 2.0, rtol=1e-5)
+    assert np.isnan(outputs.depth[:, 48:]).all()
     cloud = np.frombuffer(outputs.points.data, CLOUD_DTYPE).reshape(64, 96)
     np.testing.assert_array_equal(np.isnan(cloud["z"]), np.isnan(outputs.depth))
     finite = np.isfinite(outputs.depth)
