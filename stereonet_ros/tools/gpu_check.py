@@ -9,9 +9,12 @@ not the others succeed (a step that fails records why):
    compile) fed by `stereonet_fake_camera` (reliable, 1280x720), frames/s and latency as a
    subscriber and the node's ~/status see them;
 3. training: a `stereonet_train --finetune` of the shipped default at batch 8 on full generated
-   frames for 3 minutes, steps/s.
+   frames for 3 minutes, steps/s;
+4. distributed training: `torchrun --nproc_per_node 1 -m stereonet_ros.training.train`, 20 steps
+   under DistributedDataParallel with the trainer's process group (NCCL for the gradients on CUDA,
+   gloo for its CPU tensors), the backend it used and steps/s.
 
-On a GPU the whole check takes about 7 minutes. Where no CUDA device is found it says so and runs a
+On a GPU the whole check takes about 8 minutes. Where no CUDA device is found it says so and runs a
 short form of the same steps on the CPU (tiny sizes, a few frames and steps), so the suite keeps it
 working.
 """
@@ -23,6 +26,7 @@ import csv
 import json
 import os
 import pathlib
+import re
 import subprocess
 import sys
 import tempfile
@@ -43,6 +47,10 @@ FORMS = {
               "params": ["k:=4", "refinement_levels:=1", "compile:=false", "device:=cpu"]}),
     "finetune": ({"minutes": 3.0, "batch": 8, "size": "544x960", "steps": 1_000_000},
                  {"minutes": 1.0, "batch": 2, "size": "64x128", "steps": 2}),
+    "ddp": ({"steps": 20, "batch": 4, "size": "256x512", "model": []},
+            {"steps": 2, "batch": 1, "size": "32x64",
+             "model": ["--refinement-levels", "1", "--channels", "8", "--max-disparity", "31",
+                       "--synthetic-max-disparity", "20"]}),
 }
 
 
@@ -106,16 +114,39 @@ def finetune(form: dict, device: str, folder: pathlib.Path) -> dict:
             "frames_per_s": steps * form["batch"] / (minutes * 60) if minutes else None, "wall_s": wall}
 
 
+def distributed_training(form: dict, device: str, folder: pathlib.Path) -> dict:
+    """Runs torchrun with one process: the trainer's DDP path (its process group, the agreed stop,
+    the gathered crop generator states), the backend it reported and steps/s."""
+    out = folder / "ddp"
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "1",
+               "-m", "stereonet_ros.training.train", "--out", str(out), "--data", "synthetic",
+               "--synthetic-size", form["size"], "--batch-size", str(form["batch"]), "--steps", str(form["steps"]),
+               "--checkpoint-every", str(form["steps"]), "--validate-every", "1000000", "--log-every", "1",
+               "--workers", "0", "--no-progress", "--report-rank-checksums", *form["model"]]
+    started = time.monotonic()
+    printed = _run(command, timeout=600, env={"CUDA_VISIBLE_DEVICES": ""} if device == "cpu" else None)
+    wall = time.monotonic() - started
+    backend = re.search(r"process group ([\w:,]+)", printed)
+    with open(out / "log.csv", newline="") as handle:
+        rows = [row for row in csv.DictReader(handle) if row["step"]]
+    steps, minutes = int(rows[-1]["step"]), float(rows[-1]["minutes"])
+    return {"processes": 1, "backend": backend.group(1) if backend else None, "steps": steps,
+            "batch": form["batch"], "frame": form["size"], "steps_per_s": steps / (minutes * 60) if minutes else None,
+            "ranks_checksummed": len((out / "rank_checksums.txt").read_text().splitlines()), "wall_s": wall}
+
+
 def _camera(size: str, *, count: int, rate: float) -> None:
     _run([sys.executable, "-m", "stereonet_ros.ros.fake_camera", "--size", size, "--count", str(count),
           "--rate", str(rate), "--reliability", "reliable"], timeout=count / rate + 120)
 
 
-def _run(command: list[str], *, timeout: float, env: dict | None = None) -> None:
+def _run(command: list[str], *, timeout: float, env: dict | None = None) -> str:
+    """Runs ``command``; returns what it printed (stdout), raises with its stderr if it failed."""
     result = subprocess.run(command, capture_output=True, text=True, timeout=timeout,
                             env={**os.environ, **(env or {})})
     if result.returncode != 0:
         raise RuntimeError(f"{' '.join(command[2:4])} exited {result.returncode}: {result.stderr[-1500:]}")
+    return result.stdout
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -124,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--json", type=pathlib.Path, default=pathlib.Path("gpu_check.json"),
                         help="the report (default ./gpu_check.json)")
     parser.add_argument("--short", action="store_true", help="the CPU's short form even where a GPU is found")
-    parser.add_argument("--steps", default="bench,node,finetune", help="comma list of the steps to run")
+    parser.add_argument("--steps", default="bench,node,finetune,ddp", help="comma list of the steps to run")
     return parser
 
 
@@ -140,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"gpu_check: {report['note']}", flush=True)
     steps = {"bench": lambda form, folder: model_only(form, device, folder),
              "node": lambda form, folder: node_end_to_end(form, folder),
-             "finetune": lambda form, folder: finetune(form, device, folder)}
+             "finetune": lambda form, folder: finetune(form, device, folder),
+             "ddp": lambda form, folder: distributed_training(form, device, folder)}
     with tempfile.TemporaryDirectory(prefix="gpu_check_") as scratch:
         for name in args.steps.split(","):
             form = FORMS[name][1 if short else 0]

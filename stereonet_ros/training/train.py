@@ -251,6 +251,12 @@ class Runtime:
 
 
 def setup_runtime() -> Runtime:
+    """The process's rank and device; under torchrun (WORLD_SIZE set, even to 1) a process group.
+
+    On CUDA the group has two backends: NCCL for the gradients (CUDA tensors) and gloo for the
+    small CPU tensors the trainer exchanges (the stop flag, crop generator states, checksums),
+    which NCCL refuses."""
+    launched = "WORLD_SIZE" in os.environ
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -258,9 +264,19 @@ def setup_runtime() -> Runtime:
     device = torch.device(f"cuda:{local_rank}" if cuda else "cpu")
     if cuda:
         torch.cuda.set_device(device)
-    if world > 1:
-        dist.init_process_group(backend="nccl" if cuda else "gloo")
-    return Runtime(rank=rank, world=world, device=device, distributed=world > 1)
+    if launched:
+        dist.init_process_group(backend="cpu:gloo,cuda:nccl" if cuda else "gloo")
+    return Runtime(rank=rank, world=world, device=device, distributed=launched)
+
+
+def agreed_stop(wants_to_stop: bool, runtime: Runtime) -> bool:
+    """True on every rank when any rank wants to stop (its time limit): reduced before any
+    collective that depends on it, so no rank meets its peers in a different collective."""
+    if not runtime.distributed:
+        return wants_to_stop
+    flag = torch.tensor([1 if wants_to_stop else 0], dtype=torch.int32)  # CPU: gloo carries it
+    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+    return bool(flag.item())
 
 
 def make_dataset(args, config: StereoNetConfig, held_out: HeldOut | None = None) -> Dataset:
@@ -753,23 +769,22 @@ class Trainer:
                             collate_fn=list,
                             persistent_workers=args.workers > 0, prefetch_factor=4 if args.workers > 0 else None)
         if runtime.is_main:
+            group = f" (process group {dist.get_backend()})" if runtime.distributed else ""
             print(f"stereonet_train: {self.config.variant_name} ({sum(p.numel() for p in self.model.parameters())} "
-                  f"params), {runtime.world} process(es) on {runtime.device}, autocast {self.dtype}, data {args.data}, "
-                  f"start step {self.step}, target {args.steps}", flush=True)
+                  f"params), {runtime.world} process(es) on {runtime.device}{group}, autocast {self.dtype}, "
+                  f"data {args.data}, start step {self.step}, target {args.steps}", flush=True)
         started, self.last_report, losses = time.monotonic(), 0.0, []
         batches = iter(loader)
         while self.step < args.steps:
             loss = self.train_step(next(batches))
             losses.append(loss)
             elapsed = time.monotonic() - started
-            out_of_time = bool(args.time_limit and elapsed > args.time_limit * 60)
+            # Each rank's clock is its own: the ranks agree first, then all checkpoint at this step.
+            out_of_time = agreed_stop(bool(args.time_limit and elapsed > args.time_limit * 60), runtime)
             self._report(loss, losses, elapsed, out_of_time)
             if self.step % args.checkpoint_every == 0 or self.step == args.steps or out_of_time:
                 self.checkpoint()
-            stop = torch.tensor([1.0 if out_of_time else 0.0])
-            if runtime.distributed:
-                dist.all_reduce(stop)  # every rank stops at the same step
-            if float(stop) > 0:
+            if out_of_time:
                 break
         if args.report_rank_checksums:
             _report_checksums(args.out, self.model, runtime)

@@ -1,5 +1,5 @@
 """scripts/gpu_check.sh keeps working on a machine without a GPU: it says so and runs the short
-form of its three steps on the CPU, each with real figures in one JSON report."""
+form of its four steps on the CPU, each with real figures in one JSON report."""
 
 from __future__ import annotations
 
@@ -26,12 +26,24 @@ def test_gpu_check_runs_its_short_form_on_the_cpu(tmp_path):
     report = json.loads(report_path.read_text())
     assert report["short_form"] and report["gpu"] is None and report["device"] == "cpu"
     steps = report["steps"]
-    assert set(steps) == {"bench", "node", "finetune"} and all(step["ok"] for step in steps.values()), steps
+    assert set(steps) == {"bench", "node", "finetune", "ddp"} and all(step["ok"] for step in steps.values()), steps
     variants = {row["variant"] for row in steps["bench"]["rows"] if row.get("option") == "fp32"}
     assert variants == {"k3_single", "k3_multi", "k4_single", "k4_multi"}, steps["bench"]["rows"]
+    assert all(row["median_ms"] > 0 for row in steps["bench"]["rows"]), steps["bench"]["rows"]
     node = steps["node"]
-    assert node["received"] >= 1 and node["frames_per_s"] >= 0 and node["latency_ms_median"] > 0, node
+    # Reliable, 2 Hz, 128x96 on a node that takes well under 0.5 s a frame: every pair comes back,
+    # at the camera's rate (within the arrival jitter of a busy machine), none counted lost.
+    assert node["received"] == node["sent"] == 4, node
+    assert node["rate_hz"] / 3 <= node["frames_per_s"] <= node["rate_hz"] * 3, node
+    assert 0 < node["latency_ms_median"] < 10_000, node
     assert node["node"]["device"] == "cpu" and node["node"]["variant"] == "k4_single"
+    assert all(node["node"]["received"][side] >= node["sent"] for side in ("left", "right")), node
+    assert node["node"]["missing"] == {"left": 0, "right": 0}, node
     finetune = steps["finetune"]
-    assert finetune["steps"] == 2 and finetune["steps_per_s"] > 0 and finetune["batch"] == 2
+    assert finetune["steps"] == 2 and finetune["batch"] == 2, finetune
+    # the rates are the log's steps over the log's training time, which the wall time contains
+    assert 0 < finetune["train_minutes"] * 60 <= finetune["wall_s"], finetune
+    assert finetune["steps_per_s"] == pytest.approx(2 / (finetune["train_minutes"] * 60)), finetune
+    ddp = steps["ddp"]  # torchrun with one process: the trainer's process group (gloo without CUDA)
+    assert ddp["backend"] == "gloo" and ddp["steps"] == 2 and ddp["ranks_checksummed"] == 1, ddp
     assert not list(tmp_path.glob("*.partial"))

@@ -3,10 +3,12 @@ batches of pairs of different sizes, torch.compile and channels-last against eag
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import pathlib
 import shutil
+import signal
 import subprocess
 import sys
 
@@ -84,6 +86,52 @@ def test_two_process_ddp_with_gloo_ends_with_identical_weights(tmp_path):
     checksums = (out / "rank_checksums.txt").read_text().splitlines()
     assert len(checksums) == 2 and checksums[0] == checksums[1], checksums
     assert load_checkpoint(out / "model.pt").metadata["iterations"] == 4
+
+
+def _kill_left_over(process: subprocess.Popen, pid_files: list[pathlib.Path]) -> None:
+    """Ends torchrun and its ranks, whatever state they are in: torchrun forwards SIGTERM to its ranks,
+    and a rank it left behind (its own session) is killed by the pid it wrote."""
+    if process.poll() is None:
+        process.terminate()
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    for pid_file in pid_files:
+        with contextlib.suppress(FileNotFoundError, ValueError, ProcessLookupError):
+            os.kill(int(pid_file.read_text()), signal.SIGKILL)
+
+
+def test_ddp_ranks_stop_together_when_one_rank_runs_out_of_time_first(tmp_path):
+    """Rank 1's --time-limit (a few microseconds) runs out after its first step; rank 0 has none.
+    Both must stop at that step, with one checkpoint, instead of meeting in different collectives."""
+    out = tmp_path / "ddp"
+    launcher = tmp_path / "one_rank_out_of_time.py"
+    launcher.write_text(
+        "import os, pathlib, sys\n"
+        "from stereonet_ros.training import train\n"
+        f"pathlib.Path({str(tmp_path)!r}, 'rank' + os.environ['RANK'] + '.pid').write_text(str(os.getpid()))\n"
+        "limit = '0.000001' if os.environ['RANK'] == '1' else '0'\n"
+        f"sys.exit(train.main(['--out', {str(out)!r}, '--steps', '1000', '--time-limit', limit,\n"
+        "    '--synthetic-size', '32x64', '--synthetic-max-disparity', '20', '--checkpoint-every', '1000',\n"
+        f"    '--validate-every', '1000', '--report-rank-checksums', *{TINY!r}]))\n")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MASTER_ADDR": "127.0.0.1", "PYTHONPATH": str(REPO)}
+    log = tmp_path / "torchrun.log"
+    with open(log, "w") as output:  # a file, not a pipe: a left-over rank cannot block the reading
+        process = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                                    "--nproc_per_node", "2", str(launcher)], cwd=REPO, env=env, stdout=output,
+                                   stderr=subprocess.STDOUT)
+        try:
+            returncode = process.wait(timeout=120)  # mismatched collectives hang: this ends the test
+        finally:
+            _kill_left_over(process, [tmp_path / f"rank{rank}.pid" for rank in (0, 1)])
+    assert returncode == 0, log.read_text()[-4000:]
+    state = torch.load(out / "train_state.pt", map_location="cpu", weights_only=True)
+    assert state["step"] == 1 and load_checkpoint(out / "model.pt").metadata["iterations"] == 1
+    checksums = (out / "rank_checksums.txt").read_text().splitlines()
+    assert len(checksums) == 2 and checksums[0] == checksums[1], checksums  # the same step's weights
+    assert [int(row["step"]) for row in log_rows(out)] == [1]
 
 
 def test_finetune_starts_from_a_checkpoint(tmp_path):
