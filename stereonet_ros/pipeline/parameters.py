@@ -42,20 +42,34 @@ class ParameterSpec:
             return "auto, cpu, cuda or cuda:N"
         return ""
 
+    @property
+    def expected_form(self) -> str:
+        """What a valid value looks like, for messages: "an integer in [3, 4]", "one of: ..."."""
+        kind = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}[type(self.default)]
+        if self.choices or self.name == "device":
+            return self.constraints
+        low_high = self.integer_range or self.float_range
+        return f"{kind} in [{low_high[0]}, {low_high[1]}]" if low_high else kind
+
+    def coerce(self, value: Any) -> Any:
+        """An integer where a decimal is declared, as a float (YAML and `-p` write `1` for 1.0:
+        rclpy would refuse it as the wrong type); every other value as it is."""
+        if type(self.default) is float and isinstance(value, int) and not isinstance(value, bool):
+            return float(value)
+        return value
+
     def validate(self, value: Any) -> Any:
-        """The value, type-checked like ROS does (ints accepted for floats), or ValueError."""
-        expected = type(self.default)
-        if expected is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if type(value) is not expected:
-            raise ValueError(f"parameter '{self.name}' = {value!r} has type {type(value).__name__}, "
-                             f"expected {expected.__name__}")
+        """The value, type-checked like ROS does (ints accepted for floats), or ValueError naming
+        the parameter, the value and the expected form."""
+        value = self.coerce(value)
+        if type(value) is not type(self.default):
+            raise ValueError(f"parameter '{self.name}' = {value!r} is invalid: expected {self.expected_form}")
         bad = ((self.choices and value not in self.choices)
                or (self.integer_range and not self.integer_range[0] <= value <= self.integer_range[1])
                or (self.float_range and not self.float_range[0] <= value <= self.float_range[1])
                or (self.name == "device" and not _is_device(value)))
         if bad:
-            raise ValueError(f"parameter '{self.name}' = {value!r} is invalid: {self.constraints}")
+            raise ValueError(f"parameter '{self.name}' = {value!r} is invalid: expected {self.expected_form}")
         return value
 
 

@@ -7,10 +7,11 @@ predictor, how to warm one up, how to set its own parameters. No rclpy here: the
 its logger in.
 
 Threads: parameter changes come on the caller's thread, poll() on the executor thread, offer()
-on the inference thread; the switch to handed-back weights runs on a thread of its own, holding
-the node's model-switch lock, so one switch (the model's or adaptation's) runs at a time. A stop
-bumps a generation under a lock the switch's last steps share: a switch in flight lands before
-the stop or not at all.
+on the inference thread; the switch to handed-back weights is decided on the executor thread and
+runs on a thread of its own, which holds the node's model-switch lock from its start to its end,
+so one switch (the model's or adaptation's) runs at a time. A stop bumps a generation under a
+lock the switch's last steps share: a switch in flight lands before the stop or not at all. The
+node's parameters are set through set_own_parameters, which sets them on the executor thread.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from stereonet_ros.training.adapt import TEACHER_DESCRIPTION
 from stereonet_ros.training.online import AdaptationSupervisor, HandedBack, WorkerSettings
 
 ADAPT_OFFER_PERIOD_S = 0.5  # at most two frames a second are considered for the adaptation's reservoir
+THREAD_JOIN_S = 120.0  # at shutdown, a switch in flight may be compiling: wait for it, within reason
 
 
 def adapted_predictor(params: dict[str, Any], *, node_name: str, logger) -> tuple[StereoPredictor | None, str]:
@@ -61,17 +63,21 @@ class NodeAdaptation:
 
     params: the node's parameter dict (read, shared); served(): the predictor serving now;
     serve(predictor, source=...): swap it in between frames; warm_up(predictor): run it once at
-    the camera's size; set_own_parameters(values): the node's own values, unchecked;
-    switch_lock: the node's model-switch lock; health: the node's HealthMonitor;
-    report_error(kind, message): counted and throttled."""
+    the camera's size; set_own_parameters(values): the node's own values, unchecked (set on the
+    executor thread; a newer user value wins); switch_lock: the node's model-switch lock, held by
+    the thread that switches; model_switch_busy(): a model switch is accepted and not done;
+    health: the node's HealthMonitor; report_error(kind, message): counted and throttled."""
 
     def __init__(self, *, params: dict[str, Any], node_name: str, logger, health,
                  report_error: Callable[[str, str], None], served: Callable[[], StereoPredictor],
                  serve: Callable[..., None], warm_up: Callable[[StereoPredictor], None],
-                 set_own_parameters: Callable[[dict[str, Any]], None], switch_lock: threading.Lock) -> None:
+                 set_own_parameters: Callable[[dict[str, Any]], None], switch_lock: threading.Lock,
+                 model_switch_busy: Callable[[], bool]) -> None:
         self._params, self._node_name, self._logger, self._health = params, node_name, logger, health
         self._report_error, self._served, self._serve, self._warm_up = report_error, served, serve, warm_up
         self._set_own_parameters, self._switch_lock = set_own_parameters, switch_lock
+        self._model_switch_busy = model_switch_busy
+        self._threads: list[threading.Thread] = []  # switches and stops in flight, joined by close()
         self.supervisor: AdaptationSupervisor | None = None
         self.output = adapt_output_path(params, node_name)
         self.error = ""  # why adaptation is off against the parameter's wish, for the status
@@ -142,8 +148,7 @@ class NodeAdaptation:
             self.supervisor = None
         if change and self._params["adapt"] and self.supervisor is None:
             # stopped by another change, or failed to start: the parameter says so too
-            threading.Thread(target=self._set_own_parameters, args=({"adapt": False},), daemon=True,
-                             name="stereonet_adapt_off").start()
+            self._set_own_parameters({"adapt": False})
 
     # ---- the worker ---------------------------------------------------------------------------
     def _start(self) -> None:
@@ -185,14 +190,24 @@ class NodeAdaptation:
         self._drop_pending()
         self._health.clear("adaptation")
         if supervisor is not None:
-            threading.Thread(target=supervisor.stop, daemon=True, name="stereonet_adapt_stop").start()
+            self._run(supervisor.stop, "stereonet_adapt_stop")
             self._logger.info(f"adaptation off ({why}); serving {self._served().metadata.get('path')}")
 
     def close(self) -> None:
-        """The node stops: the worker ends (waited for) and its hand-off files go."""
+        """The node stops: the worker ends (waited for) and its hand-off files go; a switch or a
+        stop in flight is waited for."""
         supervisor = self._detach()
         if supervisor is not None:
             supervisor.stop()
+        for thread in self._threads:
+            thread.join(timeout=THREAD_JOIN_S)
+
+    def _run(self, target: Callable[..., None], name: str, *args: Any) -> None:
+        """``target`` on a thread of its own, remembered for close() (the ended ones forgotten)."""
+        self._threads = [thread for thread in self._threads if thread.is_alive()]
+        thread = threading.Thread(target=target, args=args, daemon=True, name=name)
+        self._threads.append(thread)
+        thread.start()
 
     def _detach(self) -> AdaptationSupervisor | None:
         """Take the supervisor away; a switch in flight lands before this or not at all."""
@@ -242,13 +257,12 @@ class NodeAdaptation:
             self._pending = handed[-1]
         ended = supervisor.finished is not None and not supervisor.running
         due = ended or time.monotonic() - self._switched_at >= self._params["adapt_switch_period"]
-        if self._pending is not None and due and self._switch_lock.acquire(blocking=False):
+        if self._pending is not None and due and not self.switching and not self._model_switch_busy():
             pending, self._pending = self._pending, None
-            self.switching = True
+            self.switching = True  # before the thread starts: a model change is refused from here on
             self._logger.info(f"switching to adapted weights from step {pending.report['steps']} (building the "
                               "predictor while the current one serves)")
-            threading.Thread(target=self._switch, args=(pending, self._generation), daemon=True,
-                             name="stereonet_adapt_switch").start()
+            self._run(self._switch, "stereonet_adapt_switch", pending, self._generation)
         elif ended and self._pending is None and not self.switching:
             self._end(supervisor)
 
@@ -263,10 +277,9 @@ class NodeAdaptation:
                        "start_teacher_epe_px": status.get("start_teacher_epe_px"),
                        "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         self._detach()
-        threading.Thread(target=supervisor.stop, daemon=True, name="stereonet_adapt_stop").start()
+        self._run(supervisor.stop, "stereonet_adapt_stop")
         self._logger.info(f"adaptation finished ({state}: {why}); serving {self._served().metadata.get('path')}")
-        threading.Thread(target=self._set_own_parameters, args=({"adapt": False},), daemon=True,
-                         name="stereonet_adapt_off").start()
+        self._set_own_parameters({"adapt": False})
 
     def _drop_pending(self) -> None:
         if self._pending is not None:
@@ -277,7 +290,11 @@ class NodeAdaptation:
     def _switch(self, handed: HandedBack, generation: int) -> None:
         """Build a predictor with the worker's weights (compiled for the camera's size) while the
         old one serves, write them to adapt_output (atomically), then swap them in between frames.
-        Holds the model-switch lock (acquired by poll())."""
+        Holds the model-switch lock from start to end (poll() decided on the switch)."""
+        with self._switch_lock:
+            self._build_and_serve(handed, generation)
+
+    def _build_and_serve(self, handed: HandedBack, generation: int) -> None:
         try:
             p, config = self._params, self._served().config
             model = load_checkpoint(handed.path, expected={"k": config.k, "refinement_levels": config.refinement_levels}
@@ -299,7 +316,6 @@ class NodeAdaptation:
         finally:
             handed.path.unlink(missing_ok=True)
             self.switching = False
-            self._switch_lock.release()
 
     def _note_switch(self, report: dict[str, Any], metadata: dict[str, Any]) -> None:
         self._switched_at, self._switches = time.monotonic(), self._switches + 1

@@ -16,6 +16,7 @@ import argparse
 import array
 import contextlib
 import json
+import math
 import os
 import statistics
 import sys
@@ -30,11 +31,12 @@ import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
-from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import InvalidParameterValueException, ParameterException, ParameterNotDeclaredException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.logging import get_logger
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.parameter_service import ParameterService
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField, RegionOfInterest
@@ -73,6 +75,7 @@ INFO_WAIT_S = 0.1
 DIAGNOSTICS_PERIOD_S = 1.0  # diagnostic_updater's default rate
 QOS_REFRESH_S = 0.5  # qos_reliability auto: how often the input topics' publishers are looked at
 ADAPT_POLL_S = 0.5  # how often the adaptation worker's news are read
+SWITCH_JOIN_S = 120.0  # a switch in flight at shutdown may be compiling: wait for it, within reason
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -156,24 +159,29 @@ class StereoNetNode(Node):
     pub_points = property(attrgetter("outputs.points"))
 
     def __init__(self, *, node_name: str = "stereonet_node", **kwargs: Any) -> None:
-        super().__init__(node_name, **kwargs)
+        services = kwargs.pop("start_parameter_services", True)
+        super().__init__(node_name, start_parameter_services=False, **kwargs)
+        if services:
+            self._parameter_service = _GroupingParameterService(self)
         try:
             self.params = _declare_parameters(self)
         except (InvalidParameterValueException, ValueError) as error:
             raise StartupError(str(error)) from error
+        self._own = _OwnParameters(self)
         self.threads = _InferenceThreads(self.params, logger=self.get_logger())
         self.predictor, self.weights_source, self.adapt_output_refused = _startup_predictor(
             self.params, node_name=self.get_fully_qualified_name(), logger=self.get_logger())
         self.pipeline = StereoPipeline(self.predictor)
+        # One switch (the model's or adaptation's) builds and swaps at a time: each switch thread
+        # holds this while it runs; whether one is in flight is read from the threads themselves.
         self._switching = threading.Lock()
-        self._own_change = threading.local()  # .active: this thread sets values the node decided itself
+        self._switch_thread: threading.Thread | None = None
         self._last_input = None  # (shape, dtype, colour order) of the last frame: a new model compiles for it
         self.get_logger().info(self.predictor.describe())
         self.speed = SpeedNote.of(self.predictor)
         self.get_logger().info(self.speed.start_message())
         self._create_pairing()
         self._mailbox = _Mailbox()
-        self._last_error: dict[str, float] = {}
         self.stats = _Stats()
         self.health = HealthMonitor(window_s=self.params["status_period"])
         self._create_interfaces()
@@ -181,9 +189,11 @@ class StereoNetNode(Node):
         self.online = NodeAdaptation(
             params=self.params, node_name=self.get_fully_qualified_name(), logger=self.get_logger(),
             health=self.health, report_error=self._error, served=lambda: self.predictor, serve=self._serve,
-            warm_up=self._warm_up, set_own_parameters=self._set_own_parameters, switch_lock=self._switching)
+            warm_up=self._warm_up, set_own_parameters=self._set_own_parameters, switch_lock=self._switching,
+            model_switch_busy=self._model_switch_busy)
         if self.params["adapt"]:
             self.online.begin()
+        self.add_pre_set_parameters_callback(_decimals_as_floats)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
         self._worker = threading.Thread(target=self._work, name="stereonet_inference", daemon=True)
@@ -255,7 +265,7 @@ class StereoNetNode(Node):
     def _on_set_parameters(self, parameters):
         """Checks synchronously what is cheap to check and refuses with the reason; a model change
         that passes is built off the callback while the old model keeps serving (_switch_model)."""
-        if getattr(self._own_change, "active", False):  # values the node sets itself (a revert, adapt off)
+        if self._own.active():  # values the node sets itself (a revert, adapt off)
             return SetParametersResult(successful=True)
         try:
             changed = _validated_changes(parameters)
@@ -266,38 +276,47 @@ class StereoNetNode(Node):
         try:
             check_consistency(candidate)
             if model_change:
-                if self._switching.locked():
+                if self._model_switch_busy() or self.online.switching:
                     what = "a switch to adapted weights" if self.online.switching else "a model switch"
                     raise ValueError(f"{what} is still in progress; set the parameters again when it is done")
                 check_model_parameters(candidate)
         except (ValueError, CheckpointError) as error:
-            return SetParametersResult(successful=False, reason=str(error))
-        refused = self.online.accept_change(changed, candidate, model_switch_busy=self._switching.locked()
-                                            or self._pending_switch is not None)
+            return SetParametersResult(successful=False, reason=_with_advice(str(error), changed))
+        refused = self.online.accept_change(changed, candidate, model_switch_busy=self._model_switch_busy())
         if refused:
             return SetParametersResult(successful=False, reason=refused)
         previous = {name: self.params[name] for name in changed}
         self.params.update(changed)
+        self._own.user_set(changed)
         if model_change:
-            self._switching.acquire()
             # Started once rclpy has stored the new values (post-set callback): a switch that fails
             # at once must not revert them before they are stored, or the store would undo the revert.
             self._pending_switch = (previous, dict(candidate))
         return SetParametersResult(successful=True)
 
+    def _model_switch_busy(self) -> bool:
+        """A model switch is accepted and not done yet (adaptation's switch says so itself)."""
+        thread = self._switch_thread
+        return self._pending_switch is not None or (thread is not None and thread.is_alive())
+
     def _after_set_parameters(self, parameters) -> None:
-        if getattr(self._own_change, "active", False):  # the node's own values: nothing was left pending by them
+        if self._own.active():  # the node's own values: nothing was left pending by them
             return
         self.online.apply_change()
-        pending, self._pending_switch = self._pending_switch, None
-        if pending is not None:
-            threading.Thread(target=self._switch_model, args=pending, daemon=True,
-                             name="stereonet_model_switch").start()
+        if self._pending_switch is not None:
+            self._switch_thread = threading.Thread(target=self._switch_model, args=self._pending_switch, daemon=True,
+                                                   name="stereonet_model_switch")
+            self._switch_thread.start()  # alive from here on: _model_switch_busy() stays true
+            self._pending_switch = None
 
     def _switch_model(self, previous: dict[str, Any], candidate: dict[str, Any]) -> None:
         """Build the new predictor (and compile it for the camera's last size) while the old one
         serves; swap it in between two frames. If building fails, the old model stays and the
-        parameters go back to their old values."""
+        parameters go back to their old values. Holds the switch lock for the whole switch."""
+        with self._switching:
+            self._build_and_serve(previous, candidate)
+
+    def _build_and_serve(self, previous: dict[str, Any], candidate: dict[str, Any]) -> None:
         try:
             keep_adapted = (self.weights_source in ("adapt_output", "adapted online") and not candidate["weights"]
                             and not {"k", "refinement_levels", "weights"} & set(previous))
@@ -313,8 +332,6 @@ class StereoNetNode(Node):
                         f"{candidate['refinement_levels']}, weights={candidate['weights']!r} failed, keeping "
                         f"{self.predictor.config.variant_name}: {type(error).__name__}: {error}")
             self._set_own_parameters(previous)
-        finally:
-            self._switching.release()
 
     def _warm_up(self, predictor: StereoPredictor) -> None:
         """Run (and so compile) a new predictor once at the camera's last size, before it serves."""
@@ -329,13 +346,9 @@ class StereoNetNode(Node):
         self.weights_source = source
 
     def _set_own_parameters(self, values: dict[str, Any]) -> None:
-        """Set parameters to values the node chose (not checked again, no switch started)."""
-        self.params.update(values)
-        self._own_change.active = True
-        try:
-            self.set_parameters([Parameter(name, value=value) for name, value in values.items()])
-        finally:
-            self._own_change.active = False
+        """Set parameters to values the node chose (a revert, adapt off): on the executor thread,
+        not checked again, no switch started; a value the user set since this call wins."""
+        self._own.set(values)
 
     # ---- executor thread: pairing only ---------------------------------------------------------
     def _image_callback(self, side: str):
@@ -493,13 +506,9 @@ class StereoNetNode(Node):
     def _error(self, kind: str, message: str, *, frame_failed: bool = False) -> None:
         """Count every error; log each kind at most once per ERROR_THROTTLE_S. frame_failed: the
         error cost its pair (the diagnostics count it)."""
-        self.stats.errors[kind] = self.stats.errors.get(kind, 0) + 1
-        self.stats.last_errors[kind] = message
         if frame_failed:
             self.health.failed(kind, message)
-        now = time.monotonic()
-        if now - self._last_error.get(kind, -1e9) >= ERROR_THROTTLE_S:
-            self._last_error[kind] = now
+        if self.stats.count_error(kind, message, throttle_s=ERROR_THROTTLE_S):
             self.get_logger().error(message)
 
     def status(self) -> dict[str, Any]:
@@ -537,13 +546,20 @@ class StereoNetNode(Node):
             self.get_logger().info(_status_line(status), throttle_duration_sec=max(self.params["status_period"], 1.0))
 
     def stop(self) -> None:
+        """Before destroy_node(): the inference thread, a model switch in flight and the adaptation
+        (its worker and its switch) end, waited for."""
         self._mailbox.close()
         self._worker.join(timeout=10.0)
+        if self._switch_thread is not None:
+            self._switch_thread.join(timeout=SWITCH_JOIN_S)
         self.online.close()
 
 
 def _declare_parameters(node: Node) -> dict[str, Any]:
-    """Declare every parameter of the one table (pipeline/parameters.py) on ``node``; their values, checked."""
+    """Declare every parameter of the one table (pipeline/parameters.py) on ``node``; their values,
+    checked. A start value (YAML, -p) written as an integer for a decimal is that number; any other
+    type or range error is a ValueError naming the parameter, the value and the expected form."""
+    given = _start_values(node)
     values = {}
     for spec in PARAMETERS:
         descriptor = ParameterDescriptor(description=spec.description, additional_constraints=spec.constraints,
@@ -555,9 +571,117 @@ def _declare_parameters(node: Node) -> dict[str, Any]:
             descriptor.floating_point_range = [FloatingPointRange(from_value=spec.float_range[0],
                                                                   to_value=spec.float_range[1], step=0.0)]
         # ROS enforces types and ranges on declaration; validate() adds choices and devices.
-        values[spec.name] = spec.validate(node.declare_parameter(spec.name, spec.default, descriptor).value)
+        try:
+            value = node.declare_parameter(spec.name, spec.default, descriptor).value
+        except ParameterException:  # rclpy's type or range refusal: said in the table's own terms
+            raise ValueError(f"parameter '{spec.name}' = {given.get(spec.name)!r} is invalid: expected "
+                             f"{spec.expected_form}") from None
+        values[spec.name] = spec.validate(value)
     check_consistency(values)
     return values
+
+
+def _start_values(node: Node) -> dict[str, Any]:
+    """The values given at start (parameter files, -p, parameter_overrides) by name, with an
+    integer given for a decimal parameter turned into that float where declare_parameter reads it.
+
+    rclpy keeps them in Node._parameter_overrides and has no public way to read or adjust them
+    before declaring; declaring a DOUBLE with an INTEGER start value raises
+    InvalidParameterTypeException, and `input_scale: 1` is how people write YAML."""
+    overrides = node._parameter_overrides
+    for spec in PARAMETERS:
+        given = overrides.get(spec.name)
+        if given is not None and type(spec.coerce(given.value)) is not type(given.value):
+            overrides[spec.name] = Parameter(spec.name, value=spec.coerce(given.value))
+    return {name: parameter.value for name, parameter in overrides.items()}
+
+
+def _decimals_as_floats(parameters: list[Parameter]) -> list[Parameter]:
+    """The pre-set callback: `ros2 param set /node input_scale 1` sends an INTEGER, which
+    rclpy would refuse for a DOUBLE parameter before any callback sees it; set that number."""
+    return [Parameter(p.name, value=SPECS[p.name].coerce(p.value)) if p.name in SPECS
+            and p.type_ == Parameter.Type.INTEGER else p for p in parameters]
+
+
+VARIANT_PARAMETERS = ("k", "refinement_levels", "weights")
+
+
+def _with_advice(reason: str, changed: dict[str, Any]) -> str:
+    """A refused model change that set part of a variant (k, refinement_levels, weights) says how
+    to set it whole: ros2 param set and rqt send one parameter a request."""
+    if not set(VARIANT_PARAMETERS) & set(changed) or set(VARIANT_PARAMETERS) <= set(changed):
+        return reason
+    return (f"{reason}. To change a variant and its weights, set {', '.join(VARIANT_PARAMETERS)} in one request: "
+            "`ros2 param load <node> <file.yaml>` with all three (this node applies the model parameters of "
+            "one request together), or the node's set_parameters_atomically service")
+
+
+class _GroupingParameterService(ParameterService):
+    """rclpy's parameter services, except that the model parameters of one set_parameters request
+    are set together (one check, one switch), the others one at a time as rclpy does.
+
+    `ros2 param load` sends a file's values in one set_parameters request, which rclpy applies one
+    parameter at a time: k, refinement_levels and weights would each meet the other two's old
+    values and be refused. Each parameter's result is the one of what it was set with."""
+
+    def _set_parameters_callback(self, request, response):
+        node = self._get_node()
+        parameters = [Parameter.from_parameter_msg(message) for message in request.parameters]
+        model = [parameter for parameter in parameters if parameter.name in MODEL_PARAMETERS]
+        together = _set_atomically(node, model) if len(model) > 1 else None
+        for parameter in parameters:
+            grouped = together is not None and parameter.name in MODEL_PARAMETERS
+            response.results.append(together if grouped else _set_atomically(node, [parameter]))
+        return response
+
+
+def _set_atomically(node: Node, parameters: list[Parameter]) -> SetParametersResult:
+    try:
+        return node.set_parameters_atomically(parameters)
+    except ParameterNotDeclaredException as error:  # as rclpy's own service answers
+        return SetParametersResult(successful=False, reason=str(error))
+
+
+class _OwnParameters:
+    """Parameter values the node decides itself (a failed switch's revert, adaptation off), set on
+    the executor thread (a guard condition wakes it) whichever thread decided them; a value the
+    user set after the decision wins over it (counted per name)."""
+
+    def __init__(self, node: Node) -> None:
+        self._node = node
+        self._lock = threading.Lock()
+        self._user_sets: dict[str, int] = {}  # name -> times the user set it
+        self._pending: list[tuple[dict[str, Any], dict[str, int]]] = []
+        self._local = threading.local()  # .active: this thread is setting the node's own values
+        self._guard = node.create_guard_condition(self._apply)
+
+    def active(self) -> bool:
+        return getattr(self._local, "active", False)
+
+    def user_set(self, changed: dict[str, Any]) -> None:
+        with self._lock:
+            for name in changed:
+                self._user_sets[name] = self._user_sets.get(name, 0) + 1
+
+    def set(self, values: dict[str, Any]) -> None:
+        """Any thread: ``values`` are set on the executor thread soon."""
+        with self._lock:
+            self._pending.append((dict(values), {name: self._user_sets.get(name, 0) for name in values}))
+        self._guard.trigger()
+
+    def _apply(self) -> None:
+        with self._lock:
+            pending, self._pending = self._pending, []
+            values = {name: value for batch, seen in pending for name, value in batch.items()
+                      if self._user_sets.get(name, 0) == seen[name]}
+        if not values:
+            return
+        self._node.params.update(values)
+        self._local.active = True
+        try:
+            self._node.set_parameters([Parameter(name, value=value) for name, value in values.items()])
+        finally:
+            self._local.active = False
 
 
 def _startup_predictor(p: dict[str, Any], *, node_name: str, logger) -> tuple[StereoPredictor, str, str]:
@@ -748,9 +872,22 @@ class _Stats:
         self.input_warning = ""  # the input does not look rectified (said once), or empty
         self.errors: dict[str, int] = {}
         self.last_errors: dict[str, str] = {}  # kind -> the latest message, for the status
+        self._logged_at: dict[str, float] = {}  # kind -> when it was last logged (throttle)
         self.received = {"left": 0, "right": 0}
         self.timings = {name: deque(maxlen=window) for name in TIMINGS}
         self.done_at: deque = deque(maxlen=window)
+
+    def count_error(self, kind: str, message: str, *, throttle_s: float) -> bool:
+        """Count an error of ``kind`` (any thread); True when it is to be logged: the first of its
+        kind in ``throttle_s`` seconds."""
+        now = time.monotonic()
+        with self.lock:
+            self.errors[kind] = self.errors.get(kind, 0) + 1
+            self.last_errors[kind] = message
+            if now - self._logged_at.get(kind, -math.inf) < throttle_s:
+                return False
+            self._logged_at[kind] = now
+            return True
 
     def record(self, **seconds: float) -> None:
         """One published frame's timings, in seconds, named as in TIMINGS."""

@@ -549,7 +549,8 @@ def test_entry_point_with_params_file_across_processes(tmp_path, context):
     weights = write_constant_checkpoint(tmp_path / "k3_l2.pt", levels=2)
     params = tmp_path / "params.yaml"
     params.write_text(f"/**:\n  ros__parameters:\n    k: 3\n    refinement_levels: 2\n    max_disparity: {CONSTANT_D}\n"
-                      f"    weights: {weights}\n    device: cpu\n    qos_reliability: reliable\n    compile: false\n")
+                      f"    weights: {weights}\n    device: cpu\n    qos_reliability: reliable\n    compile: false\n"
+                      "    input_scale: 1\n    adapt_minutes: 2\n")  # integers for decimals, as people write them
     with ended(run_node(["--ros-args", "--params-file", str(params), "-r", "__ns:=/cam"])) as process:
         peer = Node("cross_process_peer", context=context)
         try:
@@ -584,7 +585,8 @@ def test_entry_point_with_params_file_across_processes(tmp_path, context):
 
 
 @pytest.mark.parametrize("yaml_line,message", [
-    ("k: 5", "Parameter k out of range"),
+    ("k: 5", "parameter 'k' = 5 is invalid: expected an integer in [3, 4]"),
+    ("k: three", "parameter 'k' = 'three' is invalid: expected an integer"),
     ("precision: fp64", "precision"),
     ("device: gpu", "device"),
     ("refinement_levels: 4", "refinement_levels=4 exceeds k=3"),
@@ -594,8 +596,8 @@ def test_invalid_yaml_value_fails_start_up(tmp_path, yaml_line, message):
     params.write_text(f"/**:\n  ros__parameters:\n    {yaml_line}\n")
     with ended(run_node(["--ros-args", "--params-file", str(params)])) as process:
         output, _ = process.communicate(timeout=60)
-    assert process.returncode != 0
-    assert "start-up failed" in output and message in output, output
+    assert process.returncode == 2, output
+    assert "start-up failed" in output and message in output and "Traceback" not in output, output
 
 
 def test_mismatched_weights_fail_start_up_naming_both(tmp_path, checkpoint):

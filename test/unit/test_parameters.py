@@ -37,10 +37,11 @@ def test_node_section_and_wildcard_are_read(tmp_path):
 
 
 @pytest.mark.parametrize("body,message", [
-    ("k: 5", "'k' = 5 is invalid: integer in \\[3, 4\\]"),
+    ("k: 5", "'k' = 5 is invalid: expected an integer in \\[3, 4\\]"),
+    ("input_scale: 2", "'input_scale' = 2.0 is invalid: expected a number in \\[0.25, 1.0\\]"),
     ("precision: fp64", "one of: auto, fp32, fp16, bf16"),
     ("device: gpu", "auto, cpu, cuda or cuda:N"),
-    ("k: three", "expected int"),
+    ("k: three", "'k' = 'three' is invalid: expected an integer"),
     ("kay: 3", "unknown parameter 'kay'"),
     ("refinement_levels: 4", "exceeds k=3"),
 ])
