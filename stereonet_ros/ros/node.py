@@ -193,6 +193,7 @@ class StereoNetNode(Node):
             model_switch_busy=self._model_switch_busy)
         if self.params["adapt"]:
             self.online.begin()
+            self._own.apply_pending()  # a refusal at start: no executor spins the node yet
         self.add_pre_set_parameters_callback(_decimals_as_floats)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
@@ -653,7 +654,7 @@ class _OwnParameters:
         self._user_sets: dict[str, int] = {}  # name -> times the user set it
         self._pending: list[tuple[dict[str, Any], dict[str, int]]] = []
         self._local = threading.local()  # .active: this thread is setting the node's own values
-        self._guard = node.create_guard_condition(self._apply)
+        self._guard = node.create_guard_condition(self.apply_pending)
 
     def active(self) -> bool:
         return getattr(self._local, "active", False)
@@ -669,7 +670,8 @@ class _OwnParameters:
             self._pending.append((dict(values), {name: self._user_sets.get(name, 0) for name in values}))
         self._guard.trigger()
 
-    def _apply(self) -> None:
+    def apply_pending(self) -> None:
+        """The guard condition's callback, on the executor thread (or in the node's constructor)."""
         with self._lock:
             pending, self._pending = self._pending, []
             values = {name: value for batch, seen in pending for name, value in batch.items()
