@@ -4,10 +4,10 @@
                     [--gpus-per-bag 0|1] [--cpus-per-bag N] [--max-retries N] [--json PATH]
 
 INPUT: rosbag2 bags, or folders searched for them (a folder holding metadata.yaml, or .mcap/.db3
-files without one, is a bag; hidden folders are not searched). Each bag runs the replay's own
-code (bag/replay.py, the function, not a subprocess) with the same YAML, outputs and guarantees;
-its output is DIR/<its path relative to INPUT> (an INPUT that is itself a bag: DIR/<its name>),
-a complete rosbag2 folder or absent, never partial.
+files without one, is a bag, whatever its name, run.bag included; hidden folders are not
+searched). Each bag runs the replay's own code (bag/replay.py, the function, not a subprocess)
+with the same YAML, outputs and guarantees; its output is DIR/<its path relative to INPUT> (an
+INPUT that is itself a bag: DIR/<its name>), a complete rosbag2 folder or absent, never partial.
 
 Resumable: beside each finished output, OUTPUT.fleet.json records the input's files (sizes and
 modification times) and the parameters; a later run skips the bags whose record matches and
@@ -16,7 +16,9 @@ redoes the others (a changed input, a changed YAML, an output without its record
 Faults: a worker process that dies inside a bag (killed, out of memory, its node lost) is retried
 by Ray (--max-retries, Ray's task retries); its staging folder is removed by the next attempt on
 that host. A damaged bag is replayed as stereonet_replay replays it (what precedes the damage, and
-a warning); a bag that cannot be replayed, or fails every retry, is reported and the others go on.
+a warning); a bag that cannot be replayed (unreadable, or without a stereo pair: no message on its
+stereo topics, or left and right never paired), or fails every retry, is failed with the replay's
+reason, has no output and no record (a later run tries it again), and the others go on.
 
 Ray: without --address a local Ray starts on this machine (all its cores, its GPUs; bound to
 127.0.0.1, no dashboard, no usage statistics) and stops at the end; with --address the command

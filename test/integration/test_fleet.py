@@ -16,6 +16,7 @@ import time
 
 import numpy as np
 import pytest
+from bag_helpers import right_camera_late, write_empty_recording
 from ray.cluster_utils import Cluster
 
 from stereonet_ros.bag import replay
@@ -88,10 +89,15 @@ def partials(folder):
 
 
 def make_fleet(root, pairs):
-    """Two robots whose recordings share a name, a sqlite3 bag, a recording cut short (damaged) and
-    a bag with nothing readable in it."""
+    """Two robots whose recordings share a name, a sqlite3 bag, a recording cut short (damaged), a
+    bag with nothing readable in it, a recording stopped as soon as it started (named run.bag-like,
+    as `ros2 bag record -o stopped.bag` names it) and one of two cameras that never pair."""
     write_bag(root / "robot1" / "2026-12-01" / "drive", pairs, CALIBRATION, frames=4)
     write_bag(root / "robot2" / "2026-12-01" / "drive", pairs, CALIBRATION, frames=5, storage="sqlite3")
+    write_empty_recording(root / "robot1" / "stopped.bag", pairs, CALIBRATION)
+    synced = root.parent / "synced"  # outside the fleet's folder: not one of its bags
+    write_bag(synced, pairs, CALIBRATION, frames=3)
+    right_camera_late(synced, root / "robot2" / "unsynced", 30_000_000)
     cut = root / "robot2" / "cut"
     write_bag(cut, pairs, CALIBRATION, frames=300)
     data = next(cut.glob("*.mcap"))
@@ -100,7 +106,8 @@ def make_fleet(root, pairs):
     junk.mkdir(parents=True)
     (junk / "metadata.yaml").write_text("rosbag2_bagfile_information: {version: 5\n")
     (junk / "junk_0.mcap").write_bytes(b"not an mcap file at all" * 100)
-    return ["robot1/2026-12-01/drive", "robot1/junk", "robot2/2026-12-01/drive", "robot2/cut"]
+    return ["robot1/2026-12-01/drive", "robot1/junk", "robot1/stopped.bag", "robot2/2026-12-01/drive", "robot2/cut",
+            "robot2/unsynced"]
 
 
 def test_two_node_fleet_equals_the_replay_survives_damage_and_resumes(tmp_path, pairs, params_file, cluster):
@@ -108,11 +115,13 @@ def test_two_node_fleet_equals_the_replay_survives_damage_and_resumes(tmp_path, 
     output, report = tmp_path / "out", tmp_path / "report.json"
     code, log = run_fleet(tmp_path / "fleet", "--output", output, "--params-file", params_file,
                           "--address", cluster.address, "--json", report)
-    assert code == 1, log  # the unreadable bag failed; the others went on
+    assert code == 1, log  # the unreadable bag and the two without a pair failed; the others went on
     bags = {bag["name"]: bag for bag in json.loads(report.read_text())["bags"]}
     assert sorted(bags) == names
-    assert [bags[name]["status"] for name in names] == ["done", "failed", "done", "damaged"], log
-    assert "junk" in log and "failed" in log and "total: 4 bags" in log
+    assert [bags[name]["status"] for name in names] == ["done", "failed", "failed", "done", "damaged", "failed"], log
+    assert "junk" in log and "failed" in log and "total: 6 bags" in log and "3 failed" in log
+    assert_no_pair_reasons(bags, output)
+    assert "nan" not in log.lower() and "nan" not in report.read_text().lower()
 
     # Each output equals stereonet_replay's for the same bag and YAML (the damaged one included).
     for name in ("robot1/2026-12-01/drive", "robot2/2026-12-01/drive", "robot2/cut"):
@@ -141,9 +150,24 @@ def test_two_node_fleet_equals_the_replay_survives_damage_and_resumes(tmp_path, 
     assert code == 1, log
     again = {bag["name"]: bag for bag in json.loads(report.read_text())["bags"]}
     assert {name: bag["resumed"] for name, bag in again.items()} == {
-        "robot1/2026-12-01/drive": False, "robot1/junk": False, "robot2/2026-12-01/drive": True, "robot2/cut": True}
+        "robot1/2026-12-01/drive": False, "robot1/junk": False, "robot1/stopped.bag": False,
+        "robot2/2026-12-01/drive": True, "robot2/cut": True, "robot2/unsynced": False}
     assert again["robot2/cut"]["status"] == "damaged" and again["robot1/2026-12-01/drive"]["status"] == "done"
     assert "2 already done" in log
+    assert_no_pair_reasons(again, output)
+
+
+def assert_no_pair_reasons(bags, output):
+    """The bags without a stereo pair are failed with the replay's reason (its exit-2 message:
+    the topics, their counts, the options), have no output and no record of being finished."""
+    stopped, unsynced = bags["robot1/stopped.bag"], bags["robot2/unsynced"]
+    assert stopped["status"] == unsynced["status"] == "failed" and stopped["frames"] == unsynced["frames"] == 0
+    assert stopped["message"].startswith("no stereo pair in ") and "hold no message" in stopped["message"]
+    assert "/stereo/left/image_rect (0 messages), /stereo/right/image_rect (0 messages)" in stopped["message"]
+    assert "never paired within the sync rule (exact stamps)" in unsynced["message"]
+    assert "/stereo/left/image_rect (3 messages)" in unsynced["message"] and "slop" in unsynced["message"]
+    for name in ("robot1/stopped.bag", "robot2/unsynced"):
+        assert not (output / name).exists() and not (output / (name + fleet.RECORD_SUFFIX)).exists()
 
 
 def test_a_worker_killed_inside_a_bag_is_retried_and_leaves_nothing_partial(tmp_path, pairs, params_file, cluster):
@@ -166,7 +190,8 @@ def test_a_worker_killed_inside_a_bag_is_retried_and_leaves_nothing_partial(tmp_
             time.sleep(0.02)
         log, _ = process.communicate(timeout=300)
     finally:
-        process.kill()
+        process.kill()  # a no-op once it has exited
+        process.wait()
     assert killed is not None, f"never saw the bag in progress: {log}"
     assert process.returncode == 0, log
     bag = json.loads(report.read_text())["bags"][0]

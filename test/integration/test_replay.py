@@ -47,10 +47,11 @@ def large_pair(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def unrefined(tmp_path_factory):
-    """(checkpoint, YAML) of the constant model without refinement: the cheapest frames, for
-    tests about the bag rather than the network."""
+    """(checkpoint, YAML) of the constant model without refinement, searching 8 candidates: the
+    cheapest frames, for tests about the bag rather than the network."""
     folder = tmp_path_factory.mktemp("unrefined")
-    (folder / "p.yaml").write_text("/**:\n  ros__parameters:\n    refinement_levels: 0\n")
+    (folder / "p.yaml").write_text(f"/**:\n  ros__parameters:\n    refinement_levels: 0\n"
+                                   f"    max_disparity: {CONSTANT_D}\n")
     return write_constant_checkpoint(folder / "const.pt", levels=0), folder / "p.yaml"
 
 
@@ -424,15 +425,16 @@ sys.exit(code)
 
 
 def test_memory_stays_flat_on_long_bags(tmp_path, large_pair, unrefined):
-    """The replay streams: the peak memory of a 35-frame bag is that of a 5-frame one. Frames of
-    320 x 240 weigh ~1 MB each in and out, so keeping the 30 extra frames would add ~30 MB, three
-    times the margin, in a few seconds of model time (no refinement). glibc's
-    malloc is told to map every large block on its own (MALLOC_MMAP_THRESHOLD_), so that freed
-    image buffers leave the process: the peak is then what was live, flat to ~1 MB between runs,
-    where its default heap growth varies by tens of MB."""
+    """The replay streams: the peak memory of a 50-frame bag is that of a 5-frame one, within 4 MiB.
+    A frame of 320 x 240 weighs 150 kB as input messages and ~1 MB with its outputs: keeping the
+    45 extra frames' input messages alone added 4.6 MiB when tried, their outputs tens of MB; and
+    the frames take seconds of model time (no refinement, 8 candidates). glibc's malloc is told
+    to map every large block on its own (MALLOC_MMAP_THRESHOLD_), so that freed image buffers
+    leave the process: the peak is then what was live, flat to ~1.5 MB between runs, where its
+    default heap growth varies by tens of MB."""
     weights, params = unrefined
     peaks = {}
-    for frames in (5, 35):
+    for frames in (5, 50):
         source = make_bag(tmp_path / f"in{frames}", large_pair, frames=frames)
         result = run_process([sys.executable, "-c", PEAK_MEMORY, str(source), str(tmp_path / f"out{frames}"),
                               "--weights", str(weights), "--params-file", str(params), "--device", "cpu",
@@ -441,7 +443,7 @@ def test_memory_stays_flat_on_long_bags(tmp_path, large_pair, unrefined):
         assert result.returncode == 0, result.stderr
         assert f"processed: {frames}" in result.stdout
         peaks[frames] = int(result.stdout.strip().splitlines()[-1]) / 1024
-    assert peaks[35] - peaks[5] < 10, f"peak memory grows with the bag: {peaks} MiB"
+    assert peaks[50] - peaks[5] < 4, f"peak memory grows with the bag: {peaks} MiB"
 
 
 @pytest.fixture(scope="module")

@@ -11,11 +11,13 @@ under Fast DDS defaults, the harsher case.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 
 import pytest
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -50,10 +52,17 @@ class Counter:
             return dict(self.counts)
 
 
-def start_play(command: list[str]) -> subprocess.Popen:
-    """The player with Fast DDS defaults (no profile from this environment)."""
+@contextlib.contextmanager
+def started_play(command: list[str]) -> Iterator[subprocess.Popen]:
+    """The player with Fast DDS defaults (no profile from this environment), for a ``with``
+    block; killed at its end if it is still running (a test that failed or timed out)."""
     env = {key: value for key, value in os.environ.items() if key != "FASTRTPS_DEFAULT_PROFILES_FILE"}
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    play = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        yield play
+    finally:
+        play.kill()  # a no-op once it has exited
+        play.communicate()  # reaped, its pipes closed
 
 
 @pytest.fixture
@@ -71,8 +80,9 @@ def test_a_subscriber_the_graph_shows_but_dds_never_matches_is_not_taken_for_a_r
     nothing said): it waits for a match, then names the topics and the QoS fix."""
     Counter(peer, RELIABLE)
     started = time.monotonic()
-    play = start_play([sys.executable, "-m", "stereonet_ros.ros.play", str(SAMPLE_BAG), "--wait-for-subscribers", "5"])
-    _, stderr = play.communicate(timeout=60)
+    with started_play([sys.executable, "-m", "stereonet_ros.ros.play", str(SAMPLE_BAG), "--wait-for-subscribers",
+                       "5"]) as play:
+        _, stderr = play.communicate(timeout=60)
     assert play.returncode == 0, stderr
     assert time.monotonic() - started >= 5.0, "the player did not wait for a matched reader"
     assert "no subscriber matched" in stderr and "QoS does not match" in stderr and "--reliable" in stderr, stderr
@@ -84,12 +94,12 @@ def test_the_demos_way_of_playing_delivers_every_message_to_a_reader_that_appear
     """The reader comes after the player's writers (as the node's input QoS follows the player's).
     Three runs, each with a new reader: every message of every topic arrives."""
     for run in range(3):
-        play = start_play(play_command(SAMPLE_BAG, "--rate", "4"))
-        # The player announces each publisher on stderr as it creates it; then the reader appears.
-        announced = [play.stderr.readline() for _ in TOPICS]
-        assert all("->" in line for line in announced), announced
-        counter = Counter(peer, RELIABLE)
-        _, stderr = play.communicate(timeout=60)
+        with started_play(play_command(SAMPLE_BAG, "--rate", "4")) as play:
+            # The player announces each publisher on stderr as it creates it; then the reader appears.
+            announced = [play.stderr.readline() for _ in TOPICS]
+            assert all("->" in line for line in announced), announced
+            counter = Counter(peer, RELIABLE)
+            _, stderr = play.communicate(timeout=60)
         assert play.returncode == 0 and f"published {PER_TOPIC * len(TOPICS)} messages" in stderr, stderr
         assert wait_until(lambda: all(n == PER_TOPIC for n in counter.snapshot().values()), timeout=10), (
             f"run {run}: {counter.snapshot()}")
