@@ -1,4 +1,4 @@
-"""Inputs that arrive: a camera driver in its own process publishes 30 pairs at 2 Hz to the node,
+"""Inputs that arrive: a camera driver in its own process publishes 20 pairs at 2 Hz to the node,
 started with the shipped YAML as a user starts it, and the node's own counters say what arrived.
 
 Counted, not assumed: with a reliable driver (Fast DDS defaults) every pair must arrive at camera
@@ -15,7 +15,7 @@ import pytest
 
 from stereonet_ros.tools.delivery_bench import deliver, running_node
 
-PAIRS, RATE = 30, 2.0
+PAIRS, RATE = 20, 2.0  # 10 s a run (docs/inputs.md measured 30): the same checks, a third less waiting
 
 
 @pytest.fixture(scope="module")
@@ -51,15 +51,20 @@ def test_a_best_effort_driver_with_defaults_that_loses_images_gets_the_warning(s
     assert result["input_qos"]["/left/image_rect"] == "best_effort (auto)", result["input_qos"]
     warnings = [message for level, message in result["diagnostics"] if level == 1 and "being lost" in message]
     for side, other in (("left", "right"), ("right", "left")):
-        received, missing = result["received"][side], result["missing"][side]
-        assert received + missing <= PAIRS, result  # the node never counts an image lost that was not sent
+        lost = PAIRS - result["received"][side]  # the loss at delivery: the driver sent PAIRS of each side
+        # The node never counts an image lost that was not: neither from sequence gaps nor as the
+        # other side's images left without a partner.
+        assert result["missing"][side] <= lost and result["unmatched"][other] <= lost, result
         # What the node can tell is lost: gaps in the publisher's sequence numbers after the first image
         # that arrives, and images of the other side left alone. Before the first one there is no
         # baseline (a new publisher's lost prefix looks like a later start), so that part cannot count.
-        visible = max(missing, result["unmatched"][other])
-        if visible > 0.1 * (visible + received):  # more than 10 % of a side lost: the node must say so
+        visible = max(result["missing"][side], result["unmatched"][other])
+        if visible > 0.1 * (visible + result["received"][side]):  # more than 10 % of a side lost: it is named
             assert any(f"{side}: " in message and "FASTRTPS_DEFAULT_PROFILES_FILE" in message
                        for message in warnings), result
+        if lost > 0.1 * PAIRS:
+            # More than 10 % lost at delivery is never silent: where this side's loss hid at the ends
+            # of its stream (or too few of its images came to show a gap), the other side's showed.
+            assert any("FASTRTPS_DEFAULT_PROFILES_FILE" in message for message in warnings), result
     print(f"best effort, Fast DDS defaults, 640x480: received {result['received']}, counted lost "
           f"{result['missing']}, warnings {len(warnings)}")
-
