@@ -6,8 +6,11 @@ repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$repo/scripts/setup_env.sh"
 source "$repo/scripts/ros_env.sh"
 cd "$repo"
-# --durations: every run says where its time goes (the suite is kept well under 20 minutes)
-pytest_cmd=("$venv/bin/python" -m pytest -q -p no:cacheprovider --durations=25 test "$@")
+# Arguments go to pytest; the first one, where it is a path (test/ros/test_node.py), picks what
+# runs instead of the whole suite.
+case "${1:-}" in ""|-*) set -- test "$@" ;; esac
+# --durations: every run says where its time goes (the suite is kept under 15 minutes)
+pytest_cmd=("$venv/bin/python" -m pytest -q -p no:cacheprovider --durations=25 "$@")
 if unshare -n true 2>/dev/null; then
   echo "[test] running in a private network namespace (loopback only)"
   exec unshare -n bash -c 'ip link set lo up && exec "$@"' bash "${pytest_cmd[@]}"
