@@ -46,7 +46,8 @@ from stereonet_ros.core.checkpoint import (
 from stereonet_ros.core.confidence import ConfidenceCalibration
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data import readers
-from stereonet_ros.training import calibration, evaluate, train
+from stereonet_ros.training import calibration, evaluate
+from stereonet_ros.training.train_options import INVOCATION_OPTIONS
 
 # What the node's confidence_threshold buys, measured per file; calibrated: P(error <= 2 px)
 CONFIDENCE_THRESHOLDS = (0.5, 0.7, 0.8, 0.9)
@@ -249,7 +250,7 @@ def _run_options(run: pathlib.Path) -> dict | None:
     if not state_path.is_file():
         return None
     saved = torch.load(state_path, map_location="cpu", weights_only=True).get("args") or {}
-    return {key: value for key, value in saved.items() if key not in train.INVOCATION_OPTIONS}
+    return {key: value for key, value in saved.items() if key not in INVOCATION_OPTIONS}
 
 
 def _without_resume(command: str | None) -> str:

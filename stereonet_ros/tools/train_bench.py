@@ -43,7 +43,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from stereonet_ros.data.datasets import SyntheticStereo
 from stereonet_ros.data.synthetic import SceneConfig
-from stereonet_ros.training import train
+from stereonet_ros.training.train_options import parse_settings
+from stereonet_ros.training.train_runtime import setup_runtime
+from stereonet_ros.training.trainer import Trainer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def trainer_for(option: StepOption, args, out: pathlib.Path) -> train.Trainer:
+def trainer_for(option: StepOption, args, out: pathlib.Path) -> Trainer:
     """The trainer as `stereonet_train` builds it for this option, on generated scenes at the crop
     size, batch norm frozen as in every fine-tune (--finetune, --init-from)."""
     argv = ["--out", str(out), "--k", str(args.k), "--synthetic-size", args.crop,
@@ -127,7 +129,7 @@ def trainer_for(option: StepOption, args, out: pathlib.Path) -> train.Trainer:
         argv.append("--no-both-views")
     if option.compile:
         argv.append("--compile")
-    return train.Trainer(train.parse_arguments(argv), train.setup_runtime())
+    return Trainer(parse_settings(argv), setup_runtime())
 
 
 def step_samples(args, batch: int) -> list[dict]:
@@ -137,7 +139,7 @@ def step_samples(args, batch: int) -> list[dict]:
     return [scenes[index] for index in range(batch)]
 
 
-def step_flops(trainer: train.Trainer, samples: list[dict]) -> int:
+def step_flops(trainer: Trainer, samples: list[dict]) -> int:
     counter = FlopCounterMode(display=False)
     with counter:
         trainer.train_step(samples)

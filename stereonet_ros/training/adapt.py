@@ -6,7 +6,7 @@ on the kept pixels, scale and photometric augmentation, random crops, frozen bat
 a batch of ``batch_size`` frames a step, each cropped on its own (the trainer's training_views),
 channels-last: on a CPU torch's fp32 3D convolution falls to its reference kernel at batch 1, so
 two crops a step cost about what one does; on a CPU in fp32 the refinement's weight gradients are
-band products (training/conv_backward.py: torch's take 3-5x the forward there). Optional terms
+band products (training/conv_backward.py: torch's are slow there). Optional terms
 where the teacher is silent (off by default unless measured to pay): a photometric term (the right
 view warped into the left) and a second teacher, a moving average of the network, used where its
 left and right views agree.
@@ -48,7 +48,14 @@ from stereonet_ros.data.datasets import MixedStereo
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
 from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teacher_labels
 from stereonet_ros.training.conv_backward import use_band_gradients
-from stereonet_ros.training.train import autocast_context, pad_batch, set_training_mode, training_views
+from stereonet_ros.training.steps import (
+    AUTOCAST_DTYPES,
+    autocast_context,
+    moving_average,
+    pad_batch,
+    set_training_mode,
+    training_views,
+)
 
 STATE_FORMAT = "stereonet_ros.adapt_state"
 # What an adapted checkpoint's metadata says taught it (the teacher's settings, data/teacher.py).
@@ -83,24 +90,19 @@ class AdaptationSettings:
     crop: tuple[int, int] = (128, 320)
     batch_size: int = 2
     channels_last: bool = True
-    lr: float = 3e-4  # measured: 1.31 px against 1.40 at 1e-4 (and 1e-3) after 10 min on one AVX2 core
+    lr: float = 3e-4  # each default's measurement: docs/adaptation.md, "Where the defaults come from"
     loss_scale: float = 0.5
     scale_range: tuple[float, float] = (0.8, 1.25)
     evaluate_every: int = 50
-    patience: int = 20  # measured: 6 stopped at 850 steps on DrivingStereo, where 3,600 were still gaining
+    patience: int = 20  # a smaller one stopped runs that were still gaining
     hold_out_every: int = 4
     seed: int = 0
     precision: str = "auto"
     teacher: TeacherSettings = TeacherSettings()
     photometric_weight: float = 0.0
     average_teacher_decay: float = 0.0
-    # Measured (docs/adaptation.md): at AdamW 3e-4 the trained weights' held-back EPE went 1.61 ->
-    # 1.63 px from step 100 to 150; their average with 0.95 a step 1.54 at 150 (ground truth 1.33
-    # px against the best raw weights' 1.46), 0.98 lagged (1.55).
-    weight_average_decay: float = 0.95
-    # Measured (docs/adaptation.md): on one AVX2 core in fp32 torch's convolution weight gradient is
-    # 3-5x its forward; the band product (training/conv_backward.py) makes the step 1.44-1.60x faster.
-    band_gradients: bool = True
+    weight_average_decay: float = 0.95  # the average sits closer to the minimum the weights wander around
+    band_gradients: bool = True  # the same gradients, faster on a CPU in fp32 (training/conv_backward.py)
 
 
 @dataclasses.dataclass
@@ -147,13 +149,12 @@ class Adaptation:
         self.model, self.settings, self.device, self.state_path = model.to(device), settings, device, state_path
         if settings.channels_last:
             to_channels_last(self.model)
-        self.dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[
-            resolve_precision(settings.precision, device)]
+        self.dtype = AUTOCAST_DTYPES[resolve_precision(settings.precision, device)]
         if settings.band_gradients and device.type == "cpu" and self.dtype is None:
             use_band_gradients(self.model)  # before the moving averages copy the model
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=settings.lr)
-        self.average = _moving_average(self.model, settings.average_teacher_decay)
-        self.weight_average = _moving_average(self.model, settings.weight_average_decay)
+        self.average = moving_average(self.model, settings.average_teacher_decay)
+        self.weight_average = moving_average(self.model, settings.weight_average_decay)
         self.crop_generator = torch.Generator().manual_seed(settings.seed)
         self.step, self.elapsed_s, self.history, self.pixels = 0, 0.0, [], 0
         self.skipped_steps, self.restores = 0, 0  # non-finite steps skipped; returns to the best weights
@@ -337,8 +338,8 @@ class Adaptation:
         non-finite evaluation the moments are as suspect as the weights."""
         self.model.load_state_dict(state)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=self.settings.lr)
-        self.average = _moving_average(self.model, self.settings.average_teacher_decay)
-        self.weight_average = _moving_average(self.model, self.settings.weight_average_decay)
+        self.average = moving_average(self.model, self.settings.average_teacher_decay)
+        self.weight_average = moving_average(self.model, self.settings.weight_average_decay)
         self.restores += 1
 
     def _save_state(self, elapsed_s: float) -> None:
@@ -371,15 +372,6 @@ class Adaptation:
         self.skipped_steps, self.restores = int(state.get("skipped_steps", 0)), int(state.get("restores", 0))
         if self.weight_average is not None and state.get("weight_average") is not None:
             self.weight_average.load_state_dict(state["weight_average"])
-
-
-def _moving_average(model: StereoNet, decay: float) -> torch.optim.swa_utils.AveragedModel | None:
-    """An exponential moving average of the weights (None when decay is 0): the second teacher,
-    or the candidate (Adaptation.candidate)."""
-    if not decay:
-        return None
-    return torch.optim.swa_utils.AveragedModel(model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(decay),
-                                               use_buffers=True)
 
 
 def rgb_view(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:

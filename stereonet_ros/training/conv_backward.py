@@ -1,12 +1,11 @@
 """A faster weight gradient for the refinement's 3x3 convolutions when training on a CPU in fp32.
 
-Measured on a 2-core AMD EPYC (Zen 3, AVX2 only), one thread, the adaptation worker's step (two
-128x320 crops, channels-last, fp32; docs/adaptation.md): 73 % of the step is torch's convolution
-backward, and for a 32->32 3x3 convolution on (2, 32, 128, 320) the weight gradient alone takes
-90-130 ms (oneDNN's jit:avx2 backward-weights on NHWC) where the forward takes 20-30 ms and the
-input gradient 20-30 ms, for the same multiply-adds. Written as one matrix product per band of
-rows (the band's nine shifted views side by side, ``im2col`` kept small enough to stay in cache,
-times the band's output gradient) it takes 34-47 ms, within 1e-5 of torch's (relative).
+On an AVX2 CPU in fp32, torch's convolution weight gradient (oneDNN's backward-weights on NHWC)
+took several times its forward for the same multiply-adds, and most of the adaptation's step.
+Written as one matrix product per band of rows (the band's nine shifted views side by side,
+``im2col`` kept small enough to stay in cache, times the band's output gradient) it is faster and
+agrees with torch's within float rounding. The timings: docs/adaptation.md, "Where the defaults
+come from".
 
 So during training, on a CPU in fp32, the eligible convolutions (``groups`` 1, stride 1, square
 odd kernel with "same" padding, channels-last input) compute their forward and input gradient
@@ -21,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-BAND_PIXELS = 1536  # output pixels a band: 1.8 MB of im2col at 32 channels (measured: 512-2048, best 1536)
+BAND_PIXELS = 1536  # output pixels a band: 1.8 MB of im2col at 32 channels, which stays in cache
 MIN_PIXELS = 64 * 64  # smaller maps: torch's backward is fast enough, and a band's overhead dominates
 
 

@@ -52,21 +52,20 @@ from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSampl
 from stereonet_ros.data.teacher import TeacherSettings, teacher_labels
 from stereonet_ros.training.adapt import MIN_FRAMES, Adaptation, AdaptationSettings, rgb_view
 
-# Normalised 32x24 grey thumbnails, mean absolute difference (measured on the 12 DrivingStereo
-# frames of ../shared/data/adapt: 0.36-0.91 between distinct frames; 0.01 for sensor noise of
-# sigma 4 grey levels, 0.12 for the same view shifted by 8 px, 0.11 for a 20 % brighter one).
+# Normalised 32x24 grey thumbnails, mean absolute difference: below distinct frames, above sensor
+# noise, small shifts and exposure changes (the figures: docs/adaptation.md, "Where the defaults come from").
 THUMBNAIL_SIZE = (32, 24)
 MIN_VIEW_DIFFERENCE = 0.15
 MIN_GAIN = 0.02  # progress: an evaluation 2 % better than the last progress resets the patience
-# Handed back when this much better on the held-back frames than the served weights: with a 2 % gate
-# the node served step 200 of the 341 trained at 20 minutes (12 DrivingStereo frames, docs/adaptation.md),
-# while the served copies' ground truth improved at every switch.
+# Handed back when this much better on the held-back frames than the served weights: a larger gate
+# left the served weights far behind the trained ones (the same section of docs/adaptation.md).
 MIN_SWITCH_GAIN = 0.005
 MIN_LABELLED_FRACTION = 0.02  # a frame the teacher labels less than this of is not kept (nothing to learn or measure)
 WORKER_NICE = 10  # on a CPU, inference comes first
 STATUS_PERIOD_S = 2.0
 MAX_RESTARTS = 3
 STOP_TIMEOUT_S = 10.0
+HANDOFF_PREFIX = "stereonet_adapt_"  # the supervisor's folder: stereonet_adapt_<pid>_<random> in the temp folder
 
 
 def training_precision(precision: str, device: torch.device) -> str:
@@ -397,6 +396,30 @@ def _cpu_copy(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {name: tensor.detach().to("cpu", copy=True) for name, tensor in state.items()}
 
 
+def remove_orphaned_handoff_dirs(root: pathlib.Path) -> list[pathlib.Path]:
+    """Removes the hand-off folders (``stereonet_adapt_<pid>_*`` in ``root``) whose creating process
+    is gone, as a SIGKILLed node leaves them; returns those removed. A folder whose pid is alive, or
+    belongs to another user's process (no permission to signal it), is kept."""
+    removed = []
+    for folder in root.glob(f"{HANDOFF_PREFIX}*_*"):
+        pid = folder.name[len(HANDOFF_PREFIX):].split("_", 1)[0]
+        if not folder.is_dir() or not pid.isdigit() or _process_alive(int(pid)):
+            continue
+        shutil.rmtree(folder, ignore_errors=True)
+        removed.append(folder)
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # exists, another user's
+        return True
+    return True
+
+
 @dataclasses.dataclass
 class HandedBack:
     """Weights the worker found better than the served ones: path (a checkpoint, for
@@ -425,7 +448,10 @@ class AdaptationSupervisor:
         self.inbox = self.outbox = None
         self.restarts, self.failure, self.worker_state = 0, "", {}
         self.finished: tuple[str, str] | None = None  # ("converged" | "budget", why): the worker ended by itself
-        self.handoff_dir = pathlib.Path(tempfile.mkdtemp(prefix="stereonet_adapt_"))
+        root = pathlib.Path(tempfile.gettempdir())
+        remove_orphaned_handoff_dirs(root)
+        # The creator's pid in the name: a node killed before stop() leaves a folder the next one removes.
+        self.handoff_dir = pathlib.Path(tempfile.mkdtemp(prefix=f"{HANDOFF_PREFIX}{os.getpid()}_", dir=root))
         # offer() runs on the node's inference thread, poll() and status() on its executor thread
         self.lock = threading.RLock()
 

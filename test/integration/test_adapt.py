@@ -224,3 +224,16 @@ def test_band_weight_gradients_train_as_torch_does():
         torch.testing.assert_close(ours.grad, theirs.grad, rtol=1e-3, atol=1e-4 * scale + 1e-9, msg=name)
     later = {band: [run.train_step() for _ in range(3)] for band, run in runs.items()}
     np.testing.assert_allclose(later[True], later[False], rtol=1e-3)
+
+
+def test_the_default_teacher_cache_honours_xdg_cache_home(monkeypatch, tmp_path):
+    """Without a cache given, the adaptation's teacher labels go to
+    $XDG_CACHE_HOME/stereonet_ros/teacher (~/.cache by default): the held-back frame's at once."""
+    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    monkeypatch.delenv("STEREONET_TEACHER_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
+    pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES[:4])]
+    adaptation = Adaptation(model, pairs, AdaptationSettings(precision="fp32"))
+    folder = tmp_path / "xdg" / "stereonet_ros" / "teacher"
+    assert adaptation.cache.folder == folder and len(list(folder.glob("*.npy"))) == 1

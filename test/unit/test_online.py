@@ -3,8 +3,13 @@ through plain queues), the worker precision, adapt_output's path and the writabi
 
 from __future__ import annotations
 
+import os
 import pathlib
 import queue
+import signal
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 
@@ -209,3 +214,37 @@ def test_a_standing_fault_is_an_error_until_cleared():
     assert health.report().level == WARN
     health.clear("adaptation")
     assert health.report().level == OK
+
+
+def _supervisor_process(tmp_path: pathlib.Path) -> tuple[subprocess.Popen, pathlib.Path]:
+    """A process that makes an AdaptationSupervisor (its hand-off folder under ``tmp_path``) and
+    waits; returns it and the folder it made."""
+    process = subprocess.Popen(
+        [sys.executable, "-c", "import time; from stereonet_ros.training.online import AdaptationSupervisor; "
+         "print(AdaptationSupervisor(lambda: None, capacity=8).handoff_dir, flush=True); time.sleep(300)"],
+        env={**os.environ, "TMPDIR": str(tmp_path)}, stdout=subprocess.PIPE, text=True)
+    return process, pathlib.Path(process.stdout.readline().strip())
+
+
+def test_hand_off_folders_of_killed_nodes_are_removed_at_start_and_live_ones_kept(tmp_path, monkeypatch):
+    """A SIGKILLed node never runs stop(): the next supervisor removes its stereonet_adapt_<pid>_*
+    folder, but not that of a node still running, nor folders it cannot tell the owner of."""
+    killed, live = _supervisor_process(tmp_path), _supervisor_process(tmp_path)
+    try:
+        (killed[1] / "handed_1.pt").write_bytes(b"weights")
+        killed[0].send_signal(signal.SIGKILL)
+        killed[0].wait(timeout=30)
+        unnamed = tmp_path / "stereonet_adapt_abc"  # an older node's folder: no pid to check
+        unnamed.mkdir()
+        assert killed[1].is_dir() and live[1].is_dir() and live[1].name.startswith(f"stereonet_adapt_{live[0].pid}_")
+        monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+        supervisor = online.AdaptationSupervisor(lambda: None, capacity=8)
+        assert not killed[1].exists() and live[1].is_dir() and unnamed.is_dir()
+        assert supervisor.handoff_dir.parent == tmp_path and supervisor.handoff_dir.is_dir()
+        supervisor.stop()
+        assert not supervisor.handoff_dir.exists()
+    finally:
+        for process, _ in (killed, live):
+            process.kill()
+            process.wait(timeout=30)
+            process.stdout.close()

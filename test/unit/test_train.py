@@ -20,7 +20,9 @@ import torch
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from stereonet_ros.core.model import build_stereonet
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
-from stereonet_ros.training import train
+from stereonet_ros.training import steps, train, train_data, train_options, train_surgery
+from stereonet_ros.training.train_runtime import setup_runtime
+from stereonet_ros.training.trainer import Trainer, make_optimizer
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 TINY = ["--k", "3", "--refinement-levels", "1", "--channels", "8", "--max-disparity", "31", "--workers", "0",
@@ -174,7 +176,7 @@ def test_init_from_another_variant_copies_the_shared_layers():
     from stereonet_ros.core.model import StereoNet, StereoNetConfig
     source = StereoNet(StereoNetConfig(k=3, refinement_levels=3, channels=8, max_disparity=31))
     target = StereoNet(StereoNetConfig(k=4, refinement_levels=1, channels=8, max_disparity=63))
-    fresh = train.initialise_from_other_variant(target, source.config, source.state_dict())
+    fresh = train_surgery.initialise_from_other_variant(target, source.config, source.state_dict())
     copied = target.state_dict()
     assert all(name.startswith("features.downsample.3.") for name in fresh) and fresh
     for name in ("features.downsample.2.weight", "features.residual.5.body.0.weight", "cost_filter.layers.12.weight"):
@@ -183,28 +185,45 @@ def test_init_from_another_variant_copies_the_shared_layers():
     assert torch.equal(copied["refinements.0.output.weight"], source.state_dict()["refinements.2.output.weight"])
 
 
+def test_fresh_refinement_networks_leave_torchs_global_generator_alone():
+    """--reinit-refinement draws the refinement's weights from a generator of its own: the same
+    fresh weights in every run (and on every rank), and torch's global generator untouched."""
+    models = [build_stereonet(k=3, refinement_levels=2, channels=8, max_disparity=31) for _ in range(2)]
+    original = {name: value.clone() for name, value in models[0].state_dict().items()}
+    torch.manual_seed(5)
+    state = torch.get_rng_state()
+    for model in models:
+        train_surgery.reinitialise_refinement(model)
+    assert torch.equal(torch.get_rng_state(), state)
+    fresh, again = models[0].state_dict(), models[1].state_dict()
+    assert all(torch.equal(fresh[name], again[name]) for name in fresh if name.startswith("refinements."))
+    assert all(torch.equal(fresh[name], original[name]) for name in fresh if not name.startswith("refinements."))
+    convolution = "refinements.1.output.weight"
+    assert not torch.equal(fresh[convolution], original[convolution])
+    statistics = [name for name in fresh if name.startswith("refinements.") and name.endswith("running_var")]
+    assert statistics and all(torch.equal(fresh[name], torch.ones_like(fresh[name])) for name in statistics)
+
+
 def test_synthetic_scene_options_reach_the_generator():
     from stereonet_ros.core.model import StereoNetConfig
-    args = train.build_parser().parse_args(["--out", "unused", "--synthetic-surfaces", "2-12",
+    args = train_options.parse_settings(["--out", "unused", "--synthetic-surfaces", "2-12",
                                             "--synthetic-textures", "natural,natural,noise"])
-    dataset = train.make_dataset(args, StereoNetConfig(max_disparity=96))
+    dataset = train_data.make_dataset(args, StereoNetConfig(max_disparity=96))
     assert (dataset.config.min_surfaces, dataset.config.max_surfaces) == (2, 12)
     assert dataset.config.texture_kinds == ("natural", "natural", "noise")
     assert dataset.config.max_disparity == 0.9 * 96
     for bad in (["--synthetic-surfaces", "9-3"], ["--synthetic-textures", "marble"]):
-        with pytest.raises(train.TrainingError, match="synthetic"):
-            train.make_dataset(train.build_parser().parse_args(["--out", "unused", *bad]), StereoNetConfig())
+        with pytest.raises(steps.TrainingError, match="synthetic"):
+            train_data.make_dataset(train_options.parse_settings(["--out", "unused", *bad]), StereoNetConfig())
 
 
 def test_auto_precision_uses_bf16_only_where_the_cpu_has_it_natively():
-    from argparse import Namespace
-
     from stereonet_ros.core.predictor import native_bf16_cpu
-    chosen = train.autocast_dtype(Namespace(precision="auto"), torch.device("cpu"))
+    chosen = steps.autocast_dtype("auto", torch.device("cpu"))
     assert chosen == (torch.bfloat16 if native_bf16_cpu() else None)  # None: plain fp32, no autocast
-    assert train.autocast_dtype(Namespace(precision="bf16"), torch.device("cpu")) == torch.bfloat16
-    with pytest.raises(train.TrainingError, match="fp16 needs CUDA"):
-        train.autocast_dtype(Namespace(precision="fp16"), torch.device("cpu"))
+    assert steps.autocast_dtype("bf16", torch.device("cpu")) == torch.bfloat16
+    with pytest.raises(steps.TrainingError, match="fp16 needs CUDA"):
+        steps.autocast_dtype("fp16", torch.device("cpu"))
 
 
 def _write_pairs_csv(root: pathlib.Path, count: int = 2) -> None:
@@ -329,7 +348,7 @@ def test_teacher_weights_draw_the_weighted_pairs_that_much_more_often(tmp_path):
     _write_pairs_csv(tmp_path, count=3)
     pairs = open_dataset("pairs_csv", tmp_path, cache=True)  # three pairs standing in for the teacher's
     names = [found.name for found in pairs.files]
-    weights = train.teacher_sampling_weights([f"{names[0]}=4", f"{names[1]}|{names[0]}=0"], pairs)
+    weights = train_data.teacher_sampling_weights([f"{names[0]}=4", f"{names[1]}|{names[0]}=0"], pairs)
     assert weights == [4.0, 0.0, 1.0]  # the first matching entry counts; an unmatched pair keeps 1
     mixed = MixedStereo(real=pairs, synthetic=None, real_fraction=1.0, seed=2, teacher=pairs, teacher_fraction=1.0,
                         teacher_weights=weights)
@@ -338,30 +357,30 @@ def test_teacher_weights_draw_the_weighted_pairs_that_much_more_often(tmp_path):
     assert 0.7 < drawn.count(names[0]) / len(drawn) < 0.9  # 4 of 5
     uniform = MixedStereo(real=pairs, synthetic=None, real_fraction=1.0, seed=2, teacher=pairs, teacher_fraction=1.0)
     assert 0.2 < [uniform[i]["name"] for i in range(300)].count(names[1]) / 300 < 0.47
-    assert train.teacher_sampling_weights([], pairs) is None
+    assert train_data.teacher_sampling_weights([], pairs) is None
     for entries, message in (([f"{names[0]}=x"], "REGEX=WEIGHT"), (["=2"], "REGEX=WEIGHT"),
                              (["nothing_has_this=2"], "no teacher pair"), (["[=2"], "REGEX=WEIGHT"),
                              ([".=0"], "weight 0")):
-        with pytest.raises(train.TrainingError, match=message):
-            train.teacher_sampling_weights(entries, pairs)
+        with pytest.raises(steps.TrainingError, match=message):
+            train_data.teacher_sampling_weights(entries, pairs)
     with pytest.raises(ValueError, match="teacher_weights"):
         MixedStereo(real=pairs, synthetic=None, real_fraction=1.0, teacher=pairs, teacher_fraction=0.5,
                     teacher_weights=[1.0, 1.0])
-    args = train.build_parser().parse_args(["--out", "x", "--data", "pairs_csv", "--data-root", str(tmp_path),
+    args = train_options.parse_settings(["--out", "x", "--data", "pairs_csv", "--data-root", str(tmp_path),
                                             "--teacher-weight", ".=2", "--precision", "fp32", *TINY])
-    with pytest.raises(train.TrainingError, match="needs --teacher-data"):
-        train.make_dataset(args, types.SimpleNamespace(max_disparity=31, k=3))
+    with pytest.raises(steps.TrainingError, match="needs --teacher-data"):
+        train_data.make_dataset(args, types.SimpleNamespace(max_disparity=31, k=3))
 
 
 def test_refinement_networks_learn_at_their_own_share_of_the_rate(tmp_path):
     model = build_stereonet(k=3, refinement_levels=2, channels=8, max_disparity=31)
-    parser = train.build_parser()
-    plain = parser.parse_args(["--out", "x", "--optimizer", "adamw", "--lr", "1e-3"])
-    optimizer, _ = train.make_optimizer(plain, model)
+    parse = train_options.parse_settings
+    plain = parse(["--out", "x", "--optimizer", "adamw", "--lr", "1e-3"])
+    optimizer, _ = make_optimizer(plain, model)
     assert len(optimizer.param_groups) == 1
-    scaled = parser.parse_args(["--out", "x", "--optimizer", "adamw", "--lr", "1e-3", "--refinement-lr-scale", "0.25",
-                                "--lr-half-life", "1"])
-    optimizer, scheduler = train.make_optimizer(scaled, model)
+    scaled = parse(["--out", "x", "--optimizer", "adamw", "--lr", "1e-3", "--refinement-lr-scale", "0.25",
+                    "--lr-half-life", "1"])
+    optimizer, scheduler = make_optimizer(scaled, model)
     coarse, refinement = optimizer.param_groups
     assert {id(p) for p in refinement["params"]} == {id(p) for p in model.refinements.parameters()}
     assert len(coarse["params"]) + len(refinement["params"]) == len(list(model.parameters()))
@@ -369,8 +388,8 @@ def test_refinement_networks_learn_at_their_own_share_of_the_rate(tmp_path):
     optimizer.step()
     scheduler.step()  # the schedule halves both rates alike
     assert [group["lr"] for group in optimizer.param_groups] == pytest.approx([5e-4, 1.25e-4])
-    with pytest.raises(train.TrainingError, match="refinement-lr-scale"):
-        train.make_optimizer(parser.parse_args(["--out", "x", "--refinement-lr-scale", "0"]), model)
+    with pytest.raises(steps.TrainingError, match="refinement-lr-scale"):
+        make_optimizer(parse(["--out", "x", "--refinement-lr-scale", "0"]), model)
     # A run with it trains, and its state resumes into the same two groups.
     out = tmp_path / "run"
     common = ["--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--validate-every", "1000",
@@ -395,10 +414,10 @@ def test_self_supervised_term_trains_on_unlabelled_pairs(tmp_path):
     # A step on an unlabelled pair alone: no ground truth, so its whole loss is the photometric term.
     unlabelled_only = [{**open_dataset("unlabelled", tmp_path / "unlabelled")[0], "labelled": torch.tensor(False)}]
     for weight, positive in (("1.0", True), ("0", False)):
-        args = train.build_parser().parse_args(["--out", str(tmp_path / "step"), "--data", "pairs_csv",
+        args = train_options.parse_settings(["--out", str(tmp_path / "step"), "--data", "pairs_csv",
                                                 "--data-root", str(tmp_path), "--crop", "48x96",
                                                 "--self-supervised-weight", weight, "--precision", "fp32", *TINY])
-        loss = train.Trainer(args, train.setup_runtime()).train_step(unlabelled_only)
+        loss = Trainer(args, setup_runtime()).train_step(unlabelled_only)
         assert (loss > 0) == positive, (weight, loss)
     assert train.main(["--out", str(tmp_path / "bad"), "--data", "pairs_csv", "--data-root", str(tmp_path),
                        "--unlabelled-fraction", "0.5", *TINY]) == 2
@@ -419,13 +438,13 @@ def test_resume_with_a_new_learning_rate_scales_the_schedule_from_where_it_is(tm
 def test_a_resume_that_repeats_teacher_data_does_not_count_each_source_twice(tmp_path):
     state = tmp_path / "train_state.pt"
     sources = ["unlabelled:/data/unlabelled", "sequences:/data/sequences"]
-    torch.save({"args": {**train._plain_args(train.parse_arguments(["--out", "x"])), "teacher_data": sources,
+    torch.save({"args": {**train_options.parse_settings(["--out", "x"]).saved(), "teacher_data": sources,
                          "teacher_fraction": 0.6}}, state)
     repeated = [item for source in sources for item in ("--teacher-data", source)]
-    again = train.parse_arguments(["--out", "y", "--resume", str(state), *repeated])
+    again = train_options.parse_arguments(["--out", "y", "--resume", str(state), *repeated])
     assert again.teacher_data == sources and again.teacher_fraction == 0.6
-    assert train.parse_arguments(["--out", "y", "--resume", str(state)]).teacher_data == sources
-    other = train.parse_arguments(["--out", "y", "--resume", str(state), "--teacher-data", sources[0]])
+    assert train_options.parse_arguments(["--out", "y", "--resume", str(state)]).teacher_data == sources
+    other = train_options.parse_arguments(["--out", "y", "--resume", str(state), "--teacher-data", sources[0]])
     assert other.teacher_data == sources[:1]  # given again, the command line's entries are the run's
 
 
@@ -488,7 +507,7 @@ def _sample(seed: int, height: int, width: int, *, right: bool = True) -> dict:
 
 def test_training_views_crop_each_sample_and_pad_pairs_of_different_sizes():
     small, large = _sample(1, 40, 72, right=False), _sample(2, 56, 100)
-    left, right, target, labelled, teacher = train.training_views([small, large], crop="", both_views=True, factor=8,
+    left, right, target, labelled, teacher = steps.training_views([small, large], crop="", both_views=True, factor=8,
                                                           generator=torch.Generator().manual_seed(0))
     # small, large, large's swapped mirrored view; padded to 56x100 rounded up to 8: 56x104
     assert left.shape == right.shape == (3, 3, 56, 104) and target.shape == (3, 1, 56, 104)
@@ -500,12 +519,12 @@ def test_training_views_crop_each_sample_and_pad_pairs_of_different_sizes():
     torch.testing.assert_close(left[2, :, :, :100], large["right"].flip(-1), rtol=0, atol=0)
     torch.testing.assert_close(target[2, :, :, :100], large["disparity_right"].flip(-1), rtol=0, atol=0)
     # Crops: each sample its own window, drawn as random_crop draws it for that sample alone.
-    crops = train.training_views([large, {**small, "labelled": torch.tensor(False)}], crop="32x64",
+    crops = steps.training_views([large, {**small, "labelled": torch.tensor(False)}], crop="32x64",
                                  both_views=False, factor=8, generator=torch.Generator().manual_seed(5))
     assert crops[0].shape == (2, 3, 32, 64) and crops[3].tolist() == [True, False]
     generator = torch.Generator().manual_seed(5)
     for index, sample in enumerate((large, small)):
-        alone = train.random_crop(sample, "32x64", generator)
+        alone = steps.random_crop(sample, "32x64", generator)
         torch.testing.assert_close(crops[0][index], alone["left"], rtol=0, atol=0)
         torch.testing.assert_close(crops[2][index], alone["disparity"], rtol=0, atol=0, equal_nan=True)
 
@@ -534,9 +553,9 @@ def test_compiled_step_has_the_eager_gradients(tmp_path):
     gradients = []
     for compiled in (False, True):
         # batch norm frozen, as every fine-tune trains
-        args = train.parse_arguments(["--out", str(tmp_path / f"run{int(compiled)}"), "--precision", "fp32",
+        args = train_options.parse_settings(["--out", str(tmp_path / f"run{int(compiled)}"), "--precision", "fp32",
                                       "--freeze-bn-after", "0", *TINY, *(["--compile"] if compiled else [])])
-        trainer = train.Trainer(args, train.setup_runtime())
+        trainer = Trainer(args, setup_runtime())
         assert isinstance(trainer.network, torch._dynamo.eval_frame.OptimizedModule) == compiled
         loss = trainer.train_step(samples)
         gradients.append((loss, torch.cat([p.grad.detach().flatten() for p in trainer.model.parameters()]).double()))
@@ -549,9 +568,9 @@ def test_channels_last_step_matches_the_contiguous_one(tmp_path):
     samples = [_sample(5, 32, 64)]
     results = []
     for layout in ("off", "on"):
-        args = train.parse_arguments(["--out", str(tmp_path / layout), "--precision", "fp32", "--channels-last", layout,
-                                      "--freeze-bn-after", "-1", *TINY])
-        trainer = train.Trainer(args, train.setup_runtime())
+        args = train_options.parse_settings(["--out", str(tmp_path / layout), "--precision", "fp32",
+                                             "--channels-last", layout, "--freeze-bn-after", "-1", *TINY])
+        trainer = Trainer(args, setup_runtime())
         convolutions = [m for m in trainer.model.modules() if isinstance(m, torch.nn.Conv3d)]
         assert convolutions[0].weight.is_contiguous(memory_format=torch.channels_last_3d) == (layout == "on")
         results.append((trainer.train_step(samples), [p.grad.detach().clone() for p in trainer.model.parameters()]))

@@ -81,7 +81,7 @@ def test_score_is_the_mean_over_kinds_whatever_their_sizes():
 def test_trainer_with_a_kind_split_reports_every_kind_and_keeps_best_by_their_mean(tmp_path, monkeypatch, capsys):
     root = tmp_path / "train"
     _write_training_folder(root)
-    monkeypatch.setitem(train.SPLITS, "tiny", TINY_SPLIT)
+    monkeypatch.setitem(validation.SPLITS, "tiny", TINY_SPLIT)
     out = tmp_path / "run"
     assert train.main(["--out", str(out), "--data", "pairs_csv", "--data-root", str(root), "--validation-split", "tiny",
                        "--teacher-data", f"sequences:{root / 'sequences'}", "--teacher-data",
@@ -128,7 +128,7 @@ def test_per_level_weights_and_the_photometric_term_on_the_teachers_silent_pixel
     non-finite; a weight count that is not the variant's levels is refused."""
     root = tmp_path / "train"
     _write_training_folder(root)
-    monkeypatch.setitem(train.SPLITS, "tiny", TINY_SPLIT)
+    monkeypatch.setitem(validation.SPLITS, "tiny", TINY_SPLIT)
     common = ["--data", "pairs_csv", "--data-root", str(root), "--validation-split", "tiny",
               "--teacher-data", f"sequences:{root / 'sequences'}", "--teacher-fraction", "1.0",
               "--teacher-cache", str(tmp_path / "cache"), "--crop", "48x96", "--steps", "3", "--batch-size", "2",
