@@ -23,18 +23,23 @@ def _without_ros(env_extra: dict | None = None) -> dict:
     return {**env, **(env_extra or {})}
 
 
-@pytest.mark.parametrize("ament", [None, ""], ids=["unset", "empty"])
-def test_demo_pair_only_runs_without_ament_prefix_path(tmp_path, ament):
+def test_demo_pair_only_runs_without_ament_prefix_path(tmp_path):
     demo = BIN / "stereonet_demo"
     if not demo.is_file():
         pytest.skip(f"{demo} is not installed (run scripts/setup_env.sh)")
-    env = _without_ros({} if ament is None else {"AMENT_PREFIX_PATH": ament})
-    # cwd outside the checkout: the installed package, not the source tree, is what runs.
-    result = subprocess.run([str(demo), "--pair-only", "--output", str(tmp_path / "out")], env=env, cwd=tmp_path,
-                            capture_output=True, text=True, timeout=300)
+    # cwd outside the checkout: the installed package, not the source tree, is what runs. Once (it
+    # compiles the shipped model): unset and empty AMENT_PREFIX_PATH take the same lookup, checked
+    # for both below.
+    result = subprocess.run([str(demo), "--pair-only", "--output", str(tmp_path / "out")], env=_without_ros(),
+                            cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert "AMENT_PREFIX_PATH" not in result.stderr
     assert list((tmp_path / "out").glob("bedroom_chair_*.png"))
+
+
+@pytest.mark.parametrize("ament", [None, ""], ids=["unset", "empty"])
+def test_the_installed_config_is_found_without_ament_prefix_path(tmp_path, ament):
+    env = _without_ros({} if ament is None else {"AMENT_PREFIX_PATH": ament})
     where = subprocess.run([sys.executable, "-c", "from stereonet_ros.pipeline.resources import default_params_file;"
                             "print(default_params_file())"], env=env, cwd=tmp_path, capture_output=True, text=True)
     assert where.returncode == 0, where.stderr

@@ -50,20 +50,43 @@ def check_layout(prefix: pathlib.Path) -> None:
     for name in EXECUTABLES:
         executable = prefix / "lib" / "stereonet_ros" / name
         assert executable.is_file() and os.access(executable, os.X_OK), f"{executable} missing or not executable"
-        result = subprocess.run([str(executable), "--help"], env=env, capture_output=True, text=True, cwd="/",
-                                timeout=120)
-        assert result.returncode == 0, result.stderr
-        assert name in result.stdout
-    # `ros2 run stereonet_ros stereonet_bench model --help`: the launcher hands the subcommand on.
-    bench = subprocess.run([str(prefix / "lib" / "stereonet_ros" / "stereonet_bench"), "model", "--help"], env=env,
-                           capture_output=True, text=True, cwd="/", timeout=120)
-    assert bench.returncode == 0 and "usage: stereonet_bench model" in bench.stdout, bench.stderr
+    # Every launcher answers --help, and `ros2 run stereonet_ros stereonet_bench model --help` hands
+    # the subcommand on; all at once (each one is an interpreter start, most of its time waiting on imports).
+    commands = [[name, "--help"] for name in EXECUTABLES] + [["stereonet_bench", "model", "--help"]]
+    for command, (code, out, err) in zip(commands, _run_all(prefix, commands, env)):
+        assert code == 0, err
+        expected = "usage: stereonet_bench model" if "model" in command else command[0]
+        assert expected in out, (command, out, err)
     installed = subprocess.run([sys.executable, "-c", "import stereonet_ros, pathlib; p = pathlib.Path("
                                 "stereonet_ros.__file__).parent; print(p); "
                                 "assert (p / 'sample_data' / 'bedroom_chair_left.png').is_file()"],
                                env=env, capture_output=True, text=True, cwd="/")
     assert installed.returncode == 0, installed.stderr
     assert pathlib.Path(installed.stdout.strip()).is_relative_to(prefix)
+
+
+def _run_all(prefix: pathlib.Path, commands: list[list[str]], env: dict) -> list[tuple[int, str, str]]:
+    """Each of ``commands`` (an executable of prefix/lib/stereonet_ros and its arguments) run at the
+    same time; (exit status, stdout, stderr) of each, in order. Every one is ended before returning."""
+    processes = [subprocess.Popen([str(prefix / "lib" / "stereonet_ros" / name), *arguments], env=env, cwd="/",
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                 for name, *arguments in commands]
+    try:
+        outputs = [process.communicate(timeout=300) for process in processes]
+        return [(process.returncode, out, err) for process, (out, err) in zip(processes, outputs)]
+    finally:
+        for process in processes:
+            if process.poll() is None:
+                process.kill()
+            process.wait()
+
+
+def _installed_from_this_checkout(prefix: pathlib.Path) -> bool:
+    """Whether ``prefix`` holds a plain (non-editable) install of this checkout's package, file for file."""
+    source, installed = REPO / "stereonet_ros", site_packages(prefix) / "stereonet_ros"
+    files = [path.relative_to(source) for path in source.rglob("*.py")]
+    return bool(files) and all((installed / name).is_file() and (installed / name).read_bytes() ==
+                               (source / name).read_bytes() for name in files)
 
 
 def test_package_xml_declares_ros_dependencies():
@@ -78,12 +101,15 @@ def test_package_xml_declares_ros_dependencies():
 
 
 def test_pip_install_layout(source_copy, tmp_path):
-    prefix = tmp_path / "venv_prefix"
-    result = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation",
-                             "--ignore-installed",
-                             "--no-warn-script-location", "--prefix", str(prefix), "."],
-                            cwd=source_copy, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, result.stdout + result.stderr
+    # The suite's environment is already a pip install of this checkout (scripts/setup_env.sh): its
+    # layout is the one checked, without installing a second time. Any other gets an install of its own.
+    prefix = pathlib.Path(sys.prefix)
+    if not _installed_from_this_checkout(prefix):
+        prefix = tmp_path / "venv_prefix"
+        result = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation",
+                                 "--ignore-installed", "--no-warn-script-location", "--prefix", str(prefix), "."],
+                                cwd=source_copy, capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stdout + result.stderr
     assert (prefix / "bin" / "stereonet_node").is_file()
     check_layout(prefix)
 
