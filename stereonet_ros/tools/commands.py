@@ -6,7 +6,7 @@ the file alone: standard library only here), so the console scripts, the ``ros2 
 and the extras cannot drift from what the code imports. Each console script is
 ``stereonet_ros.tools.commands:<name>``; it imports the command's module and runs its ``main``.
 The benchmarks are one command with a subcommand each, ``stereonet_bench <what>`` (``BENCHES``;
-tools/bench.py dispatches, importing only the chosen one's module). A module of an extra that is
+tools/bench/ dispatches, importing only the chosen one's module). A module of an extra that is
 not installed ends the command with the extra to install (exit 2) instead of a traceback, whether
 it is imported with the module or later, while the command runs; so does a package that no
 requirement declares, which a trial needs (``UNDECLARED``). ``test/integration/test_commands.py``
@@ -42,22 +42,22 @@ COMMANDS = {
 # or UNDECLARED modules), checked once its arguments are parsed, so that its --help answers without
 # them; its line in `stereonet_bench --help`).
 BENCHES = {
-    "model": ("stereonet_ros.tools.model_bench", (),
+    "model": ("stereonet_ros.tools.bench.model", (),
               "model-only latency of every variant and option, next to OpenCV SGBM in the same run"),
-    "node": ("stereonet_ros.tools.node_bench", ("ros",),
+    "node": ("stereonet_ros.tools.bench.node", ("ros",),
              "the node end to end over loopback DDS (frames/s, latency), next to the model alone"),
-    "replay": ("stereonet_ros.tools.replay_bench", (),
+    "replay": ("stereonet_ros.tools.bench.replay", (),
                "frames/s of stereonet_replay next to the model alone; --breakdown: the frame's stages"),
-    "train": ("stereonet_ros.tools.train_bench", (), "the trainer's step speed for each option, in one process"),
-    "delivery": ("stereonet_ros.tools.delivery_bench", ("ros",),
+    "train": ("stereonet_ros.tools.bench.train", (), "the trainer's step speed for each option, in one process"),
+    "delivery": ("stereonet_ros.tools.bench.delivery", ("ros",),
                  "how many of a camera driver's pairs reach stereonet_node, per QoS and Fast DDS setting"),
-    "dds": ("stereonet_ros.tools.dds_bench", ("ros",),
+    "dds": ("stereonet_ros.tools.bench.dds", ("ros",),
             "large best-effort images between two processes: Fast DDS defaults against the shipped profile"),
-    "online-adapt": ("stereonet_ros.tools.online_adapt_bench", ("ros",),
+    "online-adapt": ("stereonet_ros.tools.bench.online_adapt", ("ros",),
                      "the node adapting to a camera while it serves, measured"),
-    "fleet": ("stereonet_ros.tools.fleet_bench", ("fleet",),
+    "fleet": ("stereonet_ros.tools.bench.fleet", ("fleet",),
               "bags per minute of stereonet_fleet against stereonet_replay one bag after the other"),
-    "int8": ("stereonet_ros.tools.int8_bench", ("torchao",),
+    "int8": ("stereonet_ros.tools.bench.int8", ("torchao",),
              "the int8 CPU trial (PT2E, torchao's X86InductorQuantizer) against fp32 + compile: not shipped"),
 }
 

@@ -66,7 +66,7 @@ def model_only(form: dict, device: str, folder: pathlib.Path) -> dict:
 def node_end_to_end(form: dict, folder: pathlib.Path) -> dict:
     """Frames/s a subscriber receives and the node's latencies, the fake camera sending ``count``
     pairs at ``rate`` after a warm-up run (the node compiles for the size on its first frame)."""
-    from stereonet_ros.tools.delivery_bench import running_node  # here: the other steps run without rclpy
+    from stereonet_ros.tools.bench.delivery import running_node  # here: the other steps run without rclpy
 
     with running_node(qos="auto", log=folder / "node.log", startup_timeout=180, outputs=("disparity",),
                       params=tuple(form["params"])) as (observer, node):

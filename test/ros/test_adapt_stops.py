@@ -240,7 +240,7 @@ def test_a_node_killed_while_writing_adapted_weights_restarts_serving_the_last_c
 def test_the_hour_long_measurement_watches_memory_handoff_files_and_rewrites(tmp_path):
     """`stereonet_bench online-adapt`'s per-minute watch: resident memory from /proc, the hand-off
     files the status counts, and a rewrite counted each time adapt_output's file changes."""
-    from stereonet_ros.tools.online_adapt_bench import Health, _rss_mb
+    from stereonet_ros.tools.bench.online_adapt import Health, _rss_mb
     assert _rss_mb(os.getpid()) > 10 and _rss_mb(None) is None and _rss_mb(2 ** 22 + 12345) is None
     output = tmp_path / "adapted.pt"
     health = Health(output)

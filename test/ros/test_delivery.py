@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import pytest
 
-from stereonet_ros.tools.delivery_bench import deliver, running_node
+from stereonet_ros.tools.bench.delivery import deliver, running_node
 
 PAIRS, RATE = 20, 2.0  # 10 s a run (docs/inputs.md measured 30): the same checks, a third less waiting
 

@@ -8,7 +8,7 @@ import pathlib
 from xml.etree import ElementTree
 
 from stereonet_ros.pipeline.resources import fastdds_profile
-from stereonet_ros.tools.dds_bench import deliver
+from stereonet_ros.tools.bench.dds import deliver
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 NAMESPACE = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}

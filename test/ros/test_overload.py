@@ -3,7 +3,7 @@ no other node of the same name runs meanwhile), a driver process sending faster 
 
 from __future__ import annotations
 
-from stereonet_ros.tools.delivery_bench import deliver, running_node
+from stereonet_ros.tools.bench.delivery import deliver, running_node
 
 
 def test_a_camera_faster_than_the_model_costs_whole_pairs_counted_as_dropped(tmp_path):

@@ -7,7 +7,8 @@ import re
 
 import pytest
 
-from stereonet_ros.tools import bench, train_bench
+from stereonet_ros.tools import bench
+from stereonet_ros.tools.bench import train as train_bench
 
 
 def test_options_parse_into_what_the_trainer_is_asked():

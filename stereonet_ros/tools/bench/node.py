@@ -25,7 +25,7 @@ import time
 from stereonet_ros.core.checkpoint import shipped_or_random_weights
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.resources import fastdds_profile
-from stereonet_ros.tools.common import model_only_ms, scaled_sample
+from stereonet_ros.tools.bench.common import model_only_ms, scaled_sample
 from stereonet_ros.tools.node_process import start_node, stop_node
 
 

@@ -1,8 +1,9 @@
 """`stereonet_bench <what>`: the benchmarks, one command with a subcommand each, as `ros2 topic
 hz|bw|echo` groups its verbs; `stereonet_bench <what> --help` gives that benchmark's flags.
 
-Only the chosen benchmark's module is imported (the list below is the commands table's, in
-stereonet_ros/tools/commands.py), so this list answers with the base install, and so does each
+Each benchmark is a module of this folder (bench/<what>.py; `python -m stereonet_ros.tools.bench`
+runs this too). Only the chosen benchmark's module is imported (the list below is the commands
+table's, in stereonet_ros/tools/commands.py), so this list answers with the base install, and so does each
 benchmark's --help unless its module needs an extra to be imported at all (then it names that
 extra). What a benchmark's work needs beyond the base install (an extra, or torchao for the int8
 trial, which the package does not depend on) is named with how to install it before any of the
@@ -48,6 +49,3 @@ def main(argv: list[str] | None = None) -> int:
         return module.run(args)
     return commands.guarded(f"{PROG} {chosen.what}", work)
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -29,7 +29,7 @@ import subprocess
 import sys
 import time
 
-from stereonet_ros.tools.delivery_bench import fastdds_env, running_node
+from stereonet_ros.tools.bench.delivery import fastdds_env, running_node
 
 WATCH_PERIOD_S = 5.0  # adapt_output's rewrites are counted at this period; memory once a minute
 

@@ -47,7 +47,7 @@ from stereonet_ros.pipeline.messages import (
 )
 from stereonet_ros.pipeline.parameters import load_params_file
 from stereonet_ros.pipeline.sync import StereoFrame
-from stereonet_ros.tools.common import model_only_ms, scaled_sample
+from stereonet_ros.tools.bench.common import model_only_ms, scaled_sample
 from stereonet_ros.training.baselines import sgbm_matcher
 
 
