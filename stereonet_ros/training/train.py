@@ -16,15 +16,10 @@ import sys
 import torch
 import torch.distributed as dist
 
-from stereonet_ros.training.steps import TrainingError, random_crop
-from stereonet_ros.training.train_data import make_validation, split_validation_pairs
-from stereonet_ros.training.train_options import build_parser, parse_settings
+from stereonet_ros.training.steps import TrainingError
+from stereonet_ros.training.train_options import parse_settings
 from stereonet_ros.training.train_runtime import setup_runtime
 from stereonet_ros.training.trainer import Trainer
-
-# main is the command; the rest are reached through this module by tests written before the split
-# (test/unit/test_teacher.py); their homes are the modules they are imported from.
-__all__ = ["main", "build_parser", "make_validation", "random_crop", "split_validation_pairs"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,6 +15,9 @@ from stereonet_ros.data.datasets import MixedStereo
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample, read_unlabelled_pairs
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 from stereonet_ros.training import train
+from stereonet_ros.training.steps import random_crop
+from stereonet_ros.training.train_data import make_validation, split_validation_pairs
+from stereonet_ros.training.train_options import build_parser
 
 TINY = ["--k", "3", "--refinement-levels", "1", "--channels", "8", "--max-disparity", "31", "--workers", "0",
         "--no-progress", "--threads", "1", "--precision", "fp32"]
@@ -99,7 +102,7 @@ def test_teacher_pairs_scale_and_crop_exactly_as_ground_truth(scene, tmp_path):
         np.testing.assert_allclose(a["disparity"][0].numpy(), expected, rtol=1e-6)  # NaN where NaN
         for key in ("left", "right", "disparity"):  # the same draws: a teacher pair is a labelled pair
             np.testing.assert_array_equal(a[key].numpy(), b[key].numpy())
-        crops = [train.random_crop({**item, "labelled": torch.tensor(True)}, "48x96",
+        crops = [random_crop({**item, "labelled": torch.tensor(True)}, "48x96",
                                    torch.Generator().manual_seed(index)) for item in (a, b)]
         np.testing.assert_array_equal(crops[0]["disparity"].numpy(), crops[1]["disparity"].numpy())
         assert crops[0]["disparity"].shape == (1, 48, 96) and crops[0]["left"].shape == (3, 48, 96)
@@ -148,11 +151,11 @@ def test_trainer_learns_from_teacher_pairs_and_validates_on_held_out_scenes(scen
     printed = capsys.readouterr().out
     assert "teacher labels for 1 pairs (1 computed" in printed
     assert len(list((tmp_path / "cache").glob("*.npy"))) == 1
-    args = train.build_parser().parse_args(["--out", str(out), "--data", "pairs_csv", "--data-root", str(data),
+    args = build_parser().parse_args(["--out", str(out), "--data", "pairs_csv", "--data-root", str(data),
                                             "--validation-pairs", "s1", *TINY])
-    training, held = train.split_validation_pairs(args)
+    training, held = split_validation_pairs(args)
     assert [f.name for f in held] == ["train/middlebury2006/s1/view1.png"] and len(training) == 1
-    assert len(train.make_validation(args, None)) == 1
+    assert len(make_validation(args, None)) == 1
     for bad in (["--validation-pairs", "nowhere"], ["--teacher-fraction", "0.5"],
                 ["--teacher-data", "nosuchreader:x", "--teacher-fraction", "0.5"]):
         assert train.main(["--out", str(tmp_path / "bad"), "--data", "pairs_csv", "--data-root", str(data),
