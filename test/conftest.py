@@ -45,7 +45,7 @@ SHARED_STEREO = REPO_ROOT.parent / "shared" / "data" / "stereo"
 SHARED_TRAIN = REPO_ROOT.parent / "shared" / "data" / "train"
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")  # a path: module fixtures may build on it
 def shared_stereo() -> pathlib.Path:
     """The shared real benchmark samples; tests using it skip cleanly where it is absent."""
     if not SHARED_STEREO.is_dir():
@@ -53,7 +53,7 @@ def shared_stereo() -> pathlib.Path:
     return SHARED_STEREO
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def shared_train() -> pathlib.Path:
     """The shared training pairs (pairs.csv and its files); skips cleanly where absent."""
     if not (SHARED_TRAIN / "pairs.csv").is_file():

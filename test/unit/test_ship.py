@@ -9,6 +9,7 @@ import tempfile
 
 import cv2
 import numpy as np
+import pytest
 import torch
 from ros_helpers import write_constant_checkpoint
 
@@ -31,7 +32,21 @@ def labelled_folder(root):
     return f"folder:{root}"
 
 
-def test_ship_measures_and_records(tmp_path, shared_stereo):
+@pytest.fixture(scope="module")
+def development_subset(shared_stereo, tmp_path_factory) -> pathlib.Path:
+    """A data root with three of the development set's seven scenes (FlyingThings3D's, Middlebury
+    2003's two real ones): the same reader, evaluation and metrics as the whole set, in a fraction
+    of the time."""
+    root = tmp_path_factory.mktemp("development")
+    for benchmark in ("kitti2012", "kitti2015", "middlebury2014"):
+        (root / benchmark).mkdir()  # present and empty: the reader's layout, no scenes
+    # FlyingThings3D: where the constant network is right to a pixel somewhere (subpixel precision)
+    for benchmark in ("flyingthings3d", "middlebury2003"):
+        (root / benchmark).symlink_to(shared_stereo / benchmark, target_is_directory=True)
+    return root
+
+
+def test_ship_measures_and_records(tmp_path, development_subset):
     run = tmp_path / "run"
     run.mkdir()
     write_constant_checkpoint(run / "model.pt", levels=3)
@@ -41,7 +56,7 @@ def test_ship_measures_and_records(tmp_path, shared_stereo):
     output = tmp_path / "weights" / "stereonet_k3_multi.pt"
     output.parent.mkdir()
     args = ["--run", str(run), "--stage", "test stage", "--hardware", "test CPU", "--output", str(output),
-            "--data-root", str(shared_stereo), "--synthetic-count", "1", "--json", str(tmp_path / "e.json"),
+            "--data-root", str(development_subset), "--synthetic-count", "1", "--json", str(tmp_path / "e.json"),
             "--calibration-data", labelled_folder(tmp_path / "labelled")]
     assert ship.main(args) == 0
     assert ship.main(args) == 0  # shipped again further on: the same stage, not a new one
@@ -84,11 +99,11 @@ def test_a_fine_tuned_variant_inherits_the_lineage_of_the_file_it_started_from(t
     assert ship.earlier_stages(None, tmp_path / "new.pt") == []
 
 
-def test_calibrate_rewrites_a_shipped_file_with_its_calibration(tmp_path, shared_stereo):
+def test_calibrate_rewrites_a_shipped_file_with_its_calibration(tmp_path, development_subset):
     path = tmp_path / "stereonet_k3_single.pt"
     torch.manual_seed(0)
     save_checkpoint(path, build_stereonet(k=3, refinement_levels=1).eval(), metadata={"metrics": {"kept": 1.0}})
-    assert ship.main(["--calibrate", str(path), "--data-root", str(shared_stereo),
+    assert ship.main(["--calibrate", str(path), "--data-root", str(development_subset),
                       "--calibration-data", labelled_folder(tmp_path / "labelled")]) == 0
     metadata = load_checkpoint(path).metadata
     calibration = ConfidenceCalibration.from_metadata(metadata)
