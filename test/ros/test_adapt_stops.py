@@ -50,7 +50,8 @@ def checkpoint(tmp_path_factory):
 
 def test_the_worker_takes_a_core_from_inference_and_gives_it_back_when_its_budget_is_spent(context, checkpoint,
                                                                                           tmp_path):
-    rig = Rig(context, checkpoint, adapt=True, adapt_output=str(tmp_path / "adapted.pt"), adapt_minutes=0.75,
+    # A 21 s budget (was 45): the worker starts and adapts within about 10 s on a busy 2-core machine.
+    rig = Rig(context, checkpoint, adapt=True, adapt_output=str(tmp_path / "adapted.pt"), adapt_minutes=0.35,
               adapt_patience=0, status_period=0.2, precision="fp32", **FAST)
     try:
         watcher = Watcher(rig)
