@@ -20,8 +20,18 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+# Where the band product was measured to pay (docs/adaptation.md, "The weight gradient: three
+# routes"): training on one thread of an AVX2 CPU. On two threads torch's own backward was faster,
+# and CPUs with AVX-512 were not measured: there the module is torch's convolution.
+PAYS_ON_CAPABILITIES = ("AVX2",)
 BAND_PIXELS = 1536  # output pixels a band: 1.8 MB of im2col at 32 channels, which stays in cache
 MIN_PIXELS = 64 * 64  # smaller maps: torch's backward is fast enough, and a band's overhead dominates
+
+
+def pays() -> bool:
+    """Whether the band product is used where the module could use it: one torch thread on a
+    CPU kind it was measured to pay on (PAYS_ON_CAPABILITIES)."""
+    return torch.get_num_threads() == 1 and torch.backends.cpu.get_cpu_capability() in PAYS_ON_CAPABILITIES
 
 
 def eligible(conv: nn.Conv2d) -> bool:
@@ -59,11 +69,21 @@ def weight_gradient(inputs: torch.Tensor, grad_output: torch.Tensor, *, kernel: 
     return result.view(outputs, kernel, kernel, channels).permute(0, 3, 1, 2)
 
 
+def aten_weight_gradient(inputs: torch.Tensor, grad_output: torch.Tensor, weight: torch.Tensor, *,
+                         dilation: int) -> torch.Tensor:
+    """The same weight gradient from aten with oneDNN off (its im2col + GEMM kernel): the library
+    route that stereonet_bench train's aten-gradient option times against the band product."""
+    pad = dilation * (weight.shape[-1] // 2)
+    with torch.backends.mkldnn.flags(enabled=False):
+        return torch.ops.aten.convolution_backward(grad_output, inputs, weight, None, [1, 1], [pad, pad],
+                                                   [dilation, dilation], False, [0, 0], 1, [False, True, False])[1]
+
+
 class _BandConvolution(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, inputs, weight, bias, dilation: int):
+    def forward(ctx, inputs, weight, bias, dilation: int, route: str):
         ctx.save_for_backward(inputs, weight)
-        ctx.dilation, ctx.has_bias = dilation, bias is not None
+        ctx.dilation, ctx.has_bias, ctx.route = dilation, bias is not None, route
         return F.conv2d(inputs, weight, bias, padding=dilation * (weight.shape[-1] // 2), dilation=dilation)
 
     @staticmethod
@@ -77,26 +97,32 @@ class _BandConvolution(torch.autograd.Function):
             grad_input = torch.ops.aten.convolution_backward(
                 grad_output, inputs, weight, None, [1, 1], [pad, pad], [dilation, dilation], False, [0, 0], 1,
                 [True, False, False])[0]
-        if ctx.needs_input_grad[1]:
+        if ctx.needs_input_grad[1] and ctx.route == "aten":
+            grad_weight = aten_weight_gradient(inputs, grad_output, weight, dilation=dilation)
+        elif ctx.needs_input_grad[1]:
             grad_weight = weight_gradient(inputs, grad_output, kernel=kernel, dilation=dilation)
             grad_weight = grad_weight.contiguous(memory_format=torch.channels_last) \
                 if weight.is_contiguous(memory_format=torch.channels_last) else grad_weight.contiguous()
         if ctx.has_bias and ctx.needs_input_grad[2]:
             grad_bias = grad_output.sum(dim=(0, 2, 3))
-        return grad_input, grad_weight, grad_bias, None
+        return grad_input, grad_weight, grad_bias, None, None
 
 
 class BandGradientConv2d(nn.Conv2d):
     """nn.Conv2d whose weight gradient is the band product (module docstring) when training on a
-    CPU in fp32 with a channels-last input of at least MIN_PIXELS; torch's convolution otherwise."""
+    CPU in fp32 with a channels-last input of at least MIN_PIXELS, where it pays(); torch's
+    convolution otherwise.
+    weight_route "aten": aten's weight gradient with oneDNN off instead (for the benchmark)."""
+
+    weight_route = "band"
 
     def forward(self, inputs: torch.Tensor) -> torch.Tensor:
         if (torch.is_grad_enabled() and self.weight.requires_grad and inputs.device.type == "cpu"
                 and inputs.dtype == torch.float32 and self.weight.dtype == torch.float32
                 and not torch.is_autocast_enabled("cpu") and inputs.dim() == 4
                 and inputs.shape[-2] * inputs.shape[-1] >= MIN_PIXELS
-                and inputs.is_contiguous(memory_format=torch.channels_last)):
-            return _BandConvolution.apply(inputs, self.weight, self.bias, self.dilation[0])
+                and inputs.is_contiguous(memory_format=torch.channels_last) and pays()):
+            return _BandConvolution.apply(inputs, self.weight, self.bias, self.dilation[0], self.weight_route)
         return super().forward(inputs)
 
 

@@ -198,14 +198,20 @@ def test_the_weights_moving_average_is_what_is_evaluated_kept_and_returned():
     assert best == pytest.approx(result.after["teacher_epe_px"], rel=1e-5)
 
 
-def test_band_weight_gradients_train_as_torch_does():
+def test_band_weight_gradients_train_as_torch_does(monkeypatch):
     """On a CPU in fp32 the adaptation's convolutions take their weight gradients as band products
-    (training/conv_backward.py), in the trained network and its moving average alike; from the same
-    start and seed the gradients are torch's own within float rounding, and so are the losses after."""
+    (training/conv_backward.py, here wherever they can: conv_backward.pays() says where they do in
+    use), in the trained network and its moving average alike; the band products run, and from the
+    same start and seed the gradients are torch's own within float rounding, and so are the losses."""
     from torch import nn
 
     from stereonet_ros.training import conv_backward
     from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    computed = []
+    band_product = conv_backward.weight_gradient
+    monkeypatch.setattr(conv_backward, "pays", lambda: True)
+    monkeypatch.setattr(conv_backward, "weight_gradient",
+                        lambda *args, **kwargs: computed.append(1) or band_product(*args, **kwargs))
     pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
     runs = {}
     for band in (False, True):
@@ -218,6 +224,7 @@ def test_band_weight_gradients_train_as_torch_does():
     assert [type(m) for m in runs[True].candidate.modules() if isinstance(m, nn.Conv2d)] == \
         [type(m) for m in runs[True].model.modules() if isinstance(m, nn.Conv2d)]
     first = {band: run.train_step() for band, run in runs.items()}  # from the same weights and crops
+    assert computed  # band products ran (for the maps of MIN_PIXELS or more)
     assert first[True] == pytest.approx(first[False], rel=1e-5)
     for (name, ours), (_, theirs) in zip(runs[True].model.named_parameters(), runs[False].model.named_parameters()):
         scale = float(theirs.grad.abs().max())

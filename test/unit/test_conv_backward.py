@@ -9,7 +9,23 @@ from torch import nn
 from stereonet_ros.core.fast import to_channels_last
 from stereonet_ros.core.model import StereoNet, StereoNetConfig
 from stereonet_ros.training import conv_backward
-from stereonet_ros.training.conv_backward import BandGradientConv2d, use_band_gradients, weight_gradient
+from stereonet_ros.training.conv_backward import BandGradientConv2d, eligible, use_band_gradients, weight_gradient
+
+MEASURED_RULE = conv_backward.pays  # before the fixture below replaces it
+
+
+@pytest.fixture(autouse=True)
+def band_pays(monkeypatch):
+    """The band path wherever the module can take it, whatever CPU and thread count run the tests
+    (the rule of where it pays has a test of its own); counts the band products computed."""
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return weight_gradient(*args, **kwargs)
+    monkeypatch.setattr(conv_backward, "pays", lambda: True)
+    monkeypatch.setattr(conv_backward, "weight_gradient", counted)
+    return calls
 
 
 @pytest.mark.parametrize("kernel,dilation,channels,outputs", [(3, 1, 32, 32), (3, 4, 32, 32), (3, 2, 5, 7),
@@ -61,7 +77,7 @@ def test_band_module_input_gradient_matches_torch(monkeypatch):
     torch.testing.assert_close(grads[1], grads[0])
 
 
-def test_only_eligible_convolutions_change_and_the_model_trains_alike(monkeypatch):
+def test_only_eligible_convolutions_change_and_the_model_trains_alike(monkeypatch, band_pays):
     monkeypatch.setattr(conv_backward, "MIN_PIXELS", 1)
     torch.manual_seed(1)
     model = StereoNet(StereoNetConfig(k=3, refinement_levels=3, max_disparity=48))
@@ -76,6 +92,7 @@ def test_only_eligible_convolutions_change_and_the_model_trains_alike(monkeypatc
         network.train()
         outputs = network(left, right)["disparities"]
         sum(level.mean() for level in outputs).backward()
+        assert (len(band_pays) > 0) == (network is band)  # the band products ran, in the band model alone
     for (name, ours), (_, theirs) in zip(band.named_parameters(), model.named_parameters()):
         torch.testing.assert_close(ours.grad, theirs.grad, rtol=2e-3, atol=1e-5, msg=name)
 
@@ -91,3 +108,57 @@ def test_torch_path_off_the_cpu_fp32_training_case():
     assert conv(big).grad_fn.name() == "_BandConvolutionBackward"
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert conv(big).grad_fn.name() != "_BandConvolutionBackward"
+
+
+@pytest.mark.parametrize("conv,expected", [
+    (nn.Conv2d(4, 4, 3, padding=1), True),
+    (nn.Conv2d(4, 4, 3, padding=2, dilation=2), True),
+    (nn.Conv2d(4, 4, 3, padding=1, stride=2), False),
+    (nn.Conv2d(4, 4, 3, padding=1, groups=2), False),
+    (nn.Conv2d(4, 4, (3, 5), padding=(1, 2)), False),
+    (nn.Conv2d(4, 4, 4, padding=2), False),
+    (nn.Conv2d(4, 4, 3, padding=0), False),
+    (nn.Conv2d(4, 4, 3, padding=1, padding_mode="reflect"), False),
+    (nn.Conv2d(4, 4, 3, padding=(2, 1), dilation=(2, 1)), False),
+])
+def test_eligible_refuses_what_the_band_product_does_not_compute(conv, expected):
+    assert eligible(conv) is expected
+    assert use_band_gradients(conv) == int(expected)
+
+
+def test_the_band_path_runs_only_where_it_was_measured_to_pay(monkeypatch):
+    """One torch thread on an AVX2 CPU: band products; two threads, or a CPU kind not measured:
+    torch's own backward."""
+    threads = torch.get_num_threads()
+    try:
+        for capability, count, expected in (("AVX2", 1, True), ("AVX2", 2, False), ("AVX512", 1, False),
+                                            ("DEFAULT", 1, False)):
+            monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda value=capability: value)
+            torch.set_num_threads(count)
+            assert MEASURED_RULE() is expected, (capability, count)
+    finally:
+        torch.set_num_threads(threads)
+    monkeypatch.setattr(conv_backward, "pays", MEASURED_RULE)
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    conv = nn.Conv2d(4, 4, 3, padding=1)
+    use_band_gradients(conv)
+    assert conv(torch.randn(1, 4, 80, 80).contiguous(memory_format=torch.channels_last)).grad_fn.name() != \
+        "_BandConvolutionBackward"
+
+
+def test_a_frozen_weight_takes_torchs_path_and_gets_no_gradient(band_pays):
+    """A weight that does not require a gradient (a frozen layer): torch's convolution, the input's
+    gradient as torch computes it, no weight gradient and no band product."""
+    conv = nn.Conv2d(8, 8, 3, padding=1).to(memory_format=torch.channels_last)
+    reference = copy.deepcopy(conv)
+    use_band_gradients(conv)
+    for network in (conv, reference):
+        network.weight.requires_grad_(False)
+    inputs = torch.randn(1, 8, 80, 80).contiguous(memory_format=torch.channels_last)
+    grads = []
+    for network in (conv, reference):
+        leaf = inputs.clone().requires_grad_(True)
+        network(leaf).square().sum().backward()
+        grads.append(leaf.grad)
+    torch.testing.assert_close(grads[0], grads[1])
+    assert conv.weight.grad is None and conv.bias.grad is not None and not band_pays

@@ -19,9 +19,11 @@ or bf16 (e.g. threads2+batch2+compile, threads2+batch2+bf16); what it leaves out
 `stereonet_adapt` and the node's online worker run) on the teacher's labels of real frames
 (``--frames``, a folder of left/right pairs) or generated scenes, with two more option parts:
 photometric (the photometric term where the teacher is silent), average-teacher (the moving
-average's labels there) and band-gradient (the weight gradients as band products,
+average's labels there), band-gradient (the weight gradients as band products,
 training/conv_backward.py, as stereonet_adapt and the worker use them on a CPU in fp32; without it
-the step is torch's own convolution backward):
+the step is torch's own convolution backward) and aten-gradient (the band path's modules, their
+weight gradient from aten with oneDNN off: im2col + GEMM). Without channels-last the 2D
+convolutions run NCHW, oneDNN's blocked kernels, where the band path does not apply:
 
     stereonet_bench train --loop adaptation --frames ../shared/data/adapt/drivingstereo \
         --options threads1,threads1+batch2+channels-last --crop 128x320
@@ -60,6 +62,7 @@ class StepOption:
     photometric: bool = False
     average_teacher: bool = False
     band_gradient: bool = False
+    aten_gradient: bool = False  # the band path's weight gradient from aten with oneDNN off instead
     precision: str | None = None  # None: --precision's
 
 
@@ -72,14 +75,14 @@ def parse_option(text: str) -> StepOption:
             fields["batch"] = int(part[5:])
         elif part == "channels-last":
             fields["channels_last"] = True
-        elif part in ("compile", "photometric", "average-teacher", "band-gradient"):
+        elif part in ("compile", "photometric", "average-teacher", "band-gradient", "aten-gradient"):
             fields[part.replace("-", "_")] = True
         elif part in ("fp32", "bf16"):
             fields["precision"] = part
         else:
             raise argparse.ArgumentTypeError(f"unknown option part {part!r} in {text!r} (threadsN, batchN, "
                                              "channels-last, compile, photometric, average-teacher, band-gradient, "
-                                             "fp32, bf16)")
+                                             "aten-gradient, fp32, bf16)")
     if fields.get("threads", 1) < 1 or fields.get("batch", 1) < 1:
         raise argparse.ArgumentTypeError(f"{text}: threads and batch must be at least 1")
     return StepOption(**fields)
@@ -191,6 +194,7 @@ def run_adaptation(args: argparse.Namespace) -> int:
     """--loop adaptation: the adaptation's step for each option, ratios to the first."""
     from stereonet_ros.core.checkpoint import load_checkpoint, shipped_or_random_weights
     from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    from stereonet_ros.training.conv_backward import BandGradientConv2d
     height, width = (int(v) for v in args.crop.split("x"))
     pairs = adaptation_pairs(args)
     levels = args.k if args.refinement_levels is None else args.refinement_levels
@@ -204,8 +208,12 @@ def run_adaptation(args: argparse.Namespace) -> int:
                                           precision=option.precision or args.precision,
                                           photometric_weight=1.0 if option.photometric else 0.0,
                                           average_teacher_decay=0.99 if option.average_teacher else 0.0,
-                                          band_gradients=option.band_gradient)
+                                          band_gradients=option.band_gradient or option.aten_gradient)
             adaptation = Adaptation(load_checkpoint(weights).build_model(), pairs, settings)
+            if option.aten_gradient:
+                for module in adaptation.model.modules():
+                    if isinstance(module, BandGradientConv2d):
+                        module.weight_route = "aten"
             for _ in range(args.warmup):
                 adaptation.train_step()
             times = []
