@@ -3,7 +3,7 @@
 Thin rclpy wiring over the ROS-free pipeline: pipeline/messages.py (conversions), pipeline/sync.py
 (pairing), pipeline/frame.py (one frame's work), pipeline/health.py (diagnostics), core/geometry.py
 (calibration, depth, points) and core/predictor.py (the network); online adaptation's side is
-ros/adaptation.py (the worker itself is training/online.py).
+ros/node_adaptation.py (the worker itself is training/adapt_worker.py).
 
 Threads: the executor thread only pairs stamps (cheap, no conversion); a worker thread
 takes the newest complete frame from a one-slot mailbox and runs the model, so a camera faster
@@ -66,9 +66,9 @@ from stereonet_ros.pipeline.parameters import (
 from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier
 from stereonet_ros.pipeline.resources import fastdds_profile
 from stereonet_ros.pipeline.sync import SequenceGaps, StampGaps, StereoSynchronizer
-from stereonet_ros.ros.adaptation import NodeAdaptation, adapted_predictor
+from stereonet_ros.ros.node_adaptation import NodeAdaptation, adapted_predictor
 from stereonet_ros.ros.qos import InputSubscription
-from stereonet_ros.training.online import AdaptationSupervisor
+from stereonet_ros.training.adapt_worker import AdaptationSupervisor
 
 ERROR_THROTTLE_S = 2.0
 INFO_WAIT_S = 0.1
@@ -149,7 +149,7 @@ class StartupError(RuntimeError):
 class StereoNetNode(Node):
     """The node: a frame's way is subscribe, pair (executor thread), prepare, infer, publish
     (inference thread), report (timers). Parameter changes switch the model at run time; online
-    adaptation is the NodeAdaptation it holds (ros/adaptation.py). See config/stereonet.yaml."""
+    adaptation is the NodeAdaptation it holds (ros/node_adaptation.py). See config/stereonet.yaml."""
 
     # The output publishers under the names tests and tools wait on.
     pub_disparity = property(attrgetter("outputs.disparity"))

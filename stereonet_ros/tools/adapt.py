@@ -37,7 +37,7 @@ from stereonet_ros.data.readers import read_frame_folders, read_sequence_pairs
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
 from stereonet_ros.pipeline.rectify import Rectifier
-from stereonet_ros.training.adapt import (
+from stereonet_ros.training.adapt_loop import (
     TEACHER_DESCRIPTION,
     Adaptation,
     AdaptationError,

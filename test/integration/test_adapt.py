@@ -147,7 +147,7 @@ def test_weights_that_go_non_finite_are_not_kept_and_the_best_come_back(weight_a
     figure never counts as the best, and the weights return to the best ones. With the moving
     average as the candidate (it skips the skipped steps, so it stays finite) the trained weights'
     own check sends them back."""
-    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
     torch.manual_seed(0)
     model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
     pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
@@ -174,7 +174,7 @@ def test_the_weights_moving_average_is_what_is_evaluated_kept_and_returned():
     """With weight_average_decay, every step moves the average by (1 - decay) towards the trained
     weights (the first copies them); the held-back figures are the average's, and the weights the
     run ends with reproduce the best figure it recorded."""
-    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
     torch.manual_seed(0)
     model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
     pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
@@ -206,7 +206,7 @@ def test_band_weight_gradients_train_as_torch_does(monkeypatch):
     from torch import nn
 
     from stereonet_ros.training import conv_backward
-    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
     computed = []
     band_product = conv_backward.weight_gradient
     monkeypatch.setattr(conv_backward, "pays", lambda: True)
@@ -236,7 +236,7 @@ def test_band_weight_gradients_train_as_torch_does(monkeypatch):
 def test_the_default_teacher_cache_honours_xdg_cache_home(monkeypatch, tmp_path):
     """Without a cache given, the adaptation's teacher labels go to
     $XDG_CACHE_HOME/stereonet_ros/teacher (~/.cache by default): the held-back frame's at once."""
-    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
     monkeypatch.delenv("STEREONET_TEACHER_CACHE", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)

@@ -16,7 +16,7 @@ ALLOWED = {
     "pipeline": {"pipeline", "core"},
     "data": {"data", "core"},
     "bag": {"bag", "pipeline", "core", "data"},
-    # The node wires in online adaptation (training/online.py: the reservoir and the worker).
+    # The node wires in online adaptation (training/adapt_worker.py: the reservoir and the worker).
     "ros": {"ros", "bag", "pipeline", "core", "data", "training"},
     "fleet": {"fleet", "bag", "pipeline", "core", "data"},
     "training": {"training", "data", "core"},

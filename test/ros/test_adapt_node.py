@@ -17,7 +17,7 @@ from std_msgs.msg import String
 from stereonet_ros.core.checkpoint import load_checkpoint
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
-from stereonet_ros.training.online import MIN_SWITCH_GAIN
+from stereonet_ros.training.adapt_worker import MIN_SWITCH_GAIN
 
 WIDTH, HEIGHT = 96, 64
 # A tiny reservoir and evaluations every few steps: the constant network is far from the teacher's

@@ -38,7 +38,7 @@ from test_adapt_node import FAST, Watcher, _alive, feed_until, restarted_dispari
 
 from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint
 from stereonet_ros.core.predictor import StereoPredictor
-from stereonet_ros.training.online import MAX_RESTARTS
+from stereonet_ros.training.adapt_worker import MAX_RESTARTS
 
 ERROR, WARN = bytes([2]), bytes([1])
 
@@ -149,7 +149,7 @@ class Driver:
 # node and checkpoint writer; the worker (a spawned process) is untouched.
 SLOW_SECOND_WRITE = """
 import io, sys, threading, torch
-from stereonet_ros.ros import adaptation
+from stereonet_ros.ros import node_adaptation as adaptation
 real_torch_save, real_save_checkpoint, calls, state = torch.save, adaptation.save_checkpoint, [], threading.local()
 def save_checkpoint(*args, **kwargs):
     calls.append(args[0])

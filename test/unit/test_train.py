@@ -547,8 +547,14 @@ def test_batches_of_real_pairs_of_different_sizes_train(tmp_path):
     assert len(losses) == 3 and all(np.isfinite(losses) & (np.array(losses) > 0))
 
 
-def test_compiled_step_has_the_eager_gradients(tmp_path):
-    """--compile (inductor, forward and backward) computes the gradients eager computes, and trains."""
+def test_compiled_step_has_the_eager_gradients(tmp_path, monkeypatch):
+    """--compile (torch.compile, forward and backward) computes the gradients eager computes, and
+    trains. Compiled with aot_eager: the graphs the trainer's compile captures (dynamo) and splits
+    into forward and backward (AOT autograd) run as they are, without inductor's code generation,
+    which costs two minutes on two cores and is torch's own (test_fast checks inductor's output)."""
+    compile_with_inductor = torch.compile
+    monkeypatch.setattr(torch, "compile", lambda model, **kwargs: compile_with_inductor(
+        model, **{**kwargs, "backend": "aot_eager"}))
     samples = [_sample(3, 32, 64), _sample(4, 32, 64)]
     gradients = []
     for compiled in (False, True):

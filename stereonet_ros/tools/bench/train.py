@@ -176,7 +176,7 @@ def measure(option: StepOption, args, out: pathlib.Path, samples: list[dict]) ->
 def adaptation_pairs(args) -> list[tuple[str, object, object]]:
     """(name, left, right) RGB uint8 views the adaptation step trains on."""
     from stereonet_ros.data.readers import read_frame_folders
-    from stereonet_ros.training.adapt import image_pairs_from_samples
+    from stereonet_ros.training.adapt_loop import image_pairs_from_samples
     if args.frames is not None:
         pairs = image_pairs_from_samples([found.load() for found in read_frame_folders(args.frames)])
         if len(pairs) < 4:
@@ -193,7 +193,7 @@ def adaptation_pairs(args) -> list[tuple[str, object, object]]:
 def run_adaptation(args: argparse.Namespace) -> int:
     """--loop adaptation: the adaptation's step for each option, ratios to the first."""
     from stereonet_ros.core.checkpoint import load_checkpoint, shipped_or_random_weights
-    from stereonet_ros.training.adapt import Adaptation, AdaptationSettings
+    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
     from stereonet_ros.training.conv_backward import BandGradientConv2d
     height, width = (int(v) for v in args.crop.split("x"))
     pairs = adaptation_pairs(args)

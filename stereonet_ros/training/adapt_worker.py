@@ -1,5 +1,5 @@
 """Online adaptation inside the node (`adapt: true`): the camera's frames kept in a bounded
-reservoir, and a worker process that adapts on them with stereonet_adapt's loop (training/adapt.py).
+reservoir, and a worker process that adapts on them with stereonet_adapt's loop (training/adapt_loop.py).
 
 ROS-free. The node offers its frames to an ``AdaptationSupervisor``, which keeps the reservoir,
 runs the worker in a spawned process (never forked: the node's process has initialised rclpy and
@@ -50,7 +50,7 @@ from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from stereonet_ros.core.predictor import native_bf16_cpu, resolve_device, scaled_views
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
 from stereonet_ros.data.teacher import TeacherSettings, teacher_labels
-from stereonet_ros.training.adapt import MIN_FRAMES, Adaptation, AdaptationSettings, rgb_view
+from stereonet_ros.training.adapt_loop import MIN_FRAMES, Adaptation, AdaptationSettings, rgb_view
 
 # Normalised 32x24 grey thumbnails, mean absolute difference: below distinct frames, above sensor
 # noise, small shifts and exposure changes (the figures: docs/adaptation.md, "Where the defaults come from").

@@ -140,7 +140,7 @@ class Adaptation:
     """One adaptation run of ``model`` on ``pairs`` ((name, left, right) with (H, W, 3) RGB uint8
     views), resumable from ``state_path`` (written at every evaluation, atomically).
 
-    ``pairs`` None: no frames yet; the online worker (training/online.py) gives them, and changes
+    ``pairs`` None: no frames yet; the online worker (training/adapt_worker.py) gives them, and changes
     them, with use_frames(), keeping the model and the optimiser's state."""
 
     def __init__(self, model: StereoNet, pairs: list[tuple[str, np.ndarray, np.ndarray]] | None,

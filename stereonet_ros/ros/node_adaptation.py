@@ -1,7 +1,7 @@
 """The node's side of online adaptation (`adapt: true`): start and stop the worker as the
 parameters say, offer it frames, switch to the weights it hands back, report its state.
 
-The learning runs in training/online.py's spawned worker (AdaptationSupervisor). The node holds
+The learning runs in training/adapt_worker.py's spawned worker (AdaptationSupervisor). The node holds
 one NodeAdaptation and gives it narrow callables: what is served, how to serve another
 predictor, how to warm one up, how to set its own parameters. No rclpy here: the node passes
 its logger in.
@@ -31,8 +31,8 @@ from stereonet_ros.pipeline.parameters import (
     predictor_from_params,
     unwritable_reason,
 )
-from stereonet_ros.training.adapt import TEACHER_DESCRIPTION
-from stereonet_ros.training.online import AdaptationSupervisor, HandedBack, WorkerSettings
+from stereonet_ros.training.adapt_loop import TEACHER_DESCRIPTION
+from stereonet_ros.training.adapt_worker import AdaptationSupervisor, HandedBack, WorkerSettings
 
 ADAPT_OFFER_PERIOD_S = 0.5  # at most two frames a second are considered for the adaptation's reservoir
 THREAD_JOIN_S = 120.0  # at shutdown, a switch in flight may be compiling: wait for it, within reason

@@ -23,8 +23,8 @@ from stereonet_ros.core.checkpoint import load_checkpoint
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 from stereonet_ros.pipeline import parameters
 from stereonet_ros.pipeline.health import ERROR, OK, WARN, HealthMonitor
-from stereonet_ros.training import online
-from stereonet_ros.training.online import MIN_SWITCH_GAIN, FrameReservoir, OnlineWorker, Progress, WorkerSettings
+from stereonet_ros.training import adapt_worker
+from stereonet_ros.training.adapt_worker import MIN_SWITCH_GAIN, FrameReservoir, OnlineWorker, Progress, WorkerSettings
 
 
 def noise(seed: int, shape=(48, 64, 3), dtype=np.uint8) -> np.ndarray:
@@ -107,11 +107,11 @@ def test_too_small_a_reservoir_is_refused():
 
 
 def test_worker_precision_is_bf16_only_where_the_cpu_has_it(monkeypatch):
-    monkeypatch.setattr(online, "native_bf16_cpu", lambda: False)
-    assert online.training_precision("auto", torch.device("cpu")) == "fp32"
-    monkeypatch.setattr(online, "native_bf16_cpu", lambda: True)
-    assert online.training_precision("auto", torch.device("cpu")) == "bf16"
-    assert online.training_precision("fp32", torch.device("cpu")) == "fp32"
+    monkeypatch.setattr(adapt_worker, "native_bf16_cpu", lambda: False)
+    assert adapt_worker.training_precision("auto", torch.device("cpu")) == "fp32"
+    monkeypatch.setattr(adapt_worker, "native_bf16_cpu", lambda: True)
+    assert adapt_worker.training_precision("auto", torch.device("cpu")) == "bf16"
+    assert adapt_worker.training_precision("fp32", torch.device("cpu")) == "fp32"
 
 
 def test_the_stop_rule_counts_small_gains_that_add_up_but_not_a_slow_drift():
@@ -220,7 +220,7 @@ def _supervisor_process(tmp_path: pathlib.Path) -> tuple[subprocess.Popen, pathl
     """A process that makes an AdaptationSupervisor (its hand-off folder under ``tmp_path``) and
     waits; returns it and the folder it made."""
     process = subprocess.Popen(
-        [sys.executable, "-c", "import time; from stereonet_ros.training.online import AdaptationSupervisor; "
+        [sys.executable, "-c", "import time; from stereonet_ros.training.adapt_worker import AdaptationSupervisor; "
          "print(AdaptationSupervisor(lambda: None, capacity=8).handoff_dir, flush=True); time.sleep(300)"],
         env={**os.environ, "TMPDIR": str(tmp_path)}, stdout=subprocess.PIPE, text=True)
     return process, pathlib.Path(process.stdout.readline().strip())
@@ -238,7 +238,7 @@ def test_hand_off_folders_of_killed_nodes_are_removed_at_start_and_live_ones_kep
         unnamed.mkdir()
         assert killed[1].is_dir() and live[1].is_dir() and live[1].name.startswith(f"stereonet_adapt_{live[0].pid}_")
         monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
-        supervisor = online.AdaptationSupervisor(lambda: None, capacity=8)
+        supervisor = adapt_worker.AdaptationSupervisor(lambda: None, capacity=8)
         assert not killed[1].exists() and live[1].is_dir() and unnamed.is_dir()
         assert supervisor.handoff_dir.parent == tmp_path and supervisor.handoff_dir.is_dir()
         supervisor.stop()
