@@ -42,11 +42,12 @@ from stereonet_ros.core.loss import (
     visible_in_right_view,
     warp_right_to_left,
 )
+from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.core.model import StereoNet, upsample_disparity
 from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import MixedStereo
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
-from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teacher_labels
+from stereonet_ros.data.teacher import TeacherCache, with_teacher_labels
 from stereonet_ros.training.conv_backward import use_band_gradients
 from stereonet_ros.training.steps import (
     AUTOCAST_DTYPES,
@@ -98,7 +99,7 @@ class AdaptationSettings:
     hold_out_every: int = 4
     seed: int = 0
     precision: str = "auto"
-    teacher: TeacherSettings = TeacherSettings()
+    teacher: MatcherSettings = MatcherSettings()
     photometric_weight: float = 0.0
     average_teacher_decay: float = 0.0
     weight_average_decay: float = 0.95  # the average sits closer to the minimum the weights wander around

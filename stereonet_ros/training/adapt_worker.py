@@ -47,9 +47,9 @@ import numpy as np
 import torch
 
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from stereonet_ros.core.matcher import MatcherSettings, confident_disparity
 from stereonet_ros.core.predictor import native_bf16_cpu, resolve_device, scaled_views
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
-from stereonet_ros.data.teacher import TeacherSettings, teacher_labels
 from stereonet_ros.training.adapt_loop import MIN_FRAMES, Adaptation, AdaptationSettings, rgb_view
 
 # Normalised 32x24 grey thumbnails, mean absolute difference: below distinct frames, above sensor
@@ -240,7 +240,7 @@ class OnlineWorker:
         checkpoint = load_checkpoint(settings.weights)
         model = checkpoint.build_model(max_disparity=settings.max_disparity)
         self.precision = training_precision(settings.precision, device)
-        self.teacher = TeacherSettings(max_disparity=settings.max_disparity)
+        self.teacher = MatcherSettings(max_disparity=settings.max_disparity)
         self.adaptation = Adaptation(model, None, AdaptationSettings(
             crop=settings.crop, batch_size=settings.batch_size, lr=settings.lr, evaluate_every=settings.evaluate_every,
             seed=settings.seed, precision=self.precision, teacher=self.teacher,
@@ -313,7 +313,7 @@ class OnlineWorker:
             if message[0] == "stop":
                 return False
             _, slot, held, left, right = message
-            labels = teacher_labels(left, right, self.teacher)
+            labels = confident_disparity(left, right, self.teacher)
             self.frames.pop(slot, None)
             if np.isfinite(labels).mean() < MIN_LABELLED_FRACTION:
                 self.unlabelled += 1

@@ -17,7 +17,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from stereonet_ros.data.teacher import grey, make_sgbm
+from stereonet_ros.core.matcher import grey, make_sgbm
 
 
 def fill_from_left(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:

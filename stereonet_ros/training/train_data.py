@@ -15,10 +15,11 @@ import re
 import torch
 from torch.utils.data import Dataset
 
+from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.core.model import StereoNetConfig
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
-from stereonet_ros.data.teacher import TeacherCache, TeacherSettings, with_teacher_labels, without_labelled_images
+from stereonet_ros.data.teacher import TeacherCache, with_teacher_labels, without_labelled_images
 from stereonet_ros.training.steps import TrainingError
 from stereonet_ros.training.train_settings import TrainSettings
 from stereonet_ros.training.validation import SPLITS, HeldOut, ValidationSplitError, resolve_split
@@ -126,7 +127,7 @@ def make_teacher_dataset(args: TrainSettings, labelled_files: list, held_out: He
     files = [found for found in files if held_out is None or held_out.keeps(found.name)]
     _, held = split_validation_pairs(args, held_out)
     files, dropped = without_labelled_images(files, labelled_files + held)
-    cache = TeacherCache(args.teacher_cache, TeacherSettings(uniqueness=args.teacher_uniqueness,
+    cache = TeacherCache(args.teacher_cache, MatcherSettings(uniqueness=args.teacher_uniqueness,
                                                              max_disparity=args.max_disparity))
     dataset = BenchmarkDataset(with_teacher_labels(files, cache), cache=False)
     density = [float(torch.isfinite(dataset[index]["disparity"]).float().mean()) for index in range(len(dataset))]
@@ -176,7 +177,7 @@ def make_held_out(args: TrainSettings) -> HeldOut | None:
         # Validation labels use the teacher's default strictness, so trials of other strictness compare.
         return resolve_split(SPLITS[args.validation_split], args.data_root,
                              teacher_cache=TeacherCache(args.teacher_cache,
-                                                        TeacherSettings(max_disparity=args.max_disparity)))
+                                                        MatcherSettings(max_disparity=args.max_disparity)))
     except ValidationSplitError as error:
         raise TrainingError(str(error)) from error
 

@@ -31,7 +31,7 @@ import pickle
 import torch
 
 from stereonet_ros.core.loss import PAPER_LOSS_SCALE
-from stereonet_ros.data.teacher import TeacherSettings
+from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.training.train_settings import TrainSettings
 from stereonet_ros.training.validation import SPLITS
 
@@ -132,7 +132,7 @@ def _teacher_and_validation_arguments(parser) -> None:
                         help="draw the teacher's pairs whose names match REGEX WEIGHT times as often as the others "
                              "(default 1; the first matching entry counts; repeatable), e.g. "
                              "'kitti|libelas=3' to weight driving scenes up")
-    parser.add_argument("--teacher-uniqueness", type=int, default=TeacherSettings.uniqueness,
+    parser.add_argument("--teacher-uniqueness", type=int, default=MatcherSettings.uniqueness,
                         help="SGBM uniqueness ratio (percent) of the teacher's labels")
     parser.add_argument("--teacher-cache", type=pathlib.Path, default=None,
                         help="folder of cached teacher labels (default: $STEREONET_TEACHER_CACHE, else "

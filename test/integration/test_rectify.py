@@ -162,11 +162,11 @@ def reference(interior):
 def test_the_geometry_of_the_round_trip_is_exact_for_a_classical_matcher(raw_pair, interior):
     """SGBM's confident disparities on the re-rectified pair and on the original agree within 1 px
     on at least 95 % of the pixels both keep."""
-    from stereonet_ros.data.teacher import teacher_labels
+    from stereonet_ros.core.matcher import confident_disparity
     rgb = [np.repeat(view[..., None], 3, axis=2) for view in (SAMPLE.left, SAMPLE.right,
                                                                *Rectifier().rectify(*raw_pair, raw_info("left"),
                                                                                     raw_info("right")))]
-    original, recovered = teacher_labels(rgb[0], rgb[1]), teacher_labels(rgb[2], rgb[3])
+    original, recovered = confident_disparity(rgb[0], rgb[1]), confident_disparity(rgb[2], rgb[3])
     kept = np.isfinite(original) & np.isfinite(recovered) & interior
     assert kept.mean() > 0.3 and (np.abs(original - recovered)[kept] <= 1.0).mean() >= 0.95
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from stereonet_ros.core import matcher
 from stereonet_ros.data import teacher
 from stereonet_ros.data.datasets import MixedStereo
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample, read_unlabelled_pairs
@@ -29,8 +30,8 @@ def scene():
 
 
 def test_labels_are_sgbms_kept_pixels_and_nan_elsewhere(scene):
-    settings = teacher.TeacherSettings(max_disparity=32)
-    labels = teacher.teacher_labels(scene.left, scene.right, settings)
+    settings = matcher.MatcherSettings(max_disparity=32)
+    labels = matcher.confident_disparity(scene.left, scene.right, settings)
     grey = [cv2.cvtColor(view, cv2.COLOR_RGB2GRAY) for view in (scene.left, scene.right)]
     raw = cv2.StereoSGBM_create(minDisparity=0, numDisparities=32, blockSize=5, P1=200, P2=800, disp12MaxDiff=1,
                                 uniquenessRatio=15, speckleWindowSize=100, speckleRange=2,
@@ -44,20 +45,21 @@ def test_labels_are_sgbms_kept_pixels_and_nan_elsewhere(scene):
 
 
 def test_a_stricter_uniqueness_keeps_fewer_pixels(scene):
-    loose = teacher.teacher_labels(scene.left, scene.right, teacher.TeacherSettings(max_disparity=32, uniqueness=5))
-    strict = teacher.teacher_labels(scene.left, scene.right, teacher.TeacherSettings(max_disparity=32, uniqueness=40))
+    settings = {uniqueness: matcher.MatcherSettings(max_disparity=32, uniqueness=uniqueness) for uniqueness in (5, 40)}
+    loose = matcher.confident_disparity(scene.left, scene.right, settings[5])
+    strict = matcher.confident_disparity(scene.left, scene.right, settings[40])
     assert np.isfinite(strict).sum() < np.isfinite(loose).sum()
 
 
 def test_search_range_is_a_multiple_of_16_below_the_width():
-    settings = teacher.TeacherSettings(max_disparity=100)
+    settings = matcher.MatcherSettings(max_disparity=100)
     assert settings.search_range(1000) == 112 and settings.search_range(70) == 64
     with pytest.raises(ValueError, match="too narrow"):
         settings.search_range(16)
 
 
 def test_cache_computes_once_and_a_changed_image_or_setting_is_a_new_label(scene, tmp_path):
-    settings = teacher.TeacherSettings(max_disparity=32)
+    settings = matcher.MatcherSettings(max_disparity=32)
     cache = teacher.TeacherCache(tmp_path / "cache", settings)
     first = cache.labels(scene.left, scene.right)
     again = cache.labels(scene.left, scene.right)
@@ -71,7 +73,7 @@ def test_cache_computes_once_and_a_changed_image_or_setting_is_a_new_label(scene
     changed[40:60, 80:120] = 255 - changed[40:60, 80:120]
     cache.labels(changed, scene.right)
     assert cache.computed == 2
-    stricter = teacher.TeacherCache(tmp_path / "cache", teacher.TeacherSettings(max_disparity=32, uniqueness=30))
+    stricter = teacher.TeacherCache(tmp_path / "cache", matcher.MatcherSettings(max_disparity=32, uniqueness=30))
     stricter.labels(scene.left, scene.right)
     assert stricter.computed == 1 and len(list((tmp_path / "cache").glob("*.npy"))) == 3
     assert not list((tmp_path / "cache").glob("*.tmp"))  # written whole, then renamed
@@ -85,7 +87,7 @@ def test_cache_computes_once_and_a_changed_image_or_setting_is_a_new_label(scene
 def test_teacher_pairs_scale_and_crop_exactly_as_ground_truth(scene, tmp_path):
     """A teacher pair through MixedStereo's scaling and the trainer's crop gives the same tensors as
     a labelled pair whose ground truth is those labels: one code path, NaN kept NaN."""
-    cache = teacher.TeacherCache(tmp_path / "cache", teacher.TeacherSettings(max_disparity=32))
+    cache = teacher.TeacherCache(tmp_path / "cache", matcher.MatcherSettings(max_disparity=32))
     labels = cache.labels(scene.left, scene.right)
     pair = StereoSample(name="p", left=scene.left, right=scene.right, disparity=scene.disparity_left)
     teacher_files = teacher.with_teacher_labels([SampleFile("p", lambda: pair)], cache)

@@ -14,9 +14,10 @@ import torch
 from test_teacher import write_pairs_csv
 
 from stereonet_ros.core.checkpoint import load_checkpoint
+from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.data.readers import READERS
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
-from stereonet_ros.data.teacher import TeacherCache, TeacherSettings
+from stereonet_ros.data.teacher import TeacherCache
 from stereonet_ros.training import train, validation
 from stereonet_ros.training.validation import KINDS_SPLIT, ValidationGroup, resolve_split
 
@@ -56,7 +57,7 @@ def _write_training_folder(root: pathlib.Path) -> None:
 def test_held_out_pairs_are_validated_by_kind_and_kept_out_of_every_source(tmp_path):
     root = tmp_path / "train"
     _write_training_folder(root)
-    held = resolve_split(TINY_SPLIT, root, teacher_cache=TeacherCache(tmp_path / "cache", TeacherSettings(32)))
+    held = resolve_split(TINY_SPLIT, root, teacher_cache=TeacherCache(tmp_path / "cache", MatcherSettings(32)))
     assert [label for label, _ in held.groups] == ["indoor (ground truth)", "driving (teacher)", "outdoor (teacher)"]
     assert [len(dataset) for _, dataset in held.groups] == [1, 2, 1]  # frames 0 and 2 of held_seq
     driving = held.groups[1][1][0]
@@ -108,7 +109,7 @@ def test_trainer_with_a_kind_split_reports_every_kind_and_keeps_best_by_their_me
 def test_the_kinds_split_fits_the_shared_training_folder(shared_train):
     """Every group of the shipped split finds its pairs in ../shared/data/train, and none of them,
     nor the other copies of the held-out places, is left in any training source."""
-    held = resolve_split(KINDS_SPLIT, shared_train, teacher_cache=TeacherCache(settings=TeacherSettings()))
+    held = resolve_split(KINDS_SPLIT, shared_train, teacher_cache=TeacherCache(settings=MatcherSettings()))
     assert {label.split(" (")[0] for label, _ in held.groups} == {"middlebury", "driving", "outdoor", "indoor grey"}
     assert all(len(dataset) > 0 for _, dataset in held.groups)
     held_names = [file.name for _, dataset in held.groups for part in getattr(dataset, "datasets", [dataset])
