@@ -82,3 +82,13 @@ def confident_disparity(left: np.ndarray, right: np.ndarray,
     RGB or (H, W) grey uint8 -> (H, W) float32 px of the left view (x_right = x_left - d), NaN
     where SGBM kept no match."""
     return confident_from_raw(sgbm_raw(left, right, settings))
+
+
+def fuse_with_hints(disparity: np.ndarray, hints: np.ndarray) -> np.ndarray:
+    """The fixed fusion of the guide's first way (no training): the matcher's confident pixels
+    where it has them, the network's disparity elsewhere. disparity: (H, W) float px, the
+    network's; hints: (H, W) float px, NaN where the matcher is silent (confident_disparity)."""
+    if disparity.shape != hints.shape:
+        raise ValueError(f"hints {hints.shape[1]}x{hints.shape[0]} do not match the disparity "
+                         f"{disparity.shape[1]}x{disparity.shape[0]}")
+    return np.where(np.isfinite(hints), hints, disparity).astype(np.float32)

@@ -5,6 +5,9 @@ Per-level figures: the coarse cost-volume disparity and each refinement level, b
 upsampled to full size, from the reference network in fp32, so every run shows whether each
 refinement level earns its keep (each should be better than the one before).
 
+--guide sgbm adds the fixed fusion (core/matcher.py: the teacher's SGBM, with its left-right
+check, where it is confident, the network elsewhere) as its own row, from the same network output.
+
 --baseline sgbm and/or stereo_image_proc (training/baselines.py) run in the same process on the
 same pairs. Their invalid pixels are filled from the nearest valid pixel to the left (KITTI devkit
 style) for the main figures; their EPE over their own valid pixels and their density are shown too.
@@ -30,6 +33,7 @@ import numpy as np
 import torch
 
 from stereonet_ros.core.checkpoint import CheckpointError
+from stereonet_ros.core.matcher import MatcherSettings, confident_disparity, fuse_with_hints
 from stereonet_ros.core.model import pad_to_multiple, upsample_disparity
 from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
 from stereonet_ros.data import readers
@@ -39,6 +43,7 @@ from stereonet_ros.training import calibration
 from stereonet_ros.training.baselines import BASELINES
 from stereonet_ros.training.metrics import Accumulator
 
+GUIDED = "stereonet+sgbm"  # --guide sgbm's row
 TEST_SEED = 20_000_000  # synthetic test split; training uses seed + index from 0, validation 10,000,000
 
 
@@ -94,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-disparity", type=int, default=192, help="model search range D")
     parser.add_argument("--baseline", action="append", choices=tuple(BASELINES) + ("none",), default=[],
                         help="a classical matcher to run beside the network (repeat for several)")
+    parser.add_argument("--guide", choices=("none", "sgbm"), default="none",
+                        help="sgbm: also the network fused with the teacher's confident SGBM pixels "
+                             "(row stereonet+sgbm)")
     parser.add_argument("--input-scale", type=float, default=1.0,
                         help="run the network at this fraction of the resolution, as the node's input_scale does")
     parser.add_argument("--no-levels", action="store_true", help="skip the per-level figures (one forward pass less)")
@@ -139,12 +147,14 @@ class Evaluation:
     """Accumulates per scene and overall metrics for the network, its levels and the baselines."""
 
     def __init__(self, predictor: StereoPredictor, baselines: list[str], *, levels: bool,
-                 thresholds: tuple[float, ...] = (), input_scale: float = 1.0, confidence_report: bool = False) -> None:
-        self.predictor, self.levels, self.input_scale = predictor, levels, input_scale
+                 thresholds: tuple[float, ...] = (), input_scale: float = 1.0, confidence_report: bool = False,
+                 guide: str = "none") -> None:
+        self.predictor, self.levels, self.input_scale, self.guide = predictor, levels, input_scale, guide
         self.confidence_pixels: list | None = [] if confidence_report else None
         self._pixel_rng = np.random.default_rng(0)
         self.kept = {threshold: Accumulator() for threshold in thresholds}
-        self.methods = {"stereonet": None, **{name: BASELINES[name]() for name in baselines}}
+        self.methods = {"stereonet": None, **({GUIDED: None} if guide == "sgbm" else {}),
+                        **{name: BASELINES[name]() for name in baselines}}
         self.totals = {name: Accumulator() for name in self.methods}
         self.valid_only = {name: Accumulator() for name in baselines}
         self.level_totals: list[Accumulator] = []
@@ -156,11 +166,17 @@ class Evaluation:
         row = {"scene": sample.name}
         search = sample.max_disparity or float(np.nanmax(sample.disparity)) * 1.1
         bound = self.predictor.config.max_disparity
+        network = None  # the network's disparity of this scene, which the guided row fuses
         for name, method in self.methods.items():
             start = time.perf_counter()
-            if method is None:
+            if name == GUIDED:  # ms: the network's and the matcher's, one after the other
+                hints = confident_disparity(sample.left, sample.right, MatcherSettings(max_disparity=int(bound)))
+                prediction, valid = fuse_with_hints(network, hints), None
+                start -= self.times["stereonet"][-1]
+            elif method is None:
                 output = self.predictor.predict_batch([sample.left], [sample.right], input_scale=self.input_scale)[0]
                 prediction, valid = output.disparity, None
+                network = prediction
                 if self.confidence_pixels is not None:
                     self.confidence_pixels.append(calibration.scene_pixels(output, sample, max_disparity=bound,
                                                                            rng=self._pixel_rng))
@@ -224,7 +240,7 @@ def evaluate(args) -> dict:
     if args.input_scale < 1.0 and not args.no_levels:
         raise EvaluationError("--input-scale below 1 goes with --no-levels (the levels are measured at full size)")
     evaluation = Evaluation(predictor, baselines, levels=not args.no_levels, thresholds=thresholds,
-                            input_scale=args.input_scale, confidence_report=args.confidence_report)
+                            input_scale=args.input_scale, confidence_report=args.confidence_report, guide=args.guide)
     for sample in _samples(args):
         _print_row(evaluation.add(sample), evaluation.methods)
     if not evaluation.scenes:

@@ -55,13 +55,14 @@ def test_cli_on_synthetic_split_with_sgbm_and_json(tmp_path, capsys):
     assert evaluate.main(["--weights", str(weights), "--data", "synthetic", "--count", "2", "--synthetic-size",
                           "64x128", "--synthetic-max-disparity", "30", "--baseline", "sgbm",
                           "--baseline", "stereo_image_proc", "--confidence-thresholds", "0.01,0.99",
-                          "--device", "cpu",
+                          "--device", "cpu", "--guide", "sgbm",
                           "--json", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "OVERALL (pixel-weighted)" in printed and "sgbm" in printed and "density" in printed
     result = json.loads(out.read_text())
     assert len(result["scenes"]) == 2 and result["variant"] == "k3_multi"
-    assert set(result["overall"]) == {"stereonet", "sgbm", "stereo_image_proc", "levels", "confidence_thresholds"}
+    assert set(result["overall"]) == {"stereonet", "stereonet+sgbm", "sgbm", "stereo_image_proc", "levels",
+                                      "confidence_thresholds"}
     low, high = result["overall"]["confidence_thresholds"]  # the constant network is equally sure everywhere
     assert low["kept_fraction"] == 1.0 and low["epe"] == pytest.approx(result["overall"]["stereonet"]["epe"])
     assert high["kept_fraction"] == 0.0 and "confidence >= 0.99: keeps   0.0%" in printed
@@ -73,6 +74,10 @@ def test_cli_on_synthetic_split_with_sgbm_and_json(tmp_path, capsys):
     # The constant network predicts 92 px everywhere on scenes below 30 px: its EPE must show it.
     assert result["overall"]["stereonet"]["epe"] > 50
     assert result["overall"]["sgbm"]["epe"] < result["overall"]["stereonet"]["epe"]
+    # The guide's fusion keeps SGBM's confident pixels (few on scenes this small): better than the network alone.
+    guided = result["overall"]["stereonet+sgbm"]
+    assert guided["epe"] < result["overall"]["stereonet"]["epe"] - 1.0
+    assert guided["ms_median"] >= result["overall"]["stereonet"]["ms_median"]
 
 
 def test_cli_on_shared_scenes(tmp_path, shared_stereo, capsys):

@@ -1,0 +1,41 @@
+"""The classical matcher's home (core/matcher.py): its confident pixels on a pair of known
+disparity, and the guide's fixed fusion, exact where the hints are."""
+
+import numpy as np
+import pytest
+
+from stereonet_ros.core.matcher import MatcherSettings, confident_disparity, fuse_with_hints
+from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return generate_pair(7, SceneConfig(height=96, width=160, max_disparity=24))
+
+
+def test_fusion_takes_the_hints_where_they_are_and_the_network_elsewhere(scene):
+    hints = confident_disparity(scene.left, scene.right, MatcherSettings(max_disparity=32))
+    hinted = np.isfinite(hints)
+    assert 0.3 < hinted.mean() < 1.0  # SGBM answers much of a textured scene, not all of it
+    truth = scene.disparity_left
+    visible = hinted & ~scene.occlusion_left
+    assert np.median(np.abs(hints[visible] - truth[visible])) < 0.5  # the hints are the scene's disparity
+    network = np.full(hints.shape, 50.0, np.float32)  # a network far off everywhere
+    fused = fuse_with_hints(network, hints)
+    assert fused.dtype == np.float32
+    np.testing.assert_array_equal(fused[hinted], hints[hinted].astype(np.float32))
+    np.testing.assert_array_equal(fused[~hinted], network[~hinted])
+
+
+def test_a_blank_pair_leaves_the_networks_answer():
+    """The matcher finds nothing on a blank image: the fusion is the network's disparity."""
+    blank = np.full((64, 96), 128, np.uint8)
+    hints = confident_disparity(blank, blank, MatcherSettings(max_disparity=32))
+    assert not np.isfinite(hints).any()
+    network = np.random.default_rng(0).uniform(0, 30, hints.shape).astype(np.float32)
+    np.testing.assert_array_equal(fuse_with_hints(network, hints), network)
+
+
+def test_hints_of_another_size_are_refused():
+    with pytest.raises(ValueError, match="do not match"):
+        fuse_with_hints(np.zeros((4, 6), np.float32), np.zeros((4, 5), np.float32))
