@@ -149,7 +149,7 @@ class Evaluation:
     def __init__(self, predictor: StereoPredictor, baselines: list[str], *, levels: bool,
                  thresholds: tuple[float, ...] = (), input_scale: float = 1.0, confidence_report: bool = False,
                  guide: str = "none") -> None:
-        self.predictor, self.levels, self.input_scale, self.guide = predictor, levels, input_scale, guide
+        self.predictor, self.levels, self.input_scale = predictor, levels, input_scale
         self.confidence_pixels: list | None = [] if confidence_report else None
         self._pixel_rng = np.random.default_rng(0)
         self.kept = {threshold: Accumulator() for threshold in thresholds}
