@@ -3,7 +3,7 @@
 File layout (a plain dict, readable by ``torch.load(path, weights_only=True)``)::
 
     {"format": "stereonet_ros.checkpoint", "format_version": 1,
-     "config": {k, refinement_levels, max_disparity, channels, in_channels},
+     "config": {k, refinement_levels, max_disparity, channels, in_channels[, hints: 1 when hint-aware]},
      "state_dict": {name: tensor},
      "metadata": {str: str | int | float | bool | None | list | dict}}  # data, iterations, metrics...
 """

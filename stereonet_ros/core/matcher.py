@@ -54,9 +54,18 @@ def make_sgbm(num_disparities: int, *, block_size: int = 5, uniqueness: int = 10
                                  speckleRange=speckle_range, mode=mode)
 
 
-def grey(image: np.ndarray) -> np.ndarray:
-    """(H, W, 3) RGB or (H, W) grey uint8 -> (H, W) grey uint8."""
-    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) if image.ndim == 3 else image
+GUIDES = ("none", "sgbm")  # the guide parameter's values: no matcher, or SGBM's confident pixels
+# The probability that a confident SGBM pixel is within 2 px of the truth: 1 - its bad-2 on the 53
+# labelled training pairs (8.0 %, the model card's teacher section); the confidence of a pixel the
+# guide's hint decides.
+HINT_CONFIDENCE = 0.92
+
+
+def grey(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
+    """(H, W, 3) uint8 in ``color_order`` ("rgb" or "bgr") or (H, W) grey -> (H, W) grey uint8."""
+    if image.ndim != 3:
+        return image
+    return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY if color_order == "bgr" else cv2.COLOR_RGB2GRAY)
 
 
 def sgbm_raw(left: np.ndarray, right: np.ndarray, settings: MatcherSettings) -> np.ndarray:
@@ -82,6 +91,21 @@ def confident_disparity(left: np.ndarray, right: np.ndarray,
     RGB or (H, W) grey uint8 -> (H, W) float32 px of the left view (x_right = x_left - d), NaN
     where SGBM kept no match."""
     return confident_from_raw(sgbm_raw(left, right, settings))
+
+
+def guide_hints(left: np.ndarray, right: np.ndarray, settings: MatcherSettings, *,
+                color_order: str = "rgb") -> np.ndarray:
+    """The guide's hints for one frame: confident_disparity of the pair (uint8 or uint16 images,
+    grey or in ``color_order``), (H, W) float32 px, NaN where the matcher is silent. A pair the
+    matcher cannot take (narrower than 17 px) has no hints: all NaN."""
+    if left.dtype != np.uint8:  # SGBM takes 8-bit images: uint16 as its top byte's range, floats 0..1
+        scale = 255.0 / 65535.0 if left.dtype == np.uint16 else 255.0
+        left, right = ((image.astype(np.float32) * scale).clip(0, 255).astype(np.uint8) for image in (left, right))
+    try:
+        raw = sgbm_raw(grey(left, color_order), grey(right, color_order), settings)
+    except ValueError:
+        return np.full(left.shape[:2], np.nan, dtype=np.float32)
+    return confident_from_raw(raw)
 
 
 def fuse_with_hints(disparity: np.ndarray, hints: np.ndarray) -> np.ndarray:

@@ -28,6 +28,13 @@ Choices the paper leaves open, and what we chose (also listed in docs/architectu
   upsampling is not needed, guides are never larger than the input).
 * Bilinear upsampling uses align_corners=False, and disparities are multiplied by the width
   scale factor, so a constant disparity field keeps its meaning at every level.
+* Hints (issue 43; not in the paper): a classical matcher's confident disparities, NaN where it is
+  silent. A hint-aware network (``hints=1``) gives every refinement network two more input
+  channels: the hints' offset from the disparity being refined (hint - d, 0 where none) and the
+  share of hinted pixels, both at that level's scale (block means). The offset rather than the
+  hint itself, so that a convolution, which is linear, can pass a hint through as the residual it
+  asks for. Their input weights start at zero, so a file made hint-aware from an unguided one
+  gives exactly that one's output until it is fine-tuned.
 """
 
 from __future__ import annotations
@@ -51,6 +58,7 @@ class StereoNetConfig:
     max_disparity: D, the largest disparity searched, in full-resolution pixels.
     channels: feature width (32 in the paper), shared by every network.
     in_channels: image channels (3 for colour; grey inputs are replicated by the predictor).
+    hints: 1 when every refinement network also takes the guide's hints (see the module docstring).
     """
 
     k: int = 3
@@ -58,6 +66,7 @@ class StereoNetConfig:
     max_disparity: int = 192
     channels: int = 32
     in_channels: int = 3
+    hints: int = 0  # 1: hint-aware refinement (two more input channels per refinement network)
 
     def __post_init__(self) -> None:
         if self.k not in (3, 4):
@@ -71,6 +80,8 @@ class StereoNetConfig:
                 f"it must be at least {2 * 2 ** self.k - 1}")
         if self.channels < 1 or self.in_channels < 1:
             raise ValueError("channels and in_channels must be positive")
+        if self.hints not in (0, 1):
+            raise ValueError(f"hints must be 0 (unguided) or 1 (hint-aware refinement), got {self.hints}")
 
     @property
     def downsample_factor(self) -> int:
@@ -93,7 +104,10 @@ class StereoNetConfig:
         return f"k{self.k}_{tag}"
 
     def to_dict(self) -> dict[str, int]:
-        return dataclasses.asdict(self)
+        values = dataclasses.asdict(self)
+        if not self.hints:  # an unguided network's checkpoint stays what older releases read
+            del values["hints"]
+        return values
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> StereoNetConfig:
@@ -244,36 +258,95 @@ def upsample_disparity(disparity: torch.Tensor, size: tuple[int, int]) -> torch.
     return F.interpolate(disparity, size=size, mode="bilinear", align_corners=False) * scale
 
 
+HINT_CHANNELS = 2  # a hint-aware refinement's extra inputs: the hints' offset and their share
+
+
+def hints_at_scale(hints: torch.Tensor, scale: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The hints as a refinement at 1/scale sees them: block means over scale x scale pixels.
+
+    hints: (B, 1, H, W) disparities in full-resolution px, NaN where the matcher is silent; H and W
+    multiples of ``scale``. Returns (disparity, share), each (B, 1, H/scale, W/scale): the mean of
+    a block's hints in px of that scale (0 where it has none) and the share of its pixels hinted
+    (0..1).
+    """
+    known = torch.isfinite(hints)
+    values = torch.where(known, hints, torch.zeros_like(hints))
+    share = known.to(hints.dtype)
+    if scale > 1:
+        share = F.avg_pool2d(share, scale)
+        values = F.avg_pool2d(values, scale)
+    disparity = torch.where(share > 0, values / share.clamp_min(1e-6) / scale, torch.zeros_like(values))
+    return disparity, share
+
+
 class RefinementNetwork(nn.Module):
     """Edge-aware refinement (section 3.2): predicts a disparity residual guided by colour.
 
     Input: the upsampled disparity (B, 1, H', W') and the colour image resized to H' x W'
     (B, in_channels, H', W'). A 3x3 conv to 32 channels, six residual blocks with dilations
     1, 2, 4, 8, 1, 1, a plain 3x3 conv to one channel; output ReLU(disparity + residual).
+    With ``hints`` the first convolution also takes the hints at this scale (hints_at_scale:
+    their offset from the disparity and their share), through input weights that start at zero.
     """
 
     DILATIONS = (1, 2, 4, 8, 1, 1)
 
-    def __init__(self, *, in_channels: int, channels: int) -> None:
+    def __init__(self, *, in_channels: int, channels: int, hints: bool = False) -> None:
         super().__init__()
-        self.input = nn.Sequential(*_conv_bn_act(in_channels + 1, channels))
+        self.hints = hints
+        self.input = nn.Sequential(*_conv_bn_act(in_channels + 1 + (HINT_CHANNELS if hints else 0), channels))
+        if hints:
+            with torch.no_grad():
+                self.input[0].weight[:, -HINT_CHANNELS:].zero_()
         self.residual = nn.Sequential(*[ResidualBlock(channels, dilation=d) for d in self.DILATIONS])
         self.output = nn.Conv2d(channels, 1, 3, padding=1)
 
-    def forward(self, disparity: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
+    def forward(self, disparity: torch.Tensor, guide: torch.Tensor,
+                hints: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         if disparity.shape[-2:] != guide.shape[-2:]:
             raise ValueError(f"disparity {tuple(disparity.shape)} and guide {tuple(guide.shape)} differ in size")
+        inputs = [disparity.to(guide.dtype), guide]
+        if self.hints:
+            if hints is None:  # no matcher: an empty mask, the unguided network's input
+                offset = share = torch.zeros_like(disparity)
+            else:
+                hint, share = hints
+                if hint.shape[-2:] != disparity.shape[-2:]:
+                    raise ValueError(f"hints {tuple(hint.shape)} and disparity {tuple(disparity.shape)} differ in size")
+                offset = torch.where(share > 0, hint - disparity, torch.zeros_like(disparity))
+            inputs += [offset.to(guide.dtype), share.to(guide.dtype)]
         # The disparity itself stays in its own (fp32) precision: a bf16 or fp16 network computes
         # only the residual, so subpixel values are not rounded to the half-precision grid.
-        features = self.residual(self.input(torch.cat([disparity.to(guide.dtype), guide], dim=1)))
+        features = self.residual(self.input(torch.cat(inputs, dim=1)))
         return F.relu(disparity + self.output(features).to(disparity.dtype))
+
+
+def guide_cost_volume(cost: torch.Tensor, hints: torch.Tensor, *, gain: float = 10.0,
+                      width: float = 1.0) -> torch.Tensor:
+    """The guided cost volume (Poggi et al., "Guided Stereo Matching", CVPR 2019), the guide's
+    second way: at hinted cells the softmax's probabilities are multiplied by
+    (1 - v) + v * gain * exp(-(d - h)^2 / (2 width^2)), i.e. -log of that is added to the cost.
+
+    cost: (B, N, h, w), lower is better; hints: (B, 1, H, W) full-resolution px, NaN where none,
+    H = h * 2^K. A coarse cell is hinted (v = 1) where at least half its pixels are; h is their
+    mean divided by 2^K, in candidate units like ``width``. Returns the (B, N, h, w) cost.
+    """
+    scale = hints.shape[-1] // cost.shape[-1]
+    hint, share = hints_at_scale(hints, scale)
+    hinted = (share >= 0.5).to(cost.dtype)
+    candidates = torch.arange(cost.shape[1], device=cost.device, dtype=cost.dtype).view(1, -1, 1, 1)
+    weight = (1 - hinted) + hinted * gain * torch.exp(-(candidates - hint.to(cost.dtype)) ** 2 / (2 * width ** 2))
+    return cost - torch.log(weight.clamp_min(1e-12))
 
 
 class StereoNet(nn.Module):
     """The whole network: features, cost volume, filtering, soft argmin, hierarchical refinement.
 
     forward(left, right) with images (B, in_channels, H, W), normalised to [-1, 1], H and W
-    multiples of 2^K (the predictor pads). Returns a dict:
+    multiples of 2^K (the predictor pads). ``hints`` (B, 1, H, W), full-resolution px, NaN where
+    none: a hint-aware network's refinements take them (none: an empty mask); ``volume_guide``
+    (gain, width) also applies them to the cost volume (guide_cost_volume), any network. Returns a
+    dict:
 
     * ``disparities``: list of (B, 1, H_l, W_l) disparities, coarsest first: the cost-volume
       output at 1/2^K, then one per refinement level. Pixels of their own resolution.
@@ -287,35 +360,43 @@ class StereoNet(nn.Module):
         self.features = FeatureNetwork(k=config.k, in_channels=config.in_channels, channels=config.channels)
         self.cost_filter = CostFilter(channels=config.channels)
         self.refinements = nn.ModuleList(
-            RefinementNetwork(in_channels=config.in_channels, channels=config.channels)
+            RefinementNetwork(in_channels=config.in_channels, channels=config.channels, hints=bool(config.hints))
             for _ in range(config.refinement_levels))
 
     def refinement_scales(self) -> list[int]:
         """Downsampling factor (1 = full resolution) at which each refinement runs, coarse to fine."""
         return [2 ** level for level in reversed(range(self.config.refinement_levels))]
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, Any]:
-        self._check_inputs(left, right)
+    def forward(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None = None, *,
+                volume_guide: tuple[float, float] | None = None) -> dict[str, Any]:
+        self._check_inputs(left, right, hints)
         height, width = left.shape[-2:]
         both = self.features(torch.cat([left, right], dim=0))  # one pass: shared weights, one kernel launch
         left_features, right_features = both.chunk(2, dim=0)
         cost = self.cost_filter(difference_cost_volume(left_features, right_features, self.config.num_candidates))
+        if volume_guide is not None and hints is not None:
+            cost = guide_cost_volume(cost.float(), hints.float(), gain=volume_guide[0], width=volume_guide[1])
         coarse, coarse_confidence = soft_argmin(cost)
         disparities = [coarse]
         disparity = coarse
+        use_hints = hints is not None and bool(self.config.hints)
         for scale, refine in zip(self.refinement_scales(), self.refinements):
             size = (height // scale, width // scale)
             guide = left if scale == 1 else F.avg_pool2d(left, scale)  # = area resize: H, W are multiples of 2^K
-            disparity = refine(upsample_disparity(disparity, size), guide)
+            disparity = refine(upsample_disparity(disparity, size), guide,
+                               hints_at_scale(hints.float(), scale) if use_hints else None)
             disparities.append(disparity)
         full = disparity if disparity.shape[-2:] == (height, width) else upsample_disparity(disparity, (height, width))
         confidence = F.interpolate(coarse_confidence, size=(height, width), mode="bilinear", align_corners=False)
         return {"disparities": disparities, "disparity": full, "confidence": confidence}
 
-    def _check_inputs(self, left: torch.Tensor, right: torch.Tensor) -> None:
+    def _check_inputs(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None) -> None:
         if left.dim() != 4 or left.shape != right.shape:
             raise ValueError(f"expected left and right of equal shape (B, C, H, W), got {tuple(left.shape)} "
                              f"and {tuple(right.shape)}")
+        if hints is not None and tuple(hints.shape) != (left.shape[0], 1, *left.shape[-2:]):
+            raise ValueError(f"expected hints of shape (B, 1, H, W) = {(left.shape[0], 1, *left.shape[-2:])}, got "
+                             f"{tuple(hints.shape)}")
         if left.shape[1] != self.config.in_channels:
             raise ValueError(f"expected {self.config.in_channels} channels, got {left.shape[1]}")
         factor = self.config.downsample_factor
@@ -325,10 +406,27 @@ class StereoNet(nn.Module):
 
 
 def build_stereonet(*, k: int = 3, refinement_levels: int | None = None, max_disparity: int = 192,
-                    channels: int = 32) -> StereoNet:
+                    channels: int = 32, hints: int = 0) -> StereoNet:
     """A StereoNet of the given shape; refinement_levels defaults to k (the paper's multi)."""
     levels = k if refinement_levels is None else refinement_levels
-    return StereoNet(StereoNetConfig(k=k, refinement_levels=levels, max_disparity=max_disparity, channels=channels))
+    return StereoNet(StereoNetConfig(k=k, refinement_levels=levels, max_disparity=max_disparity, channels=channels,
+                                     hints=hints))
+
+
+def make_hint_aware(model: StereoNet) -> StereoNet:
+    """A hint-aware copy of an unguided network (the guide's third way, before fine-tuning): the
+    same weights, each refinement's first convolution widened by HINT_CHANNELS zero input weights,
+    so its output equals ``model``'s with or without hints until it is trained."""
+    if model.config.hints:
+        raise ValueError("the network is hint-aware already")
+    aware = StereoNet(dataclasses.replace(model.config, hints=1))
+    state = model.state_dict()
+    for index in range(model.config.refinement_levels):
+        name = f"refinements.{index}.input.0.weight"
+        weight = state[name]
+        state[name] = torch.cat([weight, weight.new_zeros(weight.shape[0], HINT_CHANNELS, *weight.shape[2:])], dim=1)
+    aware.load_state_dict(state)
+    return aware.train(model.training)
 
 
 def stereonet_k3_single(**kwargs: Any) -> StereoNet:

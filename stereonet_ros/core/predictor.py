@@ -150,6 +150,16 @@ def scaled_views(images: Sequence[np.ndarray], input_scale: float) -> list[np.nd
     return [cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in images]
 
 
+def scaled_hints(hints: np.ndarray, size: tuple[int, int], factor: float) -> np.ndarray:
+    """Hints (H, W) px, NaN where none, as the network sees them at ``size`` (W', H') = the input
+    scaled by ``factor``: the mean of the hinted pixels under each pixel (area averaging), times
+    ``factor``, where at least half of them are hinted; NaN elsewhere."""
+    known = np.isfinite(hints)
+    total = cv2.resize(np.where(known, hints, 0).astype(np.float32), size, interpolation=cv2.INTER_AREA)
+    share = cv2.resize(known.astype(np.float32), size, interpolation=cv2.INTER_AREA)
+    return np.where(share >= 0.5, total / np.maximum(share, 1e-6) * factor, np.nan).astype(np.float32)
+
+
 class StereoPredictor:
     """Runs a StereoNet on rectified image pairs.
 
@@ -214,19 +224,59 @@ class StereoPredictor:
     def minimum_size(self) -> int:
         return self.config.downsample_factor
 
-    def predict(self, left: np.ndarray, right: np.ndarray, *, color_order: str = "rgb") -> Prediction:
+    @property
+    def hint_aware(self) -> bool:
+        """Whether the network's refinements take the guide's hints (core/model.py)."""
+        return bool(self.config.hints)
+
+    def predict(self, left: np.ndarray, right: np.ndarray, *, color_order: str = "rgb",
+                hints: np.ndarray | None = None) -> Prediction:
         """One rectified pair -> Prediction at the input size. See image_to_tensor for inputs."""
-        return self.predict_batch([left], [right], color_order=color_order)[0]
+        return self.predict_batch([left], [right], color_order=color_order,
+                                  hints=None if hints is None else [hints])[0]
 
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *,
-                      color_order: str = "rgb", input_scale: float = 1.0) -> list[Prediction]:
+                      color_order: str = "rgb", input_scale: float = 1.0,
+                      hints: Sequence[np.ndarray] | None = None,
+                      volume_guide: tuple[float, float] | None = None) -> list[Prediction]:
         """Several pairs of one size in one forward pass (faster per frame on a GPU).
 
         input_scale < 1 runs the network on the images resized by that factor (area averaging)
         and brings disparity and confidence back to the input size (bilinear), the disparity's
-        values times the width ratio: a coarser, faster answer at the input's resolution."""
+        values times the width ratio: a coarser, faster answer at the input's resolution.
+        hints: one (H, W) float32 array per pair, the matcher's disparities in px of the input,
+        NaN where it is silent; a hint-aware network refines with them, and ``volume_guide``
+        (gain, width) applies them to the cost volume (StereoNet.forward); otherwise unused."""
+        if hints is not None and len(hints) != len(lefts):
+            raise ValueError(f"need one hint map per pair (got {len(hints)} for {len(lefts)} pairs)")
+        if hints is not None and not self.hint_aware and volume_guide is None:
+            hints = None  # an unguided network has nowhere to take them
         if input_scale < 1.0:
-            return self._predict_scaled(lefts, rights, color_order=color_order, input_scale=input_scale)
+            return self._predict_scaled(lefts, rights, color_order=color_order, input_scale=input_scale, hints=hints,
+                                        volume_guide=volume_guide)
+        height, width = self._check_batch(lefts, rights, color_order)
+        tensors = [image_to_tensor(image, color_order=color_order) for image in (*lefts, *rights)]
+        batch = torch.stack(tensors)
+        if self.device.type == "cuda":
+            batch = batch.pin_memory()  # page-locked, so the copy below is truly asynchronous
+        batch = batch.to(self.device, non_blocking=True)
+        batch = pad_to_multiple(batch, self.config.downsample_factor)
+        if self.optimize:
+            batch = input_transform(batch, dtype=self._dtype, channels_last=self._channels_last)
+        left_batch, right_batch = batch.chunk(2, dim=0)
+        hint_batch = None if hints is None else self._hint_batch(hints, height, width)
+        with torch.inference_mode(), self._autocast():
+            output = self._forward(left_batch, right_batch, hint_batch, volume_guide)
+        disparity = output["disparity"][:, 0, :height, :width].float().cpu().numpy()
+        confidence = output["confidence"][:, 0, :height, :width].float()
+        if self.calibration is not None:
+            confidence = self.calibration.apply(confidence)
+        confidence = confidence.cpu().numpy()
+        return [Prediction(disparity=d, confidence=c) for d, c in zip(disparity, confidence)]
+
+    def _check_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray],
+                     color_order: str) -> tuple[int, int]:
+        """The batch's (height, width), or ValueError naming what is wrong with it."""
         if color_order not in COLOR_ORDERS:
             raise ValueError(f"color_order must be one of {COLOR_ORDERS}, got {color_order!r}")
         if len(lefts) != len(rights) or not lefts:
@@ -246,26 +296,20 @@ class StereoPredictor:
         if min(height, width) < self.minimum_size:
             raise ValueError(f"image {width}x{height} is too small: K={self.config.k} needs at least "
                              f"{self.minimum_size} pixels in each dimension")
-        tensors = [image_to_tensor(image, color_order=color_order) for image in (*lefts, *rights)]
-        batch = torch.stack(tensors)
-        if self.device.type == "cuda":
-            batch = batch.pin_memory()  # page-locked, so the copy below is truly asynchronous
-        batch = batch.to(self.device, non_blocking=True)
-        batch = pad_to_multiple(batch, self.config.downsample_factor)
-        if self.optimize:
-            batch = input_transform(batch, dtype=self._dtype, channels_last=self._channels_last)
-        left_batch, right_batch = batch.chunk(2, dim=0)
-        with torch.inference_mode(), self._autocast():
-            output = self._forward(left_batch, right_batch)
-        disparity = output["disparity"][:, 0, :height, :width].float().cpu().numpy()
-        confidence = output["confidence"][:, 0, :height, :width].float()
-        if self.calibration is not None:
-            confidence = self.calibration.apply(confidence)
-        confidence = confidence.cpu().numpy()
-        return [Prediction(disparity=d, confidence=c) for d, c in zip(disparity, confidence)]
+        return height, width
+
+    def _hint_batch(self, hints: Sequence[np.ndarray], height: int, width: int) -> torch.Tensor:
+        """(B, 1, H', W') float32 on the device, padded with NaN (no hint) like the images."""
+        for index, hint in enumerate(hints):
+            if np.shape(hint) != (height, width):
+                raise ValueError(f"hints of shape {np.shape(hint)} do not match the images {width}x{height} "
+                                 f"(pair {index})")
+        batch = torch.from_numpy(np.stack([np.asarray(hint, dtype=np.float32) for hint in hints]))[:, None]
+        return pad_to_multiple(batch.to(self.device), self.config.downsample_factor, value=float("nan"))
 
     def _predict_scaled(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str,
-                        input_scale: float) -> list[Prediction]:
+                        input_scale: float, hints: Sequence[np.ndarray] | None = None,
+                        volume_guide: tuple[float, float] | None = None) -> list[Prediction]:
         if not 0.0 < input_scale < 1.0:
             raise ValueError(f"input_scale must be in (0, 1], got {input_scale}")
         height, width = lefts[0].shape[:2]
@@ -274,21 +318,27 @@ class StereoPredictor:
         if min(size) < self.minimum_size:
             raise ValueError(f"input_scale {input_scale:g} makes {width}x{height} images {size[0]}x{size[1]}, smaller "
                              f"than the network's {self.minimum_size} pixels")
-        predictions = self.predict_batch(small[:len(lefts)], small[len(lefts):], color_order=color_order)
         ratio = np.float32(width / size[0])
+        small_hints = None if hints is None else [scaled_hints(hint, size, 1.0 / ratio) for hint in hints]
+        predictions = self.predict_batch(small[:len(lefts)], small[len(lefts):], color_order=color_order,
+                                         hints=small_hints, volume_guide=volume_guide)
         return [Prediction(disparity=cv2.resize(p.disparity, (width, height), interpolation=cv2.INTER_LINEAR) * ratio,
                            confidence=cv2.resize(p.confidence, (width, height), interpolation=cv2.INTER_LINEAR))
                 for p in predictions]
 
-    def _forward(self, left: torch.Tensor, right: torch.Tensor) -> dict:
+    def _forward(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None = None,
+                 volume_guide: tuple[float, float] | None = None) -> dict:
+        extra = () if hints is None else (hints,)
+        if volume_guide is not None:
+            return self.network(left, right, *extra, volume_guide=volume_guide)  # the evaluator's, not compiled
         if self._compiled is not None:
             try:
-                return self._compiled(left, right)
+                return self._compiled(left, right, *extra)
             except Exception as error:  # compilation failed: keep serving with the eager network
                 LOGGER.warning("torch.compile failed (%s: %s); running the eager network instead",
                                type(error).__name__, str(error).splitlines()[0] if str(error) else "")
                 self._compiled = None
-        return self.network(left, right)
+        return self.network(left, right, *extra)
 
     def _autocast(self):
         if self.precision == "fp32" or self.optimize:  # the fast path holds its weights in the dtype
@@ -299,7 +349,8 @@ class StereoPredictor:
     def describe(self) -> str:
         """One line for logs: variant, parameters, device, precision, weights."""
         parameters = sum(p.numel() for p in self.model.parameters())
-        return (f"StereoNet {self.config.variant_name} (K={self.config.k}, refinement_levels="
+        return (f"StereoNet {self.config.variant_name}{' hint-aware' if self.hint_aware else ''} "
+                f"(K={self.config.k}, refinement_levels="
                 f"{self.config.refinement_levels}, D={self.config.max_disparity}, {parameters / 1e6:.3f} M params) "
                 f"on {self.device} in {self.precision}{'' if self.optimize else ' (reference path)'}"
                 f"{', compiled' if self._compiled is not None else ''}, "

@@ -7,6 +7,7 @@ Every sample is a dict of tensors:
   valid_noc: (1, H, W) bool, non-occluded pixels with ground truth, when known;
   labelled: () bool, from MixedStereo only: False for an unlabelled pair (self-supervised term);
   teacher: () bool, from MixedStereo only: True for a pair labelled by the teacher;
+  hints: (1, H, W) float32 px, the guide's matcher's confident pixels, NaN elsewhere (when asked for);
   name: str.
 """
 
@@ -76,7 +77,7 @@ def rescale_sample(sample: dict, factor: float) -> dict:
     for key in ("left", "right"):
         image = sample[key].permute(1, 2, 0).contiguous().numpy()
         out[key] = torch.from_numpy(cv2.resize(image, size, interpolation=interpolation)).permute(2, 0, 1).contiguous()
-    for key in ("disparity", "disparity_right"):
+    for key in ("disparity", "disparity_right", "hints"):
         if key in sample:
             resized = cv2.resize(sample[key][0].numpy(), size, interpolation=cv2.INTER_NEAREST) * factor
             out[key] = torch.from_numpy(resized)[None]
@@ -89,6 +90,9 @@ def crop_sample(sample: dict, y: int, x: int, height: int, width: int) -> dict:
     dimensions (images, disparities, masks) is cut; the rest is kept."""
     return {key: value[..., y:y + height, x:x + width] if torch.is_tensor(value) and value.dim() >= 3 else value
             for key, value in sample.items()}
+
+
+HINT_BLOCK = 32  # px: a teacher pair's hints are kept or hidden in blocks this size (of the sample as cropped)
 
 
 class MixedStereo(Dataset):
@@ -112,6 +116,11 @@ class MixedStereo(Dataset):
     from the same generator, after its scaling and before its photometric change: the change is per
     pixel, so changing the crop alone gives what changing the frame and then cropping gives, at a
     fraction of the cost (measured: the change was 60 % of the trainer's loading time on whole frames).
+    With ``hints`` (a hint-aware network's training; the sources' samples carry ``hints``), a share
+    ``hint_free_fraction`` of the samples gets none (all NaN: the network must stand alone where
+    the matcher is silent); a teacher pair's hints are a random half of its labels, in blocks of
+    HINT_BLOCK px, and its loss falls on the other half (else it would learn to copy its input). A
+    labelled pair keeps all its hints and its whole ground truth; a generated scene has none.
     """
 
     def __init__(self, *, real: Dataset, synthetic: Dataset | None, real_fraction: float, seed: int = 0,
@@ -119,7 +128,8 @@ class MixedStereo(Dataset):
                  min_size: tuple[int, int] = (0, 0), unlabelled: Dataset | None = None,
                  unlabelled_fraction: float = 0.0, teacher: Dataset | None = None,
                  teacher_fraction: float = 0.0, teacher_same_change: bool = False,
-                 teacher_weights: Sequence[float] | None = None, crop: bool = False) -> None:
+                 teacher_weights: Sequence[float] | None = None, crop: bool = False, hints: bool = False,
+                 hint_free_fraction: float = 0.2) -> None:
         if not 0.0 < real_fraction <= 1.0 or (synthetic is None and real_fraction < 1.0):
             raise ValueError(f"real_fraction {real_fraction} must be in (0, 1], and 1 without synthetic data")
         if not 0.0 <= unlabelled_fraction < 1.0 or (unlabelled is None and unlabelled_fraction > 0.0):
@@ -139,6 +149,9 @@ class MixedStereo(Dataset):
             self.teacher_p = weights / weights.sum()
         self.seed, self.length, self.scale_range, self.min_size = seed, length, scale_range, min_size
         self.crop = crop and min(min_size) > 0
+        if not 0.0 <= hint_free_fraction <= 1.0:
+            raise ValueError(f"hint_free_fraction {hint_free_fraction} must be in [0, 1]")
+        self.hints, self.hint_free_fraction = hints, hint_free_fraction
         self.config = getattr(synthetic, "config", None)
 
     def __len__(self) -> int:
@@ -146,6 +159,24 @@ class MixedStereo(Dataset):
 
     def __getitem__(self, index: int) -> dict:
         rng = np.random.default_rng([self.seed, int(index), 77])
+        sample = self._draw(index, rng)
+        return self._with_hint_care(sample, rng) if self.hints else sample
+
+    def _with_hint_care(self, sample: dict, rng: np.random.Generator) -> dict:
+        """The sample's hints as the class docstring says (after its scaling and crop)."""
+        nothing = torch.full_like(sample["disparity"], float("nan"))
+        hints = sample.get("hints")
+        if hints is None or rng.random() < self.hint_free_fraction:
+            return {**sample, "hints": nothing}
+        if not bool(sample.get("teacher", False)):
+            return sample
+        height, width = hints.shape[-2:]
+        blocks = rng.random((-(-height // HINT_BLOCK), -(-width // HINT_BLOCK))) < 0.5
+        keep = torch.from_numpy(np.kron(blocks, np.ones((HINT_BLOCK, HINT_BLOCK), dtype=bool))[:height, :width])
+        return {**sample, "hints": torch.where(keep, hints, nothing),
+                "disparity": torch.where(keep, nothing, sample["disparity"])}
+
+    def _draw(self, index: int, rng: np.random.Generator) -> dict:
         if self.unlabelled_fraction and rng.random() < self.unlabelled_fraction:
             sample = self.unlabelled[int(rng.integers(len(self.unlabelled)))]
             # The same photometric change in both views: the self-supervised loss compares them.

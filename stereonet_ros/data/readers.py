@@ -45,7 +45,8 @@ from stereonet_ros.data.datasets import disparity_tensor
 @dataclasses.dataclass
 class StereoSample:
     """left, right: (H, W, 3) uint8 RGB; disparity: (H, W) float32 px, NaN = unknown;
-    nonoccluded: (H, W) bool or None; max_disparity: the benchmark's stated range, or None."""
+    nonoccluded: (H, W) bool or None; max_disparity: the benchmark's stated range, or None;
+    hints: (H, W) float32 px, the guide's matcher's confident pixels (NaN elsewhere), or None."""
 
     name: str
     left: np.ndarray
@@ -54,6 +55,7 @@ class StereoSample:
     nonoccluded: np.ndarray | None = None
     max_disparity: float | None = None
     disparity_right: np.ndarray | None = None
+    hints: np.ndarray | None = None
 
 
 def read_pfm(path: str | pathlib.Path) -> np.ndarray:
@@ -394,6 +396,8 @@ class BenchmarkDataset(Dataset):
             item["disparity_right"] = disparity_tensor(sample.disparity_right)
         if sample.nonoccluded is not None:
             item["valid_noc"] = torch.from_numpy(sample.nonoccluded)[None]
+        if sample.hints is not None:
+            item["hints"] = disparity_tensor(sample.hints)
         return item
 
 

@@ -85,6 +85,19 @@ def _load_with_labels(found, cache: TeacherCache):
                                nonoccluded=None, disparity_right=None)
 
 
+def with_hints(files: list, cache: TeacherCache) -> list:
+    """SampleFiles -> SampleFiles whose samples also carry the guide's hints (the matcher's
+    confident pixels of ``cache``'s settings, computed or read from it on load), for training and
+    validating a hint-aware network; names, images and labels unchanged."""
+    from stereonet_ros.data.readers import SampleFile
+    return [SampleFile(found.name, functools.partial(_load_with_hints, found, cache)) for found in files]
+
+
+def _load_with_hints(found, cache: TeacherCache):
+    sample = found.load()
+    return dataclasses.replace(sample, hints=cache.labels(sample.left, sample.right))
+
+
 def without_labelled_images(files: list, labelled: list) -> tuple[list, list[str]]:
     """``files`` less the pairs whose left image has the same pixels as a labelled pair's (Middlebury
     2014's training scenes are in both sets: ground truth beats the teacher). Returns (kept, dropped

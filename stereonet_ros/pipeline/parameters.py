@@ -12,6 +12,7 @@ from typing import Any
 import yaml
 
 from stereonet_ros.core.checkpoint import load_checkpoint, resolve_weights
+from stereonet_ros.core.matcher import GUIDES
 from stereonet_ros.core.model import StereoNetConfig
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.messages import DEPTH_ENCODINGS
@@ -110,6 +111,10 @@ PARAMETERS = (
     ParameterSpec("input_scale", 1.0, "run the network at this fraction of the input resolution (faster, coarser); "
                   "disparity, depth and points stay at the input resolution", float_range=(0.25, 1.0),
                   runtime_changeable=True),
+    ParameterSpec("guide", "none", "the classical matcher beside the network: sgbm = OpenCV SGBM's confident pixels "
+                  "(left-right checked, the adaptation's teacher) guide each frame, the network fills the rest and a "
+                  "hint-aware checkpoint refines with them (docs/guide.md); none = the network alone",
+                  choices=GUIDES, runtime_changeable=True),
     ParameterSpec("publish_disparity", True, "publish stereo_msgs/DisparityImage on 'disparity'",
                   runtime_changeable=True),
     ParameterSpec("publish_depth", True, "publish 'depth/image' (in depth_encoding) and 'depth/camera_info'",

@@ -35,7 +35,7 @@ def random_crop(batch: dict, crop: str, generator: torch.Generator) -> dict:
 
 
 def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: int,
-                   generator: torch.Generator) -> tuple[torch.Tensor, ...]:
+                   generator: torch.Generator, hints: bool = False) -> tuple[torch.Tensor, ...]:
     """One step's network inputs from a loader's list of samples (each left, right (3, H, W),
     disparity (1, H, W) px, optional disparity_right and labelled).
 
@@ -44,7 +44,8 @@ def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: 
     right disparity; the views are padded to the largest among them, rounded up to ``factor``
     (images by edge replication, ground truth with NaN, which the loss ignores). Returns left,
     right (B', 3, H', W'), target (B', 1, H', W'), labelled (B',) bool and teacher (B',) bool
-    (the view's labels are the teacher's).
+    (the view's labels are the teacher's); with ``hints``, also hints (B', 1, H', W') px, NaN
+    where none (a swapped view and a sample without ``hints`` have none).
     """
     views = []
     for sample in samples:
@@ -58,7 +59,13 @@ def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: 
     left, right, target = (torch.stack([pad_to_size(view[key], size, value=fill) for view in views])
                            for key, fill in (("left", None), ("right", None), ("disparity", float("nan"))))
     labelled, teacher = (torch.tensor([bool(view[key]) for view in views]) for key in ("labelled", "teacher"))
-    return (*pad_batch(left, right, target, factor), labelled, teacher)
+    padded = (*pad_batch(left, right, target, factor), labelled, teacher)
+    if not hints:
+        return padded
+    hint_maps = torch.stack([pad_to_size(view["hints"] if "hints" in view else torch.full_like(view["disparity"],
+                                                                                              float("nan")),
+                                         size, value=float("nan")) for view in views])
+    return (*padded, pad_to_multiple(hint_maps, factor, value=float("nan")))
 
 
 def pad_batch(left: torch.Tensor, right: torch.Tensor, target: torch.Tensor, factor: int):

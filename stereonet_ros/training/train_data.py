@@ -19,7 +19,7 @@ from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.core.model import StereoNetConfig
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
-from stereonet_ros.data.teacher import TeacherCache, with_teacher_labels, without_labelled_images
+from stereonet_ros.data.teacher import TeacherCache, with_hints, with_teacher_labels, without_labelled_images
 from stereonet_ros.training.steps import TrainingError
 from stereonet_ros.training.train_settings import TrainSettings
 from stereonet_ros.training.validation import SPLITS, HeldOut, ValidationSplitError, resolve_split
@@ -35,20 +35,22 @@ def make_dataset(args: TrainSettings, config: StereoNetConfig, held_out: HeldOut
     if args.data_root is None:
         raise TrainingError(f"--data {args.data} needs --data-root")
     training_files, _ = split_validation_pairs(args, held_out)
-    real = BenchmarkDataset(training_files, cache=True)
+    real = BenchmarkDataset(hinted(args, training_files), cache=True)
     if bool(args.unlabelled_fraction) != bool(args.unlabelled_root):
         raise TrainingError("--unlabelled-fraction and --unlabelled-root go together")
     unlabelled = None
     if args.unlabelled_root:
         unlabelled = open_dataset("unlabelled", args.unlabelled_root, cache=True)
-        if held_out is not None:
-            unlabelled = BenchmarkDataset([f for f in unlabelled.files if held_out.keeps(f.name)], cache=True)
+        if held_out is not None or args.hints != "none":
+            unlabelled = BenchmarkDataset(hinted(args, [f for f in unlabelled.files
+                                                        if held_out is None or held_out.keeps(f.name)]), cache=True)
     if bool(args.teacher_fraction) != bool(args.teacher_data):
         raise TrainingError("--teacher-fraction and --teacher-data go together")
     teacher = make_teacher_dataset(args, training_files, held_out) if args.teacher_data else None
     if args.teacher_weight and teacher is None:
         raise TrainingError("--teacher-weight needs --teacher-data")
-    if not args.synthetic_fraction and args.scale_range == "1-1" and unlabelled is None and teacher is None:
+    if (not args.synthetic_fraction and args.scale_range == "1-1" and unlabelled is None and teacher is None
+            and args.hints == "none"):
         return real
     crop = tuple(int(v) for v in args.crop.split("x")) if args.crop else (0, 0)
     synthetic = None
@@ -63,7 +65,8 @@ def make_dataset(args: TrainSettings, config: StereoNetConfig, held_out: HeldOut
                        teacher_weights=teacher_sampling_weights(args.teacher_weight, teacher),
                        # The photometric term compares the two views: one photometric change for both.
                        teacher_same_change=bool(args.photometric_weight),
-                       crop=bool(args.crop))  # the loader cuts the crops (random_crop then keeps them whole)
+                       # the loader cuts the crops (random_crop then keeps them whole)
+                       crop=bool(args.crop), hints=args.hints != "none", hint_free_fraction=args.hint_free_fraction)
 
 
 def _synthetic_dataset(args: TrainSettings, config: StereoNetConfig) -> SyntheticStereo:
@@ -134,7 +137,27 @@ def make_teacher_dataset(args: TrainSettings, labelled_files: list, held_out: He
     print(f"stereonet_train: teacher labels for {len(files)} pairs ({cache.computed} computed, the rest cached in "
           f"{cache.folder}; mean density {100 * sum(density) / len(density):.0f} %); {len(dropped)} left out as "
           f"labelled, {len(withheld)} held out for validation", flush=True)
-    return BenchmarkDataset(dataset.files, cache=True)
+    return BenchmarkDataset(hinted(args, dataset.files), cache=True)
+
+
+def hint_cache(args: TrainSettings) -> TeacherCache:
+    """The guide's matcher (its settings at inference: core/matcher.py's defaults, the run's D),
+    cached beside the teacher's labels; the hints of a teacher pair are its labels at the default
+    --teacher-uniqueness."""
+    return TeacherCache(args.teacher_cache, MatcherSettings(max_disparity=args.max_disparity))
+
+
+def hinted(args: TrainSettings, files: list) -> list:
+    """``files`` with the guide's hints when --hints asks for them (data/teacher.py: with_hints)."""
+    return with_hints(files, hint_cache(args)) if args.hints != "none" else files
+
+
+def with_validation_hints(args: TrainSettings, groups: list[tuple[str, Dataset]]) -> list[tuple[str, Dataset]]:
+    """The validation groups of a hint-aware run, each pair with its hints (a generated group has
+    none: it then measures the network standing alone)."""
+    from stereonet_ros.data.readers import BenchmarkDataset
+    return [(label, BenchmarkDataset(hinted(args, dataset.files)) if isinstance(dataset, BenchmarkDataset) else dataset)
+            for label, dataset in groups]
 
 
 def teacher_sampling_weights(entries: list[str] | tuple[str, ...], teacher: Dataset | None) -> list[float] | None:

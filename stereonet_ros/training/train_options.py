@@ -42,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=pathlib.Path, required=True, help="run folder")
     _model_and_schedule_arguments(parser.add_argument_group("model and optimisation"))
+    _hint_arguments(parser.add_argument_group("the guide's hints (a hint-aware network)"))
     _data_arguments(parser.add_argument_group("data"))
     _teacher_and_validation_arguments(parser.add_argument_group("the teacher's pairs, validation and loss terms"))
     _run_arguments(parser.add_argument_group("run, checkpoints and validation"))
@@ -85,6 +86,20 @@ def _model_and_schedule_arguments(parser) -> None:
                         help="with --finetune: start the refinement networks afresh (their batch norm frozen, "
                              "i.e. a learnt affine map with no scene statistics)")
     parser.add_argument("--finetune", type=pathlib.Path, help="model checkpoint to start from (fresh optimiser)")
+
+
+def _hint_arguments(parser) -> None:
+    parser.add_argument("--hints", choices=("none", "sgbm"), default="none",
+                        help="sgbm: train a hint-aware network (the guide's third way, docs/guide.md): every real "
+                             "pair also gets the matcher's confident pixels as hints (a teacher pair a random half "
+                             "of them, its loss on the other half); an unguided --finetune file is widened by "
+                             "zero weights first, so step 0 gives its output")
+    parser.add_argument("--hint-free-fraction", type=float, default=0.2,
+                        help="with --hints: share of samples trained without hints, so the network still stands "
+                             "alone where the matcher is silent")
+    parser.add_argument("--freeze-matching", action="store_true",
+                        help="train only the refinement networks: the feature network and the cost filter keep "
+                             "their weights and batch statistics (a step costs their forward pass only)")
     parser.add_argument("--init-from", type=pathlib.Path, metavar="CHECKPOINT",
                         help="start from another variant's checkpoint: every layer both variants share is copied "
                              "(see initialise_from_other_variant); the rest starts fresh")

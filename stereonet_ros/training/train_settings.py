@@ -40,6 +40,9 @@ class TrainSettings:
     ema_decay: float
     reinit_refinement: bool
     finetune: pathlib.Path | None
+    hints: str
+    hint_free_fraction: float
+    freeze_matching: bool
     init_from: pathlib.Path | None
     # data
     no_both_views: bool

@@ -26,7 +26,7 @@ from stereonet_ros.core.loss import (
     valid_ground_truth,
     visible_in_right_view,
 )
-from stereonet_ros.core.model import StereoNet, StereoNetConfig, upsample_disparity
+from stereonet_ros.core.model import StereoNet, StereoNetConfig, make_hint_aware, upsample_disparity
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo
 from stereonet_ros.training.steps import (
     TrainingError,
@@ -36,7 +36,7 @@ from stereonet_ros.training.steps import (
     set_training_mode,
     training_views,
 )
-from stereonet_ros.training.train_data import make_dataset, make_held_out, make_validation
+from stereonet_ros.training.train_data import make_dataset, make_held_out, make_validation, with_validation_hints
 from stereonet_ros.training.train_log import TrainingLog
 from stereonet_ros.training.train_runtime import (
     ResumableDistributedSampler,
@@ -92,7 +92,7 @@ class Trainer:
     def __init__(self, args: TrainSettings, runtime: Runtime) -> None:
         self.args, self.runtime = args, runtime
         self.config = StereoNetConfig(k=args.k, refinement_levels=args.levels, max_disparity=args.max_disparity,
-                                      channels=args.channels)
+                                      channels=args.channels, hints=int(args.hints == "sgbm"))
         torch.manual_seed(args.seed)  # identical initial weights on every rank
         self.model = StereoNet(self.config).to(runtime.device)
         if not args.resume:  # a resumed run's weights come from its state file
@@ -101,6 +101,9 @@ class Trainer:
                                                             and runtime.device.type == "cuda")
         if self.channels_last:
             to_channels_last(self.model)
+        if args.freeze_matching:
+            for part in (self.model.features, self.model.cost_filter):
+                part.requires_grad_(False)
         self.optimizer, self.scheduler = make_optimizer(args, self.model)
         self.level_weights = parse_level_weights(args.level_weights, self.config.refinement_levels + 1)
         self.average = None
@@ -120,6 +123,8 @@ class Trainer:
         held_out = make_held_out(args)
         self.dataset = make_dataset(args, self.config, held_out)
         self.validation = make_validation(args, self.dataset, held_out)
+        if self.config.hints:
+            self.validation = with_validation_hints(args, self.validation)
         args.out.mkdir(parents=True, exist_ok=True)
         self.log = TrainingLog(args.out, enabled=runtime.is_main, resumed_at=self.step if args.resume else None)
 
@@ -130,7 +135,12 @@ class Trainer:
         if args.finetune:
             checkpoint = load_checkpoint(args.finetune, expected={"k": self.config.k, "channels": self.config.channels,
                                                                   "refinement_levels": self.config.refinement_levels})
-            self.model.load_state_dict(checkpoint.state_dict)
+            if checkpoint.config.hints and not self.config.hints:
+                raise TrainingError(f"--finetune {args.finetune} is hint-aware: train it with --hints sgbm")
+            source = checkpoint.build_model(max_disparity=self.config.max_disparity)
+            if self.config.hints and not checkpoint.config.hints:
+                source = make_hint_aware(source)  # zero input weights: step 0 gives the unguided file's output
+            self.model.load_state_dict(source.state_dict())
         if args.init_from:
             source = load_checkpoint(args.init_from)
             fresh = initialise_from_other_variant(self.model, source.config, source.state_dict)
@@ -217,20 +227,24 @@ class Trainer:
         """training_views of the loader's samples, on the device (images NHWC with channels-last)."""
         args, device = self.args, self.runtime.device
         views = training_views(samples, crop=args.crop, both_views=not args.no_both_views,
-                               factor=self.config.downsample_factor, generator=self.crop_generator)
-        left, right, target, labelled, teacher = (t.to(device, non_blocking=True) for t in views)
+                               factor=self.config.downsample_factor, generator=self.crop_generator,
+                               hints=bool(self.config.hints))
+        left, right, target, labelled, teacher, *hints = (t.to(device, non_blocking=True) for t in views)
         if self.channels_last:
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
-        return left, right, target, labelled, teacher
+        return left, right, target, labelled, teacher, (hints[0] if hints else None)
 
     def train_step(self, samples: list[dict]) -> float:
         """One optimisation step on a loader's list of samples (both views where a sample has both);
         returns the loss."""
         args, device = self.args, self.runtime.device
         set_training_mode(self.model, frozen_batchnorm=args.batchnorm_frozen_at(self.step))
-        left, right, target, labelled, teacher = self._network_inputs(samples)
+        if args.freeze_matching:  # their batch statistics stay the file's too
+            self.model.features.eval()
+            self.model.cost_filter.eval()
+        left, right, target, labelled, teacher, hints = self._network_inputs(samples)
         with autocast_context(device, self.dtype):
-            output = self.network(left, right)
+            output = self.network(left, right) if hints is None else self.network(left, right, hints)
         disparities = output["disparities"]
         loss = hierarchical_loss(disparities, target, max_disparity=self.config.max_disparity,
                                  scale=args.loss_scale, weights=self.level_weights)

@@ -140,8 +140,10 @@ def validate_groups(model: StereoNet, groups: list[tuple[str, Dataset]], *, devi
             sample = dataset[index]
             left, right = (pad_to_multiple(sample[key][None], factor).to(device) for key in ("left", "right"))
             target = pad_to_multiple(sample["disparity"][None], factor, value=float("nan")).to(device)
+            hints = sample.get("hints") if model.config.hints else None
+            hints = None if hints is None else pad_to_multiple(hints[None], factor, value=float("nan")).to(device)
             with autocast():
-                levels = model(left, right)["disparities"]
+                levels = model(left, right, hints)["disparities"]
             mask = valid_ground_truth(target, max_disparity)
             if not bool(mask.any()):
                 continue

@@ -1,0 +1,98 @@
+"""The guide parameter in the frame's work (pipeline/frame.py, issue 43): `none` is the network
+alone, `sgbm` puts the matcher's confident pixels in the result (exact where they are), a blank
+pair (the matcher finds nothing) leaves the network's answer, and the guide changes between
+frames without a new predictor."""
+
+import numpy as np
+import pytest
+
+from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint, shipped_weights_path
+from stereonet_ros.core.matcher import HINT_CONFIDENCE, MatcherSettings, confident_disparity
+from stereonet_ros.core.model import make_hint_aware
+from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+from stereonet_ros.pipeline.frame import PreparedFrame, StereoPipeline
+
+SHIPPED = shipped_weights_path(k=3, refinement_levels=3)
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    return StereoPredictor.from_checkpoint(SHIPPED, device="cpu", precision="fp32")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return generate_pair(7, SceneConfig(height=96, width=448, max_disparity=24))
+
+
+def _prepared(left, right, order="rgb"):
+    return PreparedFrame(frame=None, left=left, right=right, color_order=order, geometry=None, calibration_error=None)
+
+
+def test_guide_none_is_the_network_alone(predictor, scene):
+    pipeline = StereoPipeline(predictor)
+    assert pipeline.guide == "none"
+    (got,), _ = pipeline.infer([_prepared(scene.left, scene.right)])
+    want = predictor.predict(scene.left, scene.right)
+    np.testing.assert_array_equal(got.disparity, want.disparity)
+    np.testing.assert_array_equal(got.confidence, want.confidence)
+    assert pipeline.matcher_seconds == 0.0
+
+
+def test_the_guide_puts_the_matchers_pixels_in_and_changes_at_run_time(predictor, scene):
+    pipeline = StereoPipeline(predictor)
+    network = predictor.predict(scene.left, scene.right)
+    pipeline.guide = "sgbm"  # between frames, the same predictor
+    (guided,), _ = pipeline.infer([_prepared(scene.left, scene.right)])
+    hints = confident_disparity(scene.left, scene.right, MatcherSettings(max_disparity=192))
+    hinted = np.isfinite(hints)
+    assert hinted.mean() > 0.3
+    np.testing.assert_array_equal(guided.disparity[hinted], hints[hinted])  # exact where the hints are
+    np.testing.assert_array_equal(guided.disparity[~hinted], network.disparity[~hinted])
+    np.testing.assert_array_equal(guided.confidence[hinted], np.float32(HINT_CONFIDENCE))
+    np.testing.assert_array_equal(guided.confidence[~hinted], network.confidence[~hinted])
+    assert pipeline.matcher_seconds > 0
+    visible = hinted & ~scene.occlusion_left
+    truth = scene.disparity_left
+    assert (np.abs(guided.disparity - truth)[visible].mean() < np.abs(network.disparity - truth)[visible].mean())
+    pipeline.guide = "none"
+    (back,), _ = pipeline.infer([_prepared(scene.left, scene.right)])
+    np.testing.assert_array_equal(back.disparity, network.disparity)
+    with pytest.raises(ValueError, match="guide must be one of"):
+        pipeline.guide = "elas"
+
+
+def test_a_blank_pair_leaves_the_networks_answer(predictor):
+    blank = np.full((64, 96, 3), 128, np.uint8)
+    pipeline = StereoPipeline(predictor, guide="sgbm")
+    (guided,), _ = pipeline.infer([_prepared(blank, blank)])
+    network = predictor.predict(blank, blank)
+    np.testing.assert_array_equal(guided.disparity, network.disparity)
+    np.testing.assert_array_equal(guided.confidence, network.confidence)
+
+
+def test_a_pair_too_narrow_for_the_matcher_is_served_by_the_network(predictor):
+    rng = np.random.default_rng(3)
+    left, right = (rng.integers(0, 255, (16, 16), dtype=np.uint8) for _ in range(2))
+    (guided,), _ = StereoPipeline(predictor, guide="sgbm").infer([_prepared(left, right)])
+    np.testing.assert_array_equal(guided.disparity, predictor.predict(left, right).disparity)
+
+
+def test_a_hint_aware_network_gets_the_hints_at_every_input_scale(tmp_path, scene, monkeypatch):
+    checkpoint = load_checkpoint(SHIPPED)
+    path = tmp_path / "aware.pt"
+    save_checkpoint(path, make_hint_aware(checkpoint.build_model()), metadata=dict(checkpoint.metadata))
+    aware = StereoPredictor.from_checkpoint(path, device="cpu", precision="fp32")
+    seen = []
+    original = aware.predict_batch
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("hints"))
+        return original(*args, **kwargs)
+    monkeypatch.setattr(aware, "predict_batch", spy)
+    pipeline = StereoPipeline(aware, guide="sgbm")
+    for scale in (1.0, 0.5):
+        (guided,), _ = pipeline.infer([_prepared(scene.left, scene.right)], input_scale=scale)
+        assert seen[-1] is not None and np.isfinite(seen[-1][0]).mean() > 0.3
+        assert guided.disparity.shape == scene.left.shape[:2]
