@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("output_bag", type=pathlib.Path, help="rosbag2 folder to create")
     parser.add_argument("--params-file", type=pathlib.Path, help="the node's parameter YAML (k, refinement_levels, "
                                                                  "weights, device, precision, sync and slop: the "
-                                                                 "pairing tolerance, depth limits)")
+                                                                 "pairing tolerance, depth limits, guide)")
     for role in ("left-image", "right-image", "left-info", "right-info"):
         parser.add_argument(f"--{role}", metavar="TOPIC", help=f"{role.replace('-', ' ')} topic (default: the one "
                                                                f"ending in the node's name, e.g. {role.split('-')[0]}/"
@@ -100,6 +100,8 @@ class Summary:
     skipped: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     warnings: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     model_s: list = dataclasses.field(default_factory=list)
+    guide: str = "none"  # the guide parameter the frames ran with
+    matcher_s: list = dataclasses.field(default_factory=list)  # the guide's matcher, per frame (sgbm only)
     first_messages: dict = dataclasses.field(default_factory=dict)  # kind -> first message, for the report
 
     def note(self, counter: collections.Counter, kind: str, message: str) -> None:
@@ -325,7 +327,8 @@ class _Replayer:
                  summary: Summary, progress, sync: StereoSynchronizer) -> None:
         self.writer, self.stereo, self.params, self.summary, self.progress = writer, stereo, params, summary, progress
         self.factory = MessageFactory()
-        self.pipeline = StereoPipeline(predictor)
+        self.pipeline = StereoPipeline(predictor, guide=params["guide"])
+        summary.guide = params["guide"]
         self.batch_size = batch_size
         self.sync = sync
         topics = {**OUTPUT_TOPICS, **(dict([POINTS_TOPIC]) if params["publish_points"] else {}),
@@ -371,6 +374,8 @@ class _Replayer:
             return
         for prepared, prediction in zip(pending, predictions):
             self.summary.model_s.append(seconds / len(pending))
+            if self.pipeline.guide != "none":
+                self.summary.matcher_s.append(self.pipeline.matcher_seconds / len(pending))
             _write_outputs(self.writer, self.outputs, self.factory, self.pipeline, prepared, prediction, self.params)
             self.summary.processed += 1
         self.progress.update(len(pending))
@@ -499,6 +504,10 @@ def _print_summary(summary: Summary, stereo: StereoTopics, final: pathlib.Path, 
     model = f"{statistics.median(summary.model_s) * 1e3:.1f} ms" if summary.model_s else "none (no frame processed)"
     print(f"model time per frame (median): {model}; wall time {wall_s:.1f} s "
           f"({frames_per_s:.2f} frames/s end to end)")
+    if summary.guide != "none":
+        matcher = f"{statistics.median(summary.matcher_s) * 1e3:.1f} ms" if summary.matcher_s else "none"
+        print(f"guide: {summary.guide} (its confident pixels guide each frame; matcher time per frame (median): "
+              f"{matcher})")
     print(f"topics written: {', '.join(stereo.output(name) for name in OUTPUT_TOPICS)}")
 
 

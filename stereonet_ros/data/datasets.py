@@ -93,6 +93,7 @@ def crop_sample(sample: dict, y: int, x: int, height: int, width: int) -> dict:
 
 
 HINT_BLOCK = 32  # px: a teacher pair's hints are kept or hidden in blocks this size (of the sample as cropped)
+HINT_FREE_FRACTION = 0.2  # share of a hint-aware network's samples without hints (it must stand alone too)
 
 
 class MixedStereo(Dataset):
@@ -129,7 +130,7 @@ class MixedStereo(Dataset):
                  unlabelled_fraction: float = 0.0, teacher: Dataset | None = None,
                  teacher_fraction: float = 0.0, teacher_same_change: bool = False,
                  teacher_weights: Sequence[float] | None = None, crop: bool = False, hints: bool = False,
-                 hint_free_fraction: float = 0.2) -> None:
+                 hint_free_fraction: float = HINT_FREE_FRACTION) -> None:
         if not 0.0 < real_fraction <= 1.0 or (synthetic is None and real_fraction < 1.0):
             raise ValueError(f"real_fraction {real_fraction} must be in (0, 1], and 1 without synthetic data")
         if not 0.0 <= unlabelled_fraction < 1.0 or (unlabelled is None and unlabelled_fraction > 0.0):

@@ -172,7 +172,7 @@ class StereoPipeline:
             self.matcher_seconds = 0.0
             predictions = self.predictor.predict_batch(lefts, rights, color_order=order, input_scale=input_scale)
             return predictions, time.perf_counter() - start
-        jobs = [_matcher_pool().submit(self._timed_hints, p.left, p.right, order) for p in prepared]
+        jobs = [_matcher_pool().submit(self.matcher_hints, p.left, p.right, order) for p in prepared]
         if self.predictor.hint_aware:
             found = [job.result() for job in jobs]
             predictions = self.predictor.predict_batch(lefts, rights, color_order=order, input_scale=input_scale,
@@ -184,7 +184,8 @@ class StereoPipeline:
         predictions = [self._guided(prediction, hints) for prediction, (hints, _) in zip(predictions, found)]
         return predictions, time.perf_counter() - start
 
-    def _timed_hints(self, left: np.ndarray, right: np.ndarray, order: str) -> tuple[np.ndarray, float]:
+    def matcher_hints(self, left: np.ndarray, right: np.ndarray, order: str) -> tuple[np.ndarray, float]:
+        """The guide's hints for one frame (core/matcher.py: guide_hints) and the seconds they took."""
         start = time.perf_counter()
         hints = guide_hints(left, right, self.matcher, color_order=order)
         return hints, time.perf_counter() - start

@@ -171,7 +171,7 @@ class StereoNetNode(Node):
         self.threads = _InferenceThreads(self.params, logger=self.get_logger())
         self.predictor, self.weights_source, self.adapt_output_refused = _startup_predictor(
             self.params, node_name=self.get_fully_qualified_name(), logger=self.get_logger())
-        self.pipeline = StereoPipeline(self.predictor)
+        self.pipeline = StereoPipeline(self.predictor, guide=self.params["guide"])
         # One switch (the model's or adaptation's) builds and swaps at a time: each switch thread
         # holds this while it runs; whether one is in flight is read from the threads themselves.
         self._switching = threading.Lock()
@@ -342,7 +342,7 @@ class StereoNetNode(Node):
 
     def _serve(self, predictor: StereoPredictor, *, source: str) -> None:
         """Swap a built predictor in: the inference thread takes it up with its next frame."""
-        self.predictor, self.pipeline = predictor, StereoPipeline(predictor)
+        self.predictor, self.pipeline = predictor, StereoPipeline(predictor, guide=self.params["guide"])
         self.speed = SpeedNote.of(predictor)
         self.weights_source = source
 
@@ -444,7 +444,8 @@ class StereoNetNode(Node):
         self.outputs.publish(header, frame, prepared, outputs, wanted)
         self.health.published(_stamp_age_s(self, header.stamp))
         self.stats.record(decode=decode_s, inference=inference_s, frame=time.perf_counter() - started,
-                          pipeline=time.monotonic() - queued_at, latency=_stamp_age_s(self, header.stamp))
+                          pipeline=time.monotonic() - queued_at, latency=_stamp_age_s(self, header.stamp),
+                          **({"matcher": pipeline.matcher_seconds} if pipeline.guide != "none" else {}))
         first_frames = self.speed.record(inference_s)
         if first_frames:
             self.get_logger().info(first_frames)
@@ -466,7 +467,9 @@ class StereoNetNode(Node):
         return prepared
 
     def _infer(self, pipeline: StereoPipeline, frame, prepared):
-        """(prediction, seconds) for the prepared pair; None when it is skipped (counted, logged)."""
+        """(prediction, seconds) for the prepared pair; None when it is skipped (counted, logged).
+        The guide is the one set now: a run-time change takes effect on the next frame."""
+        pipeline.guide = self.params["guide"]
         try:
             (prediction,), inference_s = pipeline.infer([prepared], input_scale=self.params["input_scale"])
         except ValueError as error:
@@ -525,16 +528,30 @@ class StereoNetNode(Node):
                 "speed_advice": self.speed.advice, "first_frames_inference_ms": self.speed.first_frames_ms,
                 "weights": self.predictor.metadata.get("path", ""), "weights_source": self.weights_source,
                 "adapt_output_refused": self.adapt_output_refused, "adaptation": self.adaptation_status(),
-                "inference_threads": self.threads.in_use if self.predictor.device.type == "cpu" else None}
+                "inference_threads": self.threads.in_use if self.predictor.device.type == "cpu" else None,
+                **self._guide_status()}
+
+    def _guide_status(self) -> dict[str, Any]:
+        """~/status's guide, hint_aware (the served checkpoint's refinements take the hints) and
+        matcher_ms_median (the frames of the status window that ran the matcher; 0 without the guide)."""
+        guide = self.params["guide"]
+        with self.stats.lock:
+            times = list(self.stats.timings["matcher"]) if guide != "none" else []
+        return {"guide": guide, "hint_aware": self.predictor.hint_aware,
+                "matcher_ms_median": statistics.median(times) * 1e3 if times else 0.0}
 
     def _publish_diagnostics(self) -> None:
         qos = {side: self.inputs[side].describe() for side in ("left", "right")}
+        frames = str(self.stats.frames)  # first: the matcher's times below hold those frames' at least
+        guide = self._guide_status()
         report = self.health.report({"variant": self.predictor.config.variant_name,
                                      "device": str(self.predictor.device), "precision": self.predictor.precision,
-                                     **self.speed.values(), "frames published": str(self.stats.frames),
+                                     **self.speed.values(), "frames published": frames,
                                      "weights": f"{self.predictor.metadata.get('path', '')} ({self.weights_source})",
                                      "adaptation": self.online.summary(),
                                      "unmatched images": str(self.sync.unmatched_images),
+                                     "guide": guide["guide"], "hint aware": str(guide["hint_aware"]).lower(),
+                                     "matcher median ms": f"{guide['matcher_ms_median']:.1f}",
                                      **{f"input QoS {side}": text for side, text in qos.items()}}, input_qos=qos)
         self.pub_diagnostics.publish(_diagnostics_msg(report, name=f"stereonet_node: {self.get_fully_qualified_name()}",
                                                       hardware_id=str(self.predictor.device),
@@ -721,10 +738,12 @@ def _validated_changes(parameters) -> dict[str, Any]:
 
 def _status_line(status: dict[str, Any]) -> str:
     """The status timer's log line."""
+    guide = status.get("guide", "none")
+    guided = f", guide {guide} (matcher {status.get('matcher_ms_median', 0.0):.0f} ms)" if guide != "none" else ""
     return (f"{status['fps']:.1f} fps, median: decode+checks {status['decode_ms_median']:.0f} ms, inference "
-            f"{status['inference_ms_median']:.0f} ms, frame {status['frame_ms_median']:.0f} ms, pair-to-publish "
-            f"{status['pipeline_ms_median']:.0f} ms, stamp-to-publish {status['latency_ms_median']:.0f} ms; "
-            f"dropped {status['dropped_stale']} stale / "
+            f"{status['inference_ms_median']:.0f} ms{guided}, frame {status['frame_ms_median']:.0f} ms, "
+            f"pair-to-publish {status['pipeline_ms_median']:.0f} ms, stamp-to-publish "
+            f"{status['latency_ms_median']:.0f} ms; dropped {status['dropped_stale']} stale / "
             f"{status['unmatched_images']} unmatched, errors {status['errors'] or 'none'}")
 
 
@@ -829,7 +848,10 @@ class _Outputs:
 # What each timer measures (node status keys are <name>_ms_median):
 TIMINGS = {
     "decode": "image conversion and the size, encoding and CameraInfo checks",
-    "inference": "the network alone (normalisation, padding, forward pass, copy back)",
+    "inference": "the network alone (normalisation, padding, forward pass, copy back); with the guide, "
+                 "waiting for the matcher too",
+    "matcher": "the guide's classical matcher (SGBM + left-right check), frames that ran it only: beside the "
+               "network (an unguided checkpoint) or before its refinements (a hint-aware one)",
     "frame": "the worker's whole frame: decode, inference, outputs and publishing",
     "pipeline": "pair complete -> published, waiting in the mailbox included",
     "latency": "camera stamp -> published (meaningful when camera and node clocks agree)",

@@ -16,6 +16,11 @@ right view warped into the left (mean absolute grey-level difference, 0..255). T
 the best held-back agreement are kept; adaptation stops at the time limit, or when that figure has
 not improved for ``patience`` evaluations, or on Ctrl-C (the best so far is kept).
 
+A hint-aware network (core/model.py; the guide's third way) adapts with the guide's hints: a
+random half of each crop's teacher pixels (in blocks) as its hints and the loss on the other half,
+as in training (data/datasets.py: MixedStereo); its held-back frames are judged the same way, each
+with a fixed half as hints and the other half as the figure.
+
 Fed by a list of pairs, it knows no bags: tools/adapt.py reads the recording. No ground truth is
 read here, ever.
 """
@@ -45,7 +50,7 @@ from stereonet_ros.core.loss import (
 from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.core.model import StereoNet, upsample_disparity
 from stereonet_ros.core.predictor import resolve_precision
-from stereonet_ros.data.datasets import MixedStereo
+from stereonet_ros.data.datasets import HINT_BLOCK, HINT_FREE_FRACTION, MixedStereo
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
 from stereonet_ros.data.teacher import TeacherCache, with_teacher_labels
 from stereonet_ros.training.conv_backward import use_band_gradients
@@ -181,8 +186,18 @@ class Adaptation:
         crop = self._crop(size)
         self.crop = f"{crop[0]}x{crop[1]}"
         self.held = held
+        if self.hint_aware:  # the teacher's labels are the hints too: drawn as the teacher's pairs, split
+            training = LabelsAsHints(training)
+            self.held = [held_back_hints(sample, index) for index, sample in enumerate(held)]
         self.samples = MixedStereo(real=training, synthetic=None, real_fraction=1.0, seed=self.settings.seed,
-                                   scale_range=self.settings.scale_range, min_size=crop, crop=True)
+                                   scale_range=self.settings.scale_range, min_size=crop, crop=True,
+                                   teacher=training if self.hint_aware else None,
+                                   teacher_fraction=1.0 if self.hint_aware else 0.0, hints=self.hint_aware,
+                                   hint_free_fraction=HINT_FREE_FRACTION)
+
+    @property
+    def hint_aware(self) -> bool:
+        return bool(self.model.config.hints)
 
     def _crop(self, size: tuple[int, int]) -> tuple[int, int]:
         factor = self.model.config.downsample_factor
@@ -210,8 +225,12 @@ class Adaptation:
             left, right, target = pad_batch(sample["left"][None], sample["right"][None], sample["disparity"][None],
                                             self.model.config.downsample_factor)
             left, right, target = left.to(self.device), right.to(self.device), target.to(self.device)
+            hints = None
+            if "hints" in sample:
+                hints = pad_batch(sample["left"][None], sample["right"][None], sample["hints"][None],
+                                  self.model.config.downsample_factor)[2].to(self.device)
             with autocast_context(self.device, self.dtype):
-                disparity = network(left, right)["disparities"][-1].float()
+                disparity = network(left, right, hints)["disparities"][-1].float()
             disparity = upsample_disparity(disparity, tuple(target.shape[-2:]))
             mask = valid_ground_truth(target, self.model.config.max_disparity)
             absolute.append((disparity - target).abs()[mask])
@@ -229,15 +248,16 @@ class Adaptation:
         set_training_mode(self.model, frozen_batchnorm=True)
         size = self.settings.batch_size
         samples = [self.samples[self.step * size + index] for index in range(size)]
-        left, right, target, _, _ = (t.to(self.device) for t in training_views(
+        left, right, target, _, _, *hints = (t.to(self.device) for t in training_views(
             samples, crop=self.crop, both_views=False, factor=self.model.config.downsample_factor,
-            generator=self.crop_generator))
+            generator=self.crop_generator, hints=self.hint_aware))
+        hints = hints[0] if hints else None
         if self.settings.channels_last:
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
         if self.average is not None:
             target = self._average_teacher_labels(left, right, target)
         with autocast_context(self.device, self.dtype):
-            output = self.model(left, right)
+            output = self.model(left, right, hints)
         loss = hierarchical_loss(output["disparities"], target, max_disparity=self.model.config.max_disparity,
                                  scale=self.settings.loss_scale)
         if self.settings.photometric_weight:
@@ -373,6 +393,32 @@ class Adaptation:
         self.skipped_steps, self.restores = int(state.get("skipped_steps", 0)), int(state.get("restores", 0))
         if self.weight_average is not None and state.get("weight_average") is not None:
             self.weight_average.load_state_dict(state["weight_average"])
+
+
+class LabelsAsHints(torch.utils.data.Dataset):
+    """The teacher's pairs with their labels as their hints too (MixedStereo splits them)."""
+
+    def __init__(self, samples: torch.utils.data.Dataset) -> None:
+        self.samples = samples
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, index: int) -> dict:
+        sample = self.samples[index]
+        return {**sample, "hints": sample["disparity"]}
+
+
+def held_back_hints(sample: dict, index: int) -> dict:
+    """A held-back frame for judging a hint-aware network: a fixed half of its teacher pixels (in
+    blocks of HINT_BLOCK px, drawn from the frame's index) as its hints, the other half as its
+    labels."""
+    labels = sample["disparity"]
+    height, width = labels.shape[-2:]
+    blocks = np.random.default_rng([index, 43]).random((-(-height // HINT_BLOCK), -(-width // HINT_BLOCK))) < 0.5
+    keep = torch.from_numpy(np.kron(blocks, np.ones((HINT_BLOCK, HINT_BLOCK), dtype=bool))[:height, :width])
+    nothing = torch.full_like(labels, float("nan"))
+    return {**sample, "hints": torch.where(keep, labels, nothing), "disparity": torch.where(keep, nothing, labels)}
 
 
 def rgb_view(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:

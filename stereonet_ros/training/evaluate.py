@@ -5,8 +5,14 @@ Per-level figures: the coarse cost-volume disparity and each refinement level, b
 upsampled to full size, from the reference network in fp32, so every run shows whether each
 refinement level earns its keep (each should be better than the one before).
 
---guide sgbm adds the fixed fusion (core/matcher.py: the teacher's SGBM, with its left-right
-check, where it is confident, the network elsewhere) as its own row, from the same network output.
+--guide sgbm adds the row stereonet+sgbm: what the node serves with `guide: sgbm`
+(pipeline/frame.py: the matcher's confident pixels, core/matcher.py, guide the frame; a hint-aware
+checkpoint also refines with them). --guide-ways adds a row per way of docs/guide.md, from the
+same hints: fusion (a: the network alone, the hints where they are), fill-min (a, in the
+matcher's holes the smaller of the network's value and the hints filled from the left), volume
+and volume+fusion (b: the guided cost volume, Poggi et al. 2019, k = 10, c = 1 coarse px), and
+for a hint-aware checkpoint aware (c: its refinements take the hints, nothing replaced) and
+aware+fusion.
 
 --baseline sgbm and/or stereo_image_proc (training/baselines.py) run in the same process on the
 same pairs. Their invalid pixels are filled from the nearest valid pixel to the left (KITTI devkit
@@ -33,17 +39,19 @@ import numpy as np
 import torch
 
 from stereonet_ros.core.checkpoint import CheckpointError
-from stereonet_ros.core.matcher import MatcherSettings, confident_disparity, fuse_with_hints
+from stereonet_ros.core.matcher import fuse_with_hints
 from stereonet_ros.core.model import pad_to_multiple, upsample_disparity
 from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
 from stereonet_ros.data import readers
 from stereonet_ros.data.readers import StereoSample
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+from stereonet_ros.pipeline.frame import PreparedFrame, StereoPipeline
 from stereonet_ros.training import calibration
-from stereonet_ros.training.baselines import BASELINES
+from stereonet_ros.training.baselines import BASELINES, fill_from_left
 from stereonet_ros.training.metrics import Accumulator
 
 GUIDED = "stereonet+sgbm"  # --guide sgbm's row
+VOLUME_GUIDE = (10.0, 1.0)  # (k, c) of the guided cost volume: Guided Stereo Matching's demo values
 TEST_SEED = 20_000_000  # synthetic test split; training uses seed + index from 0, validation 10,000,000
 
 
@@ -102,6 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--guide", choices=("none", "sgbm"), default="none",
                         help="sgbm: also the network fused with the teacher's confident SGBM pixels "
                              "(row stereonet+sgbm)")
+    parser.add_argument("--guide-ways", action="store_true",
+                        help="with --guide sgbm: also a row per way of combining the two (docs/guide.md)")
     parser.add_argument("--input-scale", type=float, default=1.0,
                         help="run the network at this fraction of the resolution, as the node's input_scale does")
     parser.add_argument("--no-levels", action="store_true", help="skip the per-level figures (one forward pass less)")
@@ -118,6 +128,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--compile", action="store_true", help="torch.compile the fast path")
     parser.add_argument("--json", type=pathlib.Path, help="also write the results as JSON here")
     return parser
+
+
+def guide_ways(predictor: StereoPredictor) -> tuple[str, ...]:
+    """The ways --guide-ways measures for this checkpoint (its hint-aware rows only when it is)."""
+    return ("fusion", "fill-min", "volume", "volume+fusion") + (("aware", "aware+fusion") if predictor.hint_aware
+                                                                 else ())
 
 
 def load_predictor(args) -> StereoPredictor:
@@ -148,13 +164,16 @@ class Evaluation:
 
     def __init__(self, predictor: StereoPredictor, baselines: list[str], *, levels: bool,
                  thresholds: tuple[float, ...] = (), input_scale: float = 1.0, confidence_report: bool = False,
-                 guide: str = "none") -> None:
+                 guide: str = "none", guide_rows: bool = False) -> None:
         self.predictor, self.levels, self.input_scale = predictor, levels, input_scale
         self.confidence_pixels: list | None = [] if confidence_report else None
         self._pixel_rng = np.random.default_rng(0)
         self.kept = {threshold: Accumulator() for threshold in thresholds}
-        self.methods = {"stereonet": None, **({GUIDED: None} if guide == "sgbm" else {}),
-                        **{name: BASELINES[name]() for name in baselines}}
+        self.guide = StereoPipeline(predictor, guide="sgbm") if guide == "sgbm" else None
+        self._way_outputs: dict[str, tuple[str, np.ndarray]] = {}  # a way's network output, by its scene's name
+        ways = guide_ways(predictor) if guide_rows and self.guide is not None else ()
+        self.methods = {"stereonet": None, **({GUIDED: None} if self.guide is not None else {}),
+                        **{f"sgbm:{way}": None for way in ways}, **{name: BASELINES[name]() for name in baselines}}
         self.totals = {name: Accumulator() for name in self.methods}
         self.valid_only = {name: Accumulator() for name in baselines}
         self.level_totals: list[Accumulator] = []
@@ -166,13 +185,19 @@ class Evaluation:
         row = {"scene": sample.name}
         search = sample.max_disparity or float(np.nanmax(sample.disparity)) * 1.1
         bound = self.predictor.config.max_disparity
-        network = None  # the network's disparity of this scene, which the guided row fuses
+        network = None  # the network's disparity of this scene, which the ways' rows start from
         for name, method in self.methods.items():
             start = time.perf_counter()
-            if name == GUIDED:  # ms: the network's and the matcher's, one after the other
-                hints = confident_disparity(sample.left, sample.right, MatcherSettings(max_disparity=int(bound)))
-                prediction, valid = fuse_with_hints(network, hints), None
-                start -= self.times["stereonet"][-1]
+            if name == GUIDED:  # ms: the frame as the node serves it, the matcher beside the network
+                prepared = PreparedFrame(frame=None, left=sample.left, right=sample.right, color_order="rgb",
+                                         geometry=None, calibration_error=None)
+                (output,), _ = self.guide.infer([prepared], input_scale=self.input_scale)
+                prediction, valid, hints = output.disparity, None, None
+            elif name.startswith("sgbm:"):  # the ways: ms of the way's own work, the hints' excluded
+                if hints is None:
+                    hints = self.guide.matcher_hints(sample.left, sample.right, "rgb")[0]
+                    start = time.perf_counter()
+                prediction, valid = self._way(name.partition(":")[2], sample, network, hints), None
             elif method is None:
                 output = self.predictor.predict_batch([sample.left], [sample.right], input_scale=self.input_scale)[0]
                 prediction, valid = output.disparity, None
@@ -200,6 +225,24 @@ class Evaluation:
             row["levels"] = self._add_levels(sample, bound)
         self.scenes.append(row)
         return row
+
+    def _way(self, way: str, sample: StereoSample, network: np.ndarray, hints: np.ndarray) -> np.ndarray:
+        """One way's disparity of the scene (see the module docstring)."""
+        if way == "fusion":
+            return fuse_with_hints(network, hints)
+        if way == "fill-min":
+            known = np.isfinite(hints)
+            filled = fill_from_left(np.where(known, hints, 0).astype(np.float32), known)
+            filled = np.where(known.any(axis=1, keepdims=True), filled, network)  # a row without hints: no fill
+            return np.where(known, hints, np.minimum(network, filled)).astype(np.float32)
+        base = way.removesuffix("+fusion")
+        if self._way_outputs.get(base) is None or self._way_outputs[base][0] != sample.name:  # once per scene
+            volume = VOLUME_GUIDE if base == "volume" else None
+            self._way_outputs[base] = (sample.name, self.predictor.predict_batch(
+                [sample.left], [sample.right], input_scale=self.input_scale, hints=[hints],
+                volume_guide=volume)[0].disparity)
+        output = self._way_outputs[base][1]
+        return fuse_with_hints(output, hints) if way.endswith("+fusion") else output
 
     def _add_levels(self, sample: StereoSample, bound: float) -> list[dict]:
         metrics = []
@@ -240,7 +283,8 @@ def evaluate(args) -> dict:
     if args.input_scale < 1.0 and not args.no_levels:
         raise EvaluationError("--input-scale below 1 goes with --no-levels (the levels are measured at full size)")
     evaluation = Evaluation(predictor, baselines, levels=not args.no_levels, thresholds=thresholds,
-                            input_scale=args.input_scale, confidence_report=args.confidence_report, guide=args.guide)
+                            input_scale=args.input_scale, confidence_report=args.confidence_report, guide=args.guide,
+                            guide_rows=args.guide_ways)
     for sample in _samples(args):
         _print_row(evaluation.add(sample), evaluation.methods)
     if not evaluation.scenes:

@@ -32,6 +32,7 @@ import torch
 
 from stereonet_ros.core.loss import PAPER_LOSS_SCALE
 from stereonet_ros.core.matcher import MatcherSettings
+from stereonet_ros.data.datasets import HINT_FREE_FRACTION
 from stereonet_ros.training.train_settings import TrainSettings
 from stereonet_ros.training.validation import SPLITS
 
@@ -94,7 +95,7 @@ def _hint_arguments(parser) -> None:
                              "pair also gets the matcher's confident pixels as hints (a teacher pair a random half "
                              "of them, its loss on the other half); an unguided --finetune file is widened by "
                              "zero weights first, so step 0 gives its output")
-    parser.add_argument("--hint-free-fraction", type=float, default=0.2,
+    parser.add_argument("--hint-free-fraction", type=float, default=HINT_FREE_FRACTION,
                         help="with --hints: share of samples trained without hints, so the network still stands "
                              "alone where the matcher is silent")
     parser.add_argument("--freeze-matching", action="store_true",

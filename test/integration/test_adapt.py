@@ -13,6 +13,7 @@ import torch
 from stereonet_ros.bag.io import MessageFactory, bag_writer
 from stereonet_ros.bag.sample_bag import write_bag
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
+from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.core.model import build_stereonet
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
@@ -244,3 +245,25 @@ def test_the_default_teacher_cache_honours_xdg_cache_home(monkeypatch, tmp_path)
     adaptation = Adaptation(model, pairs, AdaptationSettings(precision="fp32"))
     folder = tmp_path / "xdg" / "stereonet_ros" / "teacher"
     assert adaptation.cache.folder == folder and len(list(folder.glob("*.npy"))) == 1
+
+
+def test_a_hint_aware_network_adapts_with_half_the_teachers_pixels_as_hints():
+    """The guide's hint-aware network adapts as it is served: each crop carries a random half of
+    the teacher's pixels as hints (the loss on the other half), the held-back frames a fixed half,
+    judged on the rest; the hint weights learn."""
+    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
+    torch.manual_seed(0)
+    model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8, hints=1)
+    pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
+    settings = AdaptationSettings(max_steps=6, evaluate_every=3, patience=100, lr=5e-4, precision="fp32",
+                                  teacher=MatcherSettings(max_disparity=64))
+    adaptation = Adaptation(model, pairs, settings)
+    for sample in adaptation.held:
+        hinted, judged = torch.isfinite(sample["hints"]), torch.isfinite(sample["disparity"])
+        assert hinted.any() and judged.any() and not (hinted & judged).any()
+    drawn = [adaptation.samples[index] for index in range(10)]
+    assert sum(bool(torch.isfinite(sample["hints"]).any()) for sample in drawn) >= 5
+    assert all(not (torch.isfinite(s["hints"]) & torch.isfinite(s["disparity"])).any() for s in drawn)
+    result = adaptation.run(resume=False)
+    assert result.steps == 6 and np.isfinite(result.after["teacher_epe_px"])
+    assert adaptation.model.refinements[0].input[0].weight[:, -2:].abs().sum() > 0

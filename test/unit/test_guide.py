@@ -96,3 +96,11 @@ def test_a_hint_aware_network_gets_the_hints_at_every_input_scale(tmp_path, scen
         (guided,), _ = pipeline.infer([_prepared(scene.left, scene.right)], input_scale=scale)
         assert seen[-1] is not None and np.isfinite(seen[-1][0]).mean() > 0.3
         assert guided.disparity.shape == scene.left.shape[:2]
+
+
+def test_the_bench_times_the_frame_with_and_without_the_guide(predictor, scene):
+    from stereonet_ros.tools.bench.common import guide_frame_ms
+    timing = guide_frame_ms(predictor, scene.left, scene.right, repeats=2)
+    assert set(timing) == {"none", "sgbm", "matcher"}
+    assert timing["none"] > 0 and timing["matcher"] > 0
+    assert timing["sgbm"] > timing["matcher"] * 0.5  # the frame holds the matcher's work, overlapped or not

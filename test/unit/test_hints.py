@@ -45,7 +45,8 @@ def test_a_hint_aware_file_at_step_0_equals_its_unguided_source(k, levels):
         for hints in (None, _some_hints()):
             got = aware(left, right, hints)["disparities"]
             for want, have in zip(expected, got):
-                torch.testing.assert_close(have, want, rtol=0, atol=0)
+                # equal but for the summation order of a wider convolution (exact on some CPUs)
+                torch.testing.assert_close(have, want, rtol=0, atol=1e-5)
     # ... and the new input weights are the only difference, and they learn
     first = aware.refinements[0].input[0].weight
     assert first.shape[1] == source.refinements[0].input[0].weight.shape[1] + 2

@@ -583,3 +583,62 @@ def test_channels_last_step_matches_the_contiguous_one(tmp_path):
     assert results[1][0] == pytest.approx(results[0][0], rel=1e-4)
     largest = max(float(g.abs().max()) for g in results[0][1])
     assert max(float((a - b).abs().max()) for a, b in zip(results[0][1], results[1][1])) < 1e-3 * largest
+
+
+def test_a_hint_aware_run_from_an_unguided_file_starts_from_its_output_and_trains_the_hints(tmp_path):
+    """--hints sgbm from an unguided --finetune file: the network is widened by zero input
+    weights (the source's output at step 0, with or without hints), the real pairs carry the
+    matcher's hints into the step, and --freeze-matching leaves the features and the cost filter
+    as they were while the hint weights learn."""
+    base = tmp_path / "base"
+    common = ["--precision", "fp32", "--validate-every", "1000", *TINY]
+    assert train.main(["--out", str(base), "--steps", "1", "--synthetic-size", "32x64",
+                       "--synthetic-max-disparity", "20", *common]) == 0
+    root = tmp_path / "train"
+    _write_pairs_csv(root, count=2)
+    argv = ["--out", str(tmp_path / "aware"), "--finetune", str(base / "model.pt"), "--data", "pairs_csv",
+            "--data-root", str(root), "--hints", "sgbm", "--hint-free-fraction", "0", "--freeze-matching",
+            "--teacher-cache", str(tmp_path / "cache"), "--lr", "1e-2", *common]
+    args = train_options.parse_settings([*argv, "--steps", "3"])
+    trainer = Trainer(args, setup_runtime())
+    source = load_checkpoint(base / "model.pt").build_model().eval()
+    model = trainer.model.eval()
+    assert model.config.hints == 1
+    sample = trainer.dataset[0]
+    assert "hints" in sample and torch.isfinite(sample["hints"]).float().mean() > 0.2
+    left, right = sample["left"][None], sample["right"][None]
+    with torch.no_grad():
+        want = source(left, right)["disparity"]
+        # equal but for the summation order of a wider convolution
+        torch.testing.assert_close(model(left, right, sample["hints"][None])["disparity"], want, rtol=0, atol=1e-5)
+    frozen = {name: value.clone() for name, value in model.state_dict().items() if not name.startswith("refinements")}
+    trainer.run()
+    after = trainer.model.state_dict()
+    assert all(torch.equal(after[name], value) for name, value in frozen.items())  # running statistics too
+    assert after["refinements.0.input.0.weight"][:, -2:].abs().sum() > 0
+
+
+def test_teacher_pairs_give_half_their_labels_as_hints_and_keep_the_rest_for_the_loss(tmp_path):
+    from stereonet_ros.core.matcher import MatcherSettings
+    from stereonet_ros.data.datasets import MixedStereo
+    from stereonet_ros.data.readers import BenchmarkDataset, read_pairs_csv
+    from stereonet_ros.data.teacher import TeacherCache, with_hints
+    root = tmp_path / "train"
+    _write_pairs_csv(root, count=2)
+    files = with_hints(list(read_pairs_csv(root)), TeacherCache(tmp_path / "cache", MatcherSettings(max_disparity=32)))
+    real = BenchmarkDataset(files, cache=True)
+    mixed = MixedStereo(real=real, synthetic=None, real_fraction=1.0, teacher=real, teacher_fraction=0.5,
+                        hints=True, hint_free_fraction=0.25, min_size=(32, 64), crop=True)
+    kinds = {"teacher": 0, "labelled": 0, "none": 0}
+    for index in range(40):
+        sample = mixed[index]
+        hinted = torch.isfinite(sample["hints"])
+        if not hinted.any():
+            kinds["none"] += 1
+        elif bool(sample.get("teacher", False)):
+            kinds["teacher"] += 1
+            assert not (hinted & torch.isfinite(sample["disparity"])).any()  # the loss never sees a hint
+        else:
+            kinds["labelled"] += 1
+            assert torch.isfinite(sample["disparity"]).float().mean() > 0.9  # the whole ground truth kept
+    assert min(kinds.values()) >= 4, kinds

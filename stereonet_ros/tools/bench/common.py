@@ -24,6 +24,27 @@ def scaled_sample(width: int, height: int) -> tuple[np.ndarray, np.ndarray, dict
                          "cx_right": sample.cx_right * scale, "cy": sample.cy * scale, "baseline": sample.baseline}
 
 
+def guide_frame_ms(predictor: StereoPredictor, left: np.ndarray, right: np.ndarray, *, input_scale: float = 1.0,
+                   repeats: int = 5) -> dict[str, float]:
+    """The frame's work (StereoPipeline.infer) without and with the guide, in this process on the
+    same pair, alternating so that both see the same machine: medians in ms of the frame
+    (``none``, ``sgbm``) and of the matcher alone (``matcher``), after one warm-up call each."""
+    from stereonet_ros.pipeline.frame import PreparedFrame, StereoPipeline
+    pipeline = StereoPipeline(predictor)
+    prepared = [PreparedFrame(frame=None, left=left, right=right, color_order="rgb", geometry=None,
+                              calibration_error=None)]
+    times: dict[str, list[float]] = {"none": [], "sgbm": [], "matcher": []}
+    for index in range(repeats + 1):
+        for guide in ("none", "sgbm"):
+            pipeline.guide = guide
+            _, seconds = pipeline.infer(prepared, input_scale=input_scale)
+            if index:
+                times[guide].append(seconds)
+                if guide == "sgbm":
+                    times["matcher"].append(pipeline.matcher_seconds)
+    return {name: statistics.median(values) * 1e3 for name, values in times.items()}
+
+
 def model_only_ms(predictor: StereoPredictor, left: np.ndarray, right: np.ndarray, *, repeats: int = 5) -> float:
     """Median ms of predictor.predict on one pair, after one warm-up call (allocation, compilation)."""
     predictor.predict(left, right)

@@ -25,7 +25,7 @@ import time
 from stereonet_ros.core.checkpoint import shipped_or_random_weights
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.resources import fastdds_profile
-from stereonet_ros.tools.bench.common import model_only_ms, scaled_sample
+from stereonet_ros.tools.bench.common import guide_frame_ms, model_only_ms, scaled_sample
 from stereonet_ros.tools.node_process import start_node, stop_node
 
 
@@ -41,6 +41,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-compile", action="store_true", help="node and model-only timing without torch.compile")
     parser.add_argument("--rate", type=float, default=15.0, help="publish rate in Hz")
     parser.add_argument("--seconds", type=float, default=10.0, help="measurement time per size")
+    parser.add_argument("--guide", choices=("none", "sgbm"), default="none",
+                        help="the node's guide parameter; the frame's work is also timed in this process without "
+                             "and with the guide (its ratio, the issue-43 budget)")
+    parser.add_argument("--input-scales", default="1", metavar="S,S,...",
+                        help="input_scale values of the in-process guide timing (the node runs at the first)")
     parser.add_argument("--soak", type=float, default=0.0, metavar="MINUTES",
                         help="soak mode: run the first size this long, report every minute")
     return parser
@@ -69,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
     weights, weights_note = _weights(args, pathlib.Path(tempfile.mkdtemp(prefix="stereonet_bench_")))
     node = start_node(["-p", f"k:={args.k}", "-p", f"refinement_levels:={args.refinement_levels}",
                        "-p", f"weights:={weights}", "-p", f"precision:={args.precision}", "-p", "device:=cpu",
-                       "-p", "status_period:=2.0", "-p", f"compile:={'false' if args.no_compile else 'true'}"],
+                       "-p", "status_period:=2.0", "-p", f"compile:={'false' if args.no_compile else 'true'}",
+                       "-p", f"guide:={args.guide}", "-p", f"input_scale:={float(args.input_scales.split(',')[0])}"],
                       stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
     try:
         with NodeClient("stereonet_bench_peer", outputs=("disparity",), publish_inputs=True,
@@ -85,10 +91,16 @@ def run(args: argparse.Namespace) -> int:
     finally:
         stop_node(node)
     print(f"{'size':>9} | {'model-only ms':>13} | {'node fps':>8} | {'latency ms (median)':>19} | "
-          f"{'p90 ms':>7} | {'received/sent':>13}")
+          f"{'p90 ms':>7} | {'received/sent':>13}  (node: guide {args.guide})")
     for row in rows:
         print(f"{row['size']:>9} | {row['model_ms']:13.0f} | {row['fps']:8.2f} | {row['latency_ms']:19.0f} | "
               f"{row['p90_ms']:7.0f} | {row['received']:>6}/{row['sent']:<6}")
+    print(f"the frame's work in this process, medians (guide sgbm against none, same pair, alternating):\n"
+          f"{'size':>9} | {'input_scale':>11} | {'none ms':>8} | {'sgbm ms':>8} | {'matcher ms':>10} | {'ratio':>6}")
+    for row in rows:
+        for scale, timing in row["guide"].items():
+            print(f"{row['size']:>9} | {scale:11g} | {timing['none']:8.0f} | {timing['sgbm']:8.0f} | "
+                  f"{timing['matcher']:10.0f} | {timing['sgbm'] / timing['none']:5.2f}x")
     return 0
 
 
@@ -98,6 +110,8 @@ def _measure(client, node, args, weights: str, width: int, height: int) -> dict:
     predictor = StereoPredictor.from_checkpoint(weights, device="cpu", precision=args.precision,
                                                 compile_model=not args.no_compile)
     model_ms = model_only_ms(predictor, left, right)
+    guide = {scale: guide_frame_ms(predictor, left, right, input_scale=scale)
+             for scale in (float(v) for v in args.input_scales.split(",") if v)}
 
     def publish(seconds: float, soak: bool = False) -> list[int]:
         return _publish(client, left, right, calibration, args.rate, seconds, soak_pid=node.pid if soak else None)
@@ -116,7 +130,7 @@ def _measure(client, node, args, weights: str, width: int, height: int) -> dict:
     first = arrivals[0][1] if arrivals else 0.0
     steady = [(stamp, at) for stamp, at in arrivals if at >= first + 3_000_000_000]
     _print_node_timers(client)
-    return _row(width, height, steady, model_ms, len(sent))
+    return {**_row(width, height, steady, model_ms, len(sent)), "guide": guide}
 
 
 def _print_node_timers(client) -> None:

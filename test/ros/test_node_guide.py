@@ -1,0 +1,140 @@
+"""The guide parameter in a running node, as a user sets it over DDS (`ros2 param set`): none ->
+sgbm takes effect on the next frame without a model switch, ~/status and /diagnostics say so, and
+a value outside its choices is refused with the reason while the node serves on."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import cv2
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+from ros_helpers import (
+    CONSTANT_DISPARITY,
+    CX_LEFT,
+    CX_RIGHT,
+    RELIABLE,
+    Rig,
+    make_image,
+    make_info,
+    wait_until,
+    write_constant_checkpoint,
+)
+from std_msgs.msg import String
+
+from stereonet_ros.data.sample import load_sample_pair
+from stereonet_ros.ros.node import _status_line
+
+WIDTH, HEIGHT = 320, 240  # the bundled 640 x 480 pair, halved: a real textured scene, quick to match
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return write_constant_checkpoint(tmp_path_factory.mktemp("weights") / "constant_k3_single.pt")
+
+
+@pytest.fixture(scope="module")
+def chair():
+    sample = load_sample_pair()
+    return tuple(cv2.resize(image, (WIDTH, HEIGHT), interpolation=cv2.INTER_AREA)
+                 for image in (sample.left, sample.right))
+
+
+class Reports:
+    """The node's ~/status (JSON) and its /diagnostics key-values, the latest of each."""
+
+    def __init__(self, rig: Rig) -> None:
+        self.lock, self.status, self.diagnostics = threading.Lock(), {}, {}
+        rig.peer.create_subscription(String, "/stereonet_node/status", self._status, 10)
+        rig.peer.create_subscription(DiagnosticArray, "/diagnostics", self._diagnostics, RELIABLE)
+
+    def _status(self, msg) -> None:
+        with self.lock:
+            self.status = json.loads(msg.data)
+
+    def _diagnostics(self, msg) -> None:
+        with self.lock:
+            for status in msg.status:
+                if status.name.startswith("stereonet_node"):
+                    self.diagnostics = {kv.key: kv.value for kv in status.values}
+
+    def latest(self) -> tuple[dict, dict]:
+        with self.lock:
+            return dict(self.status), dict(self.diagnostics)
+
+    def frames(self) -> tuple[int | None, str | None]:
+        """The frames published, as ~/status and /diagnostics last said."""
+        status, diagnostics = self.latest()
+        return status.get("frames"), diagnostics.get("frames published")
+
+
+def send_chair(rig: Rig, stamp: int, chair) -> None:
+    left, right = chair
+    size = {"width": WIDTH, "height": HEIGHT}
+    rig.send(stamp, left=make_image(stamp, data=left.tobytes(), **size),
+             right=make_image(stamp, frame_id="right_optical", data=right.tobytes(), **size),
+             infos=(make_info(stamp, side="left", **size), make_info(stamp, side="right", **size)))
+
+
+def disparity_of(rig: Rig, index: int) -> np.ndarray:
+    return np.frombuffer(rig.out.messages["disparity"][index].image.data, np.float32).reshape(HEIGHT, WIDTH)
+
+
+def call(future, timeout=20.0):
+    """The parameter service's answer (the rig's executor spins the client's node)."""
+    assert wait_until(future.done, timeout=timeout), "no answer from the node's parameter service"
+    return future.result()
+
+
+def test_guide_set_to_sgbm_at_run_time_guides_the_next_frame_and_an_unknown_guide_is_refused(context, checkpoint,
+                                                                                            chair):
+    """Started with guide none, the constant network answers 28 px everywhere; guide sgbm, set over
+    the parameter service, puts SGBM's confident pixels (the chair scene's few px) into the next
+    frame's disparity with the same predictor (no model switch), and ~/status and /diagnostics name
+    the guide, an unguided checkpoint and the matcher's time. guide elas is refused, naming the
+    choices, and the node serves on, still guided."""
+    rig = Rig(context, checkpoint, guide="none", status_period=0.3)
+    try:
+        reports = Reports(rig)
+        send_chair(rig, 10_000_000_000, chair)
+        assert rig.out.wait_for(1)
+        np.testing.assert_allclose(disparity_of(rig, 0), CONSTANT_DISPARITY - (CX_LEFT - CX_RIGHT), atol=1e-3)
+        assert wait_until(lambda: reports.latest()[0].get("frames") == 1)
+        status, _ = reports.latest()
+        assert (status["guide"], status["hint_aware"], status["matcher_ms_median"]) == ("none", False, 0.0)
+        assert "guide" not in _status_line(status)
+        served = rig.node.predictor
+
+        client = AsyncParameterClient(rig.peer, "/stereonet_node")
+        assert client.wait_for_services(timeout_sec=20.0)
+        result = call(client.set_parameters([Parameter("guide", value="sgbm")])).results[0]
+        assert result.successful, result.reason
+        send_chair(rig, 10_100_000_000, chair)
+        assert rig.out.wait_for(2)
+        unguided, guided = disparity_of(rig, 0), disparity_of(rig, 1)
+        assert rig.node.predictor is served and rig.node._switch_thread is None  # no model switch
+        changed = np.abs(guided - unguided) > 1.0
+        assert changed.mean() > 0.3, changed.mean()  # SGBM is confident on much of the textured scene
+        assert np.median(guided[changed]) < CONSTANT_DISPARITY - 10  # its disparities, not the network's
+        assert wait_until(lambda: reports.frames() == (2, "2"))  # both report the guided frame
+        status, diagnostics = reports.latest()
+        assert (status["guide"], status["hint_aware"]) == ("sgbm", False)
+        assert status["matcher_ms_median"] > 0, status
+        assert f"guide sgbm (matcher {status['matcher_ms_median']:.0f} ms)" in _status_line(status)  # the log line
+        assert (diagnostics["guide"], diagnostics["hint aware"]) == ("sgbm", "false")
+        assert float(diagnostics["matcher median ms"]) > 0, diagnostics
+
+        refused = call(client.set_parameters([Parameter("guide", value="elas")])).results[0]
+        assert not refused.successful and "guide" in refused.reason and "none, sgbm" in refused.reason, refused.reason
+        answer = call(client.get_parameters(["guide"])).values[0]
+        assert answer.string_value == "sgbm" and rig.node.params["guide"] == "sgbm"
+        send_chair(rig, 10_200_000_000, chair)
+        assert rig.out.wait_for(3)
+        np.testing.assert_array_equal(disparity_of(rig, 2), guided)  # served on, guided as before
+        assert set(rig.node.status()["errors"]) <= {"missing_camera_info"}  # see test_node.py
+    finally:
+        rig.close()
