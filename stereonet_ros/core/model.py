@@ -31,10 +31,11 @@ Choices the paper leaves open, and what we chose (also listed in docs/architectu
 * Hints (issue 43; not in the paper): a classical matcher's confident disparities, NaN where it is
   silent. A hint-aware network (``hints=1``) gives every refinement network two more input
   channels: the hints' offset from the disparity being refined (hint - d, 0 where none) and the
-  share of hinted pixels, both at that level's scale (block means). The offset rather than the
-  hint itself, so that a convolution, which is linear, can pass a hint through as the residual it
-  asks for. Their input weights start at zero, so a file made hint-aware from an unguided one
-  gives exactly that one's output until it is fine-tuned.
+  share of hinted pixels, both at that level's scale (block means), through a convolution of
+  their own added to the first one's normalised output. The offset rather than the hint itself, so
+  that a convolution, which is linear, can pass a hint through as the residual it asks for. Its
+  weights start at zero, so a file made hint-aware from an unguided one gives exactly that one's
+  output until it is fine-tuned.
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ class StereoNetConfig:
     max_disparity: int = 192
     channels: int = 32
     in_channels: int = 3
-    hints: int = 0  # 1: hint-aware refinement (two more input channels per refinement network)
+    hints: int = 0  # 1: hint-aware refinement (the hints enter every refinement network)
 
     def __post_init__(self) -> None:
         if self.k not in (3, 4):
@@ -285,19 +286,21 @@ class RefinementNetwork(nn.Module):
     Input: the upsampled disparity (B, 1, H', W') and the colour image resized to H' x W'
     (B, in_channels, H', W'). A 3x3 conv to 32 channels, six residual blocks with dilations
     1, 2, 4, 8, 1, 1, a plain 3x3 conv to one channel; output ReLU(disparity + residual).
-    With ``hints`` the first convolution also takes the hints at this scale (hints_at_scale:
-    their offset from the disparity and their share), through input weights that start at zero.
+    With ``hints`` a second 3x3 convolution (``hint_input``, no bias, weights starting at zero)
+    takes the hints at this scale (hints_at_scale: their offset from the disparity and their
+    share) and its output joins the first one's after its batch norm, before the activation: so
+    a shipped file's weights, batch statistics and folding are untouched, and the hint weights
+    can learn at their own rate (stereonet_train --hint-lr-scale).
     """
 
     DILATIONS = (1, 2, 4, 8, 1, 1)
 
     def __init__(self, *, in_channels: int, channels: int, hints: bool = False) -> None:
         super().__init__()
-        self.hints = hints
-        self.input = nn.Sequential(*_conv_bn_act(in_channels + 1 + (HINT_CHANNELS if hints else 0), channels))
-        if hints:
-            with torch.no_grad():
-                self.input[0].weight[:, -HINT_CHANNELS:].zero_()
+        self.input = nn.Sequential(*_conv_bn_act(in_channels + 1, channels))
+        self.hint_input = nn.Conv2d(HINT_CHANNELS, channels, 3, padding=1, bias=False) if hints else None
+        if self.hint_input is not None:
+            nn.init.zeros_(self.hint_input.weight)
         self.residual = nn.Sequential(*[ResidualBlock(channels, dilation=d) for d in self.DILATIONS])
         self.output = nn.Conv2d(channels, 1, 3, padding=1)
 
@@ -305,19 +308,17 @@ class RefinementNetwork(nn.Module):
                 hints: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         if disparity.shape[-2:] != guide.shape[-2:]:
             raise ValueError(f"disparity {tuple(disparity.shape)} and guide {tuple(guide.shape)} differ in size")
-        inputs = [disparity.to(guide.dtype), guide]
-        if self.hints:
-            if hints is None:  # no matcher: an empty mask, the unguided network's input
-                offset = share = torch.zeros_like(disparity)
-            else:
-                hint, share = hints
-                if hint.shape[-2:] != disparity.shape[-2:]:
-                    raise ValueError(f"hints {tuple(hint.shape)} and disparity {tuple(disparity.shape)} differ in size")
-                offset = torch.where(share > 0, hint - disparity, torch.zeros_like(disparity))
-            inputs += [offset.to(guide.dtype), share.to(guide.dtype)]
         # The disparity itself stays in its own (fp32) precision: a bf16 or fp16 network computes
         # only the residual, so subpixel values are not rounded to the half-precision grid.
-        features = self.residual(self.input(torch.cat(inputs, dim=1)))
+        conv, norm, activation = self.input
+        features = norm(conv(torch.cat([disparity.to(guide.dtype), guide], dim=1)))
+        if self.hint_input is not None and hints is not None:  # no hints: an empty mask adds nothing
+            hint, share = hints
+            if hint.shape[-2:] != disparity.shape[-2:]:
+                raise ValueError(f"hints {tuple(hint.shape)} and disparity {tuple(disparity.shape)} differ in size")
+            offset = torch.where(share > 0, hint - disparity, torch.zeros_like(disparity))
+            features = features + self.hint_input(torch.cat([offset, share], dim=1).to(guide.dtype))
+        features = self.residual(activation(features))
         return F.relu(disparity + self.output(features).to(disparity.dtype))
 
 
@@ -415,17 +416,14 @@ def build_stereonet(*, k: int = 3, refinement_levels: int | None = None, max_dis
 
 def make_hint_aware(model: StereoNet) -> StereoNet:
     """A hint-aware copy of an unguided network (the guide's third way, before fine-tuning): the
-    same weights, each refinement's first convolution widened by HINT_CHANNELS zero input weights,
-    so its output equals ``model``'s with or without hints until it is trained."""
+    same weights, and each refinement's ``hint_input`` at zero, so its output equals ``model``'s
+    with or without hints until it is trained."""
     if model.config.hints:
         raise ValueError("the network is hint-aware already")
     aware = StereoNet(dataclasses.replace(model.config, hints=1))
-    state = model.state_dict()
-    for index in range(model.config.refinement_levels):
-        name = f"refinements.{index}.input.0.weight"
-        weight = state[name]
-        state[name] = torch.cat([weight, weight.new_zeros(weight.shape[0], HINT_CHANNELS, *weight.shape[2:])], dim=1)
-    aware.load_state_dict(state)
+    missing, unexpected = aware.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or any(".hint_input." not in name for name in missing):
+        raise ValueError(f"the weights do not fit a hint-aware {model.config.variant_name}")
     return aware.train(model.training)
 
 

@@ -98,6 +98,9 @@ def _hint_arguments(parser) -> None:
     parser.add_argument("--hint-free-fraction", type=float, default=HINT_FREE_FRACTION,
                         help="with --hints: share of samples trained without hints, so the network still stands "
                              "alone where the matcher is silent")
+    parser.add_argument("--hint-lr-scale", type=float, default=10.0, metavar="FACTOR",
+                        help="with --hints: the hint weights (each refinement's hint_input, starting at zero) learn "
+                             "at this multiple of --lr, the trained weights around them at --lr")
     parser.add_argument("--freeze-matching", action="store_true",
                         help="train only the refinement networks: the feature network and the cost filter keep "
                              "their weights and batch statistics (a step costs their forward pass only)")

@@ -42,6 +42,7 @@ class TrainSettings:
     finetune: pathlib.Path | None
     hints: str
     hint_free_fraction: float
+    hint_lr_scale: float
     freeze_matching: bool
     init_from: pathlib.Path | None
     # data

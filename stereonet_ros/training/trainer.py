@@ -64,15 +64,20 @@ def parse_level_weights(text: str, levels: int) -> list[float] | None:
 
 def make_optimizer(args: TrainSettings, model: torch.nn.Module):
     """The paper's RMSProp with exponential decay, or AdamW with a one-cycle schedule; with
-    --refinement-lr-scale the refinement networks are a second group at that share of the rate."""
-    scale = args.refinement_lr_scale
-    if not scale > 0:
-        raise TrainingError(f"--refinement-lr-scale {scale}: must be above 0")
+    --refinement-lr-scale the refinement networks are a second group at that share of the rate,
+    and a hint-aware network's hint weights a third at --hint-lr-scale's."""
+    scale, hint_scale = args.refinement_lr_scale, args.hint_lr_scale
+    if not scale > 0 or not hint_scale > 0:
+        raise TrainingError(f"--refinement-lr-scale {scale}, --hint-lr-scale {hint_scale}: must be above 0")
     parameters = model.parameters()
-    if scale != 1.0:
-        refinement = {id(p) for p in model.refinements.parameters()}
-        parameters = [{"params": [p for p in model.parameters() if id(p) not in refinement], "lr": args.lr},
-                      {"params": list(model.refinements.parameters()), "lr": args.lr * scale}]
+    hint = [p for name, p in model.named_parameters() if ".hint_input." in name]
+    if scale != 1.0 or (hint and hint_scale != 1.0):
+        special = {id(p) for p in [*model.refinements.parameters(), *hint]}
+        parameters = [{"params": [p for p in model.parameters() if id(p) not in special], "lr": args.lr},
+                      {"params": [p for p in model.refinements.parameters() if id(p) not in {id(h) for h in hint}],
+                       "lr": args.lr * scale}]
+        if hint:
+            parameters.append({"params": hint, "lr": args.lr * hint_scale})
     if args.optimizer == "adamw":
         optimizer = torch.optim.AdamW(parameters, lr=args.lr, weight_decay=args.weight_decay)
     else:

@@ -266,4 +266,4 @@ def test_a_hint_aware_network_adapts_with_half_the_teachers_pixels_as_hints():
     assert all(not (torch.isfinite(s["hints"]) & torch.isfinite(s["disparity"])).any() for s in drawn)
     result = adaptation.run(resume=False)
     assert result.steps == 6 and np.isfinite(result.after["teacher_epe_px"])
-    assert adaptation.model.refinements[0].input[0].weight[:, -2:].abs().sum() > 0
+    assert adaptation.model.refinements[0].hint_input.weight.abs().sum() > 0

@@ -47,13 +47,14 @@ def test_a_hint_aware_file_at_step_0_equals_its_unguided_source(k, levels):
             for want, have in zip(expected, got):
                 # equal but for the summation order of a wider convolution (exact on some CPUs)
                 torch.testing.assert_close(have, want, rtol=0, atol=1e-5)
-    # ... and the new input weights are the only difference, and they learn
-    first = aware.refinements[0].input[0].weight
-    assert first.shape[1] == source.refinements[0].input[0].weight.shape[1] + 2
-    assert not first[:, -2:].any()
+    # ... and the hint weights are the only difference, and they learn
+    hint_weights = aware.refinements[0].hint_input.weight
+    assert hint_weights.shape[1] == 2 and not hint_weights.any()
+    assert {name for name in aware.state_dict() if name not in source.state_dict()} == {
+        f"refinements.{index}.hint_input.weight" for index in range(levels)}
     aware.train()
     aware(left, right, _some_hints())["disparity"].mean().backward()
-    assert first.grad[:, -2:].abs().sum() > 0
+    assert hint_weights.grad.abs().sum() > 0
 
 
 def test_the_shipped_file_made_hint_aware_serves_its_own_output(tmp_path):

@@ -615,7 +615,7 @@ def test_a_hint_aware_run_from_an_unguided_file_starts_from_its_output_and_train
     trainer.run()
     after = trainer.model.state_dict()
     assert all(torch.equal(after[name], value) for name, value in frozen.items())  # running statistics too
-    assert after["refinements.0.input.0.weight"][:, -2:].abs().sum() > 0
+    assert after["refinements.0.hint_input.weight"].abs().sum() > 0
 
 
 def test_teacher_pairs_give_half_their_labels_as_hints_and_keep_the_rest_for_the_loss(tmp_path):
