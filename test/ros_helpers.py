@@ -152,8 +152,10 @@ class Rig:
     """A StereoNet node plus a test node that publishes inputs and collects outputs."""
 
     def __init__(self, context, checkpoint, **params):
+        # guide none: the network's constant answer, exactly (test_node_guide.py tests the guide)
         overrides = {"k": 3, "refinement_levels": 1, "max_disparity": CONSTANT_D, "weights": str(checkpoint),
-                     "device": "cpu", "qos_reliability": "reliable", "qos_depth": 10, "compile": False, **params}
+                     "device": "cpu", "qos_reliability": "reliable", "qos_depth": 10, "compile": False,
+                     "guide": "none", **params}
         self.node = StereoNetNode(context=context,
                                   parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
         self.peer = Node("test_peer", context=context)

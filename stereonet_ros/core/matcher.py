@@ -24,7 +24,11 @@ class MatcherSettings:
     kept below the image width). uniqueness: percent by which the best cost must beat the second
     (SGBM's uniquenessRatio; the evaluator's baseline uses 10, the teacher's labels a stricter 15).
     left_right_px: largest left-right disparity difference kept (disp12MaxDiff). speckle_window,
-    speckle_range: blobs of fewer pixels, within that disparity range, are removed.
+    speckle_range: blobs of fewer pixels, within that disparity range, are removed. pad_left:
+    both views are first extended on the left by the search range (edge replication), so the
+    leftmost columns, which SGBM leaves empty (no candidate fits in the image), are matched too;
+    a match that would fall in the extension has no texture to win on and is refused by the
+    uniqueness and left-right checks (the guide's matcher; the teacher's labels are without it).
     """
 
     max_disparity: int = 192
@@ -33,6 +37,7 @@ class MatcherSettings:
     left_right_px: int = 1
     speckle_window: int = 100
     speckle_range: int = 2
+    pad_left: bool = False
 
     def search_range(self, width: int) -> int:
         wanted = int(np.ceil(max(self.max_disparity, 16) / 16.0) * 16)
@@ -42,7 +47,16 @@ class MatcherSettings:
         return min(wanted, below_width)
 
     def key(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        values = dataclasses.asdict(self)
+        if not self.pad_left:  # the cache keys of labels computed before the option existed
+            del values["pad_left"]
+        return json.dumps(values, sort_keys=True)
+
+
+def guide_matcher(max_disparity: int) -> MatcherSettings:
+    """The guide's matcher: the teacher's settings over the network's search range, the leftmost
+    columns matched too (pad_left)."""
+    return MatcherSettings(max_disparity=max_disparity, pad_left=True)
 
 
 def make_sgbm(num_disparities: int, *, block_size: int = 5, uniqueness: int = 10, left_right_px: int = 1,
@@ -59,6 +73,12 @@ GUIDES = ("none", "sgbm")  # the guide parameter's values: no matcher, or SGBM's
 # labelled training pairs (8.0 %, the model card's teacher section); the confidence of a pixel the
 # guide's hint decides.
 HINT_CONFIDENCE = 0.92
+# The confidence of a pixel the occlusion fill decides: measured within 2 px at 74 % of them on the
+# development set and 53 % on the DrivingStereo frames (docs/guide.md): about a coin's.
+OCCLUSION_CONFIDENCE = 0.5
+# px: how much longer than the disparity jump a hole may be and still be filled as an occlusion;
+# 2-32 measured within 0.1 point of bad-2 of each other on both sets (docs/guide.md), 8 chosen.
+OCCLUSION_MARGIN_PX = 8.0
 
 
 def grey(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
@@ -72,10 +92,14 @@ def sgbm_raw(left: np.ndarray, right: np.ndarray, settings: MatcherSettings) -> 
     """SGBM's fixed-point output, (H, W) int16, 1/16 px; SGBM_INVALID (or below) where it gave up."""
     if left.shape != right.shape:
         raise ValueError(f"views differ in size ({left.shape[1]}x{left.shape[0]} vs {right.shape[1]}x{right.shape[0]})")
-    matcher = make_sgbm(settings.search_range(left.shape[1]), block_size=settings.block_size,
+    search = settings.search_range(left.shape[1])
+    matcher = make_sgbm(search, block_size=settings.block_size,
                         uniqueness=settings.uniqueness, left_right_px=settings.left_right_px,
                         speckle_window=settings.speckle_window, speckle_range=settings.speckle_range)
-    return matcher.compute(grey(left), grey(right))
+    if not settings.pad_left:
+        return matcher.compute(grey(left), grey(right))
+    views = (cv2.copyMakeBorder(grey(view), 0, 0, search, 0, cv2.BORDER_REPLICATE) for view in (left, right))
+    return matcher.compute(*views)[:, search:]
 
 
 def confident_from_raw(raw: np.ndarray) -> np.ndarray:
@@ -108,11 +132,43 @@ def guide_hints(left: np.ndarray, right: np.ndarray, settings: MatcherSettings, 
     return confident_from_raw(raw)
 
 
-def fuse_with_hints(disparity: np.ndarray, hints: np.ndarray) -> np.ndarray:
-    """The fixed fusion of the guide's first way (no training): the matcher's confident pixels
-    where it has them, the network's disparity elsewhere. disparity: (H, W) float px, the
+def _nearest_known(hints: np.ndarray, known: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each pixel the value and column of the nearest known pixel at or left of it in its row
+    (column -1 and value NaN where there is none)."""
+    height, width = hints.shape
+    columns = np.maximum.accumulate(np.where(known, np.arange(width)[None, :], -1), axis=1)
+    values = np.where(columns >= 0, hints[np.arange(height)[:, None], np.maximum(columns, 0)], np.nan)
+    return values, columns
+
+
+def occlusion_fill(hints: np.ndarray, *, margin_px: float = OCCLUSION_MARGIN_PX) -> np.ndarray:
+    """The matcher's holes that look like occlusions, filled with the background: a run of
+    silent pixels in a row whose right neighbour is nearer (larger disparity dR) than its left one
+    (dL) by more than 1 px, and no longer than dR - dL + ``margin_px`` (what the foreground hides
+    of the background in the left view), takes dL. (H, W) float32 px, NaN elsewhere."""
+    known = np.isfinite(hints)
+    left_value, left_column = _nearest_known(hints, known)
+    right_value, right_column = (a[:, ::-1] for a in _nearest_known(hints[:, ::-1], known[:, ::-1]))
+    right_column = hints.shape[1] - 1 - right_column  # back to this image's columns (width where none)
+    length = right_column - left_column - 1
+    jump = right_value - left_value
+    with np.errstate(invalid="ignore"):
+        occluded = ~known & (left_column >= 0) & (right_column < hints.shape[1]) & (jump > 1.0) & \
+            (length <= jump + margin_px)
+    return np.where(occluded, left_value, np.nan).astype(np.float32)
+
+
+def fuse_with_hints(disparity: np.ndarray, hints: np.ndarray, *, occlusions: bool = True,
+                    background: np.ndarray | None = None) -> np.ndarray:
+    """The guide's fusion (no training): the matcher's confident pixels where it has them, with
+    ``occlusions`` the background in its occlusion-like holes (occlusion_fill; ``background`` if
+    already computed), the network's disparity elsewhere. disparity: (H, W) float px, the
     network's; hints: (H, W) float px, NaN where the matcher is silent (confident_disparity)."""
     if disparity.shape != hints.shape:
         raise ValueError(f"hints {hints.shape[1]}x{hints.shape[0]} do not match the disparity "
                          f"{disparity.shape[1]}x{disparity.shape[0]}")
-    return np.where(np.isfinite(hints), hints, disparity).astype(np.float32)
+    fused = np.where(np.isfinite(hints), hints, disparity)
+    if occlusions:
+        background = occlusion_fill(hints) if background is None else background
+        fused = np.where(np.isfinite(background), background, fused)
+    return fused.astype(np.float32)

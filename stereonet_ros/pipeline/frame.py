@@ -7,15 +7,14 @@ results are plain arrays and message field values that each adapter wraps in its
 from __future__ import annotations
 
 import dataclasses
-import threading
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
-from stereonet_ros.core.matcher import GUIDES, HINT_CONFIDENCE, MatcherSettings, fuse_with_hints, guide_hints
+from stereonet_ros.core.guide import Guide
+from stereonet_ros.core.matcher import GUIDES
 from stereonet_ros.core.predictor import Prediction, StereoPredictor
 from stereonet_ros.pipeline.messages import (
     DisparityFields,
@@ -30,9 +29,6 @@ from stereonet_ros.pipeline.rectify import RectificationCheck, Rectifier, rectif
 from stereonet_ros.pipeline.sync import StereoFrame
 
 DEFAULT_DELTA_D = 0.25  # px: the classical subpixel figure; used when a checkpoint measured none
-# Whether a hint-aware network's output, too, takes the matcher's confident pixels as they are
-# (as an unguided one's does): decided by stereonet_eval (docs/guide.md).
-FUSE_HINT_AWARE = True
 
 
 class FrameSkipped(Exception):
@@ -74,20 +70,6 @@ class FrameOutputs:
     points: PointCloudFields | None = None
 
 
-_MATCHER_POOL: ThreadPoolExecutor | None = None
-_MATCHER_POOL_LOCK = threading.Lock()
-
-
-def _matcher_pool() -> ThreadPoolExecutor:
-    """The one thread the guide's matcher runs on, beside the network (OpenCV releases the GIL),
-    shared by every pipeline of the process (a model switch makes a new pipeline, not a thread)."""
-    global _MATCHER_POOL
-    with _MATCHER_POOL_LOCK:
-        if _MATCHER_POOL is None:
-            _MATCHER_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="stereonet_matcher")
-        return _MATCHER_POOL
-
-
 class StereoPipeline:
     """One frame's work for a predictor. ``guide`` ("none" or "sgbm", core/matcher.py: GUIDES)
     may be changed between frames: with "sgbm" the classical matcher's confident pixels guide the
@@ -99,8 +81,7 @@ class StereoPipeline:
         measured = metrics.get("subpixel_precision_px") if isinstance(metrics, dict) else None
         self.delta_d = float(measured) if measured else DEFAULT_DELTA_D
         self.guide = guide
-        # The guide's matcher searches the network's range, at the input's resolution.
-        self.matcher = MatcherSettings(max_disparity=predictor.config.max_disparity)
+        self._guided = Guide(predictor)
         self.matcher_seconds = 0.0  # the last infer's matcher time (0 without the guide)
 
     @property
@@ -159,11 +140,7 @@ class StereoPipeline:
     def infer(self, prepared: Sequence[PreparedFrame], *, input_scale: float = 1.0) -> tuple[list[Prediction], float]:
         """Predictions for frames of one size and colour order in one pass, and the seconds taken;
         input_scale < 1 runs the network at that fraction of the resolution (see predict_batch).
-
-        With the guide, the matcher runs on each frame at its full resolution, on its own thread:
-        beside the network when the network is unguided (then its confident pixels replace the
-        network's: fuse_with_hints), before the refinement's input when it is hint-aware (its
-        refinements take them). A pixel a hint decides has the hint's confidence, HINT_CONFIDENCE;
+        With the guide, the classical matcher's pixels guide them (core/guide.py: Guide), and
         matcher_seconds is the matcher's time, overlapped or not."""
         start = time.perf_counter()
         lefts, rights = [p.left for p in prepared], [p.right for p in prepared]
@@ -171,33 +148,10 @@ class StereoPipeline:
         if self.guide == "none":
             self.matcher_seconds = 0.0
             predictions = self.predictor.predict_batch(lefts, rights, color_order=order, input_scale=input_scale)
-            return predictions, time.perf_counter() - start
-        jobs = [_matcher_pool().submit(self.matcher_hints, p.left, p.right, order) for p in prepared]
-        if self.predictor.hint_aware:
-            found = [job.result() for job in jobs]
-            predictions = self.predictor.predict_batch(lefts, rights, color_order=order, input_scale=input_scale,
-                                                       hints=[hints for hints, _ in found])
         else:
-            predictions = self.predictor.predict_batch(lefts, rights, color_order=order, input_scale=input_scale)
-            found = [job.result() for job in jobs]
-        self.matcher_seconds = sum(seconds for _, seconds in found)
-        predictions = [self._guided(prediction, hints) for prediction, (hints, _) in zip(predictions, found)]
+            predictions = self._guided.predict_batch(lefts, rights, color_order=order, input_scale=input_scale)
+            self.matcher_seconds = self._guided.matcher_seconds
         return predictions, time.perf_counter() - start
-
-    def matcher_hints(self, left: np.ndarray, right: np.ndarray, order: str) -> tuple[np.ndarray, float]:
-        """The guide's hints for one frame (core/matcher.py: guide_hints) and the seconds they took."""
-        start = time.perf_counter()
-        hints = guide_hints(left, right, self.matcher, color_order=order)
-        return hints, time.perf_counter() - start
-
-    def _guided(self, prediction: Prediction, hints: np.ndarray) -> Prediction:
-        """The prediction with the matcher's confident pixels in it (see infer)."""
-        hinted = np.isfinite(hints)
-        if self.predictor.hint_aware and not FUSE_HINT_AWARE:
-            confidence = np.where(hinted, np.maximum(prediction.confidence, HINT_CONFIDENCE), prediction.confidence)
-            return Prediction(disparity=prediction.disparity, confidence=confidence.astype(np.float32))
-        confidence = np.where(hinted, np.float32(HINT_CONFIDENCE), prediction.confidence).astype(np.float32)
-        return Prediction(disparity=fuse_with_hints(prediction.disparity, hints), confidence=confidence)
 
     def outputs(self, prepared: PreparedFrame, prediction: Prediction, *, depth: bool = True,
                 points: bool = False, min_depth: float = 0.0, max_depth: float = 0.0,

@@ -111,9 +111,10 @@ PARAMETERS = (
     ParameterSpec("input_scale", 1.0, "run the network at this fraction of the input resolution (faster, coarser); "
                   "disparity, depth and points stay at the input resolution", float_range=(0.25, 1.0),
                   runtime_changeable=True),
-    ParameterSpec("guide", "none", "the classical matcher beside the network: sgbm = OpenCV SGBM's confident pixels "
-                  "(left-right checked, the adaptation's teacher) guide each frame, the network fills the rest and a "
-                  "hint-aware checkpoint refines with them (docs/guide.md); none = the network alone",
+    ParameterSpec("guide", "sgbm", "the classical matcher beside the network: sgbm = OpenCV SGBM's confident pixels "
+                  "(left-right checked, as the adaptation's teacher) are kept, its occlusion-like holes take the "
+                  "background, the network fills the rest, and a hint-aware checkpoint refines with them: better "
+                  "than either alone on every set measured (docs/guide.md); none = the network alone",
                   choices=GUIDES, runtime_changeable=True),
     ParameterSpec("publish_disparity", True, "publish stereo_msgs/DisparityImage on 'disparity'",
                   runtime_changeable=True),

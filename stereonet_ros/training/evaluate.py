@@ -39,13 +39,13 @@ import numpy as np
 import torch
 
 from stereonet_ros.core.checkpoint import CheckpointError
+from stereonet_ros.core.guide import Guide
 from stereonet_ros.core.matcher import fuse_with_hints
 from stereonet_ros.core.model import pad_to_multiple, upsample_disparity
 from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
 from stereonet_ros.data import readers
 from stereonet_ros.data.readers import StereoSample
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
-from stereonet_ros.pipeline.frame import PreparedFrame, StereoPipeline
 from stereonet_ros.training import calibration
 from stereonet_ros.training.baselines import BASELINES, fill_from_left
 from stereonet_ros.training.metrics import Accumulator
@@ -132,8 +132,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def guide_ways(predictor: StereoPredictor) -> tuple[str, ...]:
     """The ways --guide-ways measures for this checkpoint (its hint-aware rows only when it is)."""
-    return ("fusion", "fill-min", "volume", "volume+fusion") + (("aware", "aware+fusion") if predictor.hint_aware
-                                                                 else ())
+    ways = ("fusion", "fill-min", "occlusion-fill", "volume", "volume+fusion")
+    return ways + (("aware", "aware+fusion") if predictor.hint_aware else ())
 
 
 def load_predictor(args) -> StereoPredictor:
@@ -169,7 +169,7 @@ class Evaluation:
         self.confidence_pixels: list | None = [] if confidence_report else None
         self._pixel_rng = np.random.default_rng(0)
         self.kept = {threshold: Accumulator() for threshold in thresholds}
-        self.guide = StereoPipeline(predictor, guide="sgbm") if guide == "sgbm" else None
+        self.guide = Guide(predictor) if guide == "sgbm" else None
         self._way_outputs: dict[str, tuple[str, np.ndarray]] = {}  # a way's network output, by its scene's name
         ways = guide_ways(predictor) if guide_rows and self.guide is not None else ()
         self.methods = {"stereonet": None, **({GUIDED: None} if self.guide is not None else {}),
@@ -189,13 +189,11 @@ class Evaluation:
         for name, method in self.methods.items():
             start = time.perf_counter()
             if name == GUIDED:  # ms: the frame as the node serves it, the matcher beside the network
-                prepared = PreparedFrame(frame=None, left=sample.left, right=sample.right, color_order="rgb",
-                                         geometry=None, calibration_error=None)
-                (output,), _ = self.guide.infer([prepared], input_scale=self.input_scale)
+                (output,) = self.guide.predict_batch([sample.left], [sample.right], input_scale=self.input_scale)
                 prediction, valid, hints = output.disparity, None, None
             elif name.startswith("sgbm:"):  # the ways: ms of the way's own work, the hints' excluded
                 if hints is None:
-                    hints = self.guide.matcher_hints(sample.left, sample.right, "rgb")[0]
+                    hints = self.guide.hints(sample.left, sample.right)[0]
                     start = time.perf_counter()
                 prediction, valid = self._way(name.partition(":")[2], sample, network, hints), None
             elif method is None:
@@ -229,6 +227,8 @@ class Evaluation:
     def _way(self, way: str, sample: StereoSample, network: np.ndarray, hints: np.ndarray) -> np.ndarray:
         """One way's disparity of the scene (see the module docstring)."""
         if way == "fusion":
+            return fuse_with_hints(network, hints, occlusions=False)
+        if way == "occlusion-fill":
             return fuse_with_hints(network, hints)
         if way == "fill-min":
             known = np.isfinite(hints)
@@ -242,7 +242,7 @@ class Evaluation:
                 [sample.left], [sample.right], input_scale=self.input_scale, hints=[hints],
                 volume_guide=volume)[0].disparity)
         output = self._way_outputs[base][1]
-        return fuse_with_hints(output, hints) if way.endswith("+fusion") else output
+        return fuse_with_hints(output, hints, occlusions=False) if way.endswith("+fusion") else output
 
     def _add_levels(self, sample: StereoSample, bound: float) -> list[dict]:
         metrics = []

@@ -15,7 +15,7 @@ import re
 import torch
 from torch.utils.data import Dataset
 
-from stereonet_ros.core.matcher import MatcherSettings
+from stereonet_ros.core.matcher import MatcherSettings, guide_matcher
 from stereonet_ros.core.model import StereoNetConfig
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
@@ -141,10 +141,9 @@ def make_teacher_dataset(args: TrainSettings, labelled_files: list, held_out: He
 
 
 def hint_cache(args: TrainSettings) -> TeacherCache:
-    """The guide's matcher (its settings at inference: core/matcher.py's defaults, the run's D),
-    cached beside the teacher's labels; the hints of a teacher pair are its labels at the default
-    --teacher-uniqueness."""
-    return TeacherCache(args.teacher_cache, MatcherSettings(max_disparity=args.max_disparity))
+    """The guide's matcher as the node runs it (core/matcher.py: guide_matcher, the run's D),
+    cached beside the teacher's labels."""
+    return TeacherCache(args.teacher_cache, guide_matcher(args.max_disparity))
 
 
 def hinted(args: TrainSettings, files: list) -> list:

@@ -77,7 +77,7 @@ def test_cli_on_synthetic_split_with_sgbm_and_json(tmp_path, capsys):
     # The guide's fusion keeps SGBM's confident pixels (few on scenes this small): better than the network alone.
     guided = result["overall"]["stereonet+sgbm"]
     assert guided["epe"] < result["overall"]["stereonet"]["epe"] - 1.0
-    assert guided["ms_median"] >= result["overall"]["stereonet"]["ms_median"]
+    assert guided["ms_median"] > 0.5 * result["overall"]["stereonet"]["ms_median"]  # it runs the network too
 
 
 def test_cli_on_shared_scenes(tmp_path, shared_stereo, capsys):

@@ -7,7 +7,13 @@ import numpy as np
 import pytest
 
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint, shipped_weights_path
-from stereonet_ros.core.matcher import HINT_CONFIDENCE, MatcherSettings, confident_disparity
+from stereonet_ros.core.matcher import (
+    HINT_CONFIDENCE,
+    OCCLUSION_CONFIDENCE,
+    confident_disparity,
+    guide_matcher,
+    occlusion_fill,
+)
 from stereonet_ros.core.model import make_hint_aware
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
@@ -45,13 +51,19 @@ def test_the_guide_puts_the_matchers_pixels_in_and_changes_at_run_time(predictor
     network = predictor.predict(scene.left, scene.right)
     pipeline.guide = "sgbm"  # between frames, the same predictor
     (guided,), _ = pipeline.infer([_prepared(scene.left, scene.right)])
-    hints = confident_disparity(scene.left, scene.right, MatcherSettings(max_disparity=192))
+    hints = confident_disparity(scene.left, scene.right, guide_matcher(192))
     hinted = np.isfinite(hints)
-    assert hinted.mean() > 0.3
+    assert hinted.mean() > 0.6  # the leftmost columns too (pad_left)
+    background = occlusion_fill(hints)
+    filled = np.isfinite(background)
+    assert filled.any() and not (filled & hinted).any()
+    network_px = ~hinted & ~filled
     np.testing.assert_array_equal(guided.disparity[hinted], hints[hinted])  # exact where the hints are
-    np.testing.assert_array_equal(guided.disparity[~hinted], network.disparity[~hinted])
+    np.testing.assert_array_equal(guided.disparity[filled], background[filled])
+    np.testing.assert_array_equal(guided.disparity[network_px], network.disparity[network_px])
     np.testing.assert_array_equal(guided.confidence[hinted], np.float32(HINT_CONFIDENCE))
-    np.testing.assert_array_equal(guided.confidence[~hinted], network.confidence[~hinted])
+    np.testing.assert_array_equal(guided.confidence[filled], np.float32(OCCLUSION_CONFIDENCE))
+    np.testing.assert_array_equal(guided.confidence[network_px], network.confidence[network_px])
     assert pipeline.matcher_seconds > 0
     visible = hinted & ~scene.occlusion_left
     truth = scene.disparity_left

@@ -21,7 +21,7 @@ def test_fusion_takes_the_hints_where_they_are_and_the_network_elsewhere(scene):
     visible = hinted & ~scene.occlusion_left
     assert np.median(np.abs(hints[visible] - truth[visible])) < 0.5  # the hints are the scene's disparity
     network = np.full(hints.shape, 50.0, np.float32)  # a network far off everywhere
-    fused = fuse_with_hints(network, hints)
+    fused = fuse_with_hints(network, hints, occlusions=False)
     assert fused.dtype == np.float32
     np.testing.assert_array_equal(fused[hinted], hints[hinted].astype(np.float32))
     np.testing.assert_array_equal(fused[~hinted], network[~hinted])
@@ -39,3 +39,34 @@ def test_a_blank_pair_leaves_the_networks_answer():
 def test_hints_of_another_size_are_refused():
     with pytest.raises(ValueError, match="do not match"):
         fuse_with_hints(np.zeros((4, 6), np.float32), np.zeros((4, 5), np.float32))
+
+
+def test_the_guides_matcher_answers_the_leftmost_columns_too(scene):
+    """SGBM leaves its first numDisparities columns empty; with pad_left (the guide's matcher) they
+    are matched, as precisely as the rest, and the teacher's settings and cache keys are unchanged."""
+    from stereonet_ros.core.matcher import guide_matcher
+    plain = confident_disparity(scene.left, scene.right, MatcherSettings(max_disparity=32))
+    padded = confident_disparity(scene.left, scene.right, guide_matcher(32))
+    band = np.zeros(plain.shape, bool)
+    band[:, :32] = True
+    assert not np.isfinite(plain[band]).any() and np.isfinite(padded[band]).mean() > 0.3
+    visible = np.isfinite(padded) & band & ~scene.occlusion_left
+    assert np.median(np.abs(padded[visible] - scene.disparity_left[visible])) < 0.5
+    both = np.isfinite(plain) & np.isfinite(padded)
+    assert np.median(np.abs(plain[both] - padded[both])) < 0.1  # elsewhere the same matcher
+    assert "pad_left" not in MatcherSettings().key() and "pad_left" in guide_matcher(32).key()
+
+
+def test_occlusion_like_holes_take_the_background_and_other_holes_stay():
+    from stereonet_ros.core.matcher import occlusion_fill
+    nan = np.nan
+    hints = np.array([[10, 10, nan, nan, 20, 20, *([nan] * 10), 12],  # 2 px before a 10 px jump; then a fall
+                      [20, 20, nan, nan, 10, 10, *([nan] * 10), 10.5],  # a fall; then a jump under 1 px
+                      [nan, nan, 10, 10, 10, 10, *([nan] * 10), 11.5]], np.float32)  # nothing left; 10 px > 1.5 + 8
+    filled = occlusion_fill(hints, margin_px=8.0)
+    np.testing.assert_array_equal(filled[0, 2:4], [10, 10])
+    assert np.isfinite(filled).sum() == 2
+    network = np.full(hints.shape, 99.0, np.float32)
+    fused = fuse_with_hints(network, hints)
+    np.testing.assert_array_equal(fused[0, :6], [10, 10, 10, 10, 20, 20])
+    np.testing.assert_array_equal(fuse_with_hints(network, hints, occlusions=False)[0, 2:4], [99, 99])
