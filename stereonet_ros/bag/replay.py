@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--weights", help="override the YAML's weights")
     parser.add_argument("--device", help="override the YAML's device")
     parser.add_argument("--precision", choices=("auto", "fp32", "fp16", "bf16"), help="override the YAML's precision")
+    parser.add_argument("--guide", choices=("none", "sgbm"), help="override the YAML's guide (sgbm: the classical "
+                        "matcher's pixels guide each frame; none: the network alone)")
     parser.add_argument("--no-compile", action="store_true", help="do not torch.compile (override the YAML)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
     return parser
@@ -199,7 +201,7 @@ def replay_params(args: argparse.Namespace) -> dict:
         params = load_params_file(args.params_file)
     except ValueError as error:
         raise ReplayError(2, str(error)) from error
-    for name in ("weights", "device", "precision"):
+    for name in ("weights", "device", "precision", "guide"):
         if getattr(args, name) is not None:
             params[name] = getattr(args, name)
     if args.no_compile:

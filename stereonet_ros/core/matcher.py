@@ -27,8 +27,8 @@ class MatcherSettings:
     speckle_range: blobs of fewer pixels, within that disparity range, are removed. pad_left:
     both views are first extended on the left by the search range (edge replication), so the
     leftmost columns, which SGBM leaves empty (no candidate fits in the image), are matched too;
-    a match that would fall in the extension has no texture to win on and is refused by the
-    uniqueness and left-right checks (the guide's matcher; the teacher's labels are without it).
+    a match that falls in the extension (x - d < 0) is refused (the guide's matcher; the teacher's
+    labels are without it).
     """
 
     max_disparity: int = 192
@@ -99,7 +99,10 @@ def sgbm_raw(left: np.ndarray, right: np.ndarray, settings: MatcherSettings) -> 
     if not settings.pad_left:
         return matcher.compute(grey(left), grey(right))
     views = (cv2.copyMakeBorder(grey(view), 0, 0, search, 0, cv2.BORDER_REPLICATE) for view in (left, right))
-    return matcher.compute(*views)[:, search:]
+    raw = matcher.compute(*views)[:, search:]
+    # A match in the extension is no match: the right view's pixel x - d must be in the image.
+    outside = raw.astype(np.int32) > 16 * np.arange(raw.shape[1], dtype=np.int32)[None, :]
+    return np.where(outside, np.int16(SGBM_INVALID), raw)
 
 
 def confident_from_raw(raw: np.ndarray) -> np.ndarray:

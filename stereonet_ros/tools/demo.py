@@ -40,7 +40,7 @@ from stereonet_ros.pipeline.messages import stamp_to_ns
 from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
 from stereonet_ros.pipeline.resources import default_params_file, fastdds_profile
 from stereonet_ros.tools.node_process import start_node, stop_node
-from stereonet_ros.tools.visualize import beside_sgbm, colorize_disparity
+from stereonet_ros.tools.visualize import colorize_disparity, picture_of
 
 SAMPLE_BAG = SAMPLE_DIR / "sample_bag"
 NAMESPACE = "/stereo"
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError, CheckpointError) as error:
         print(f"stereonet_demo: error: {error}", file=sys.stderr)
         return 2
-    model_ms = _single_pair(predictor, args.output, trained)
+    model_ms = _single_pair(predictor, args.output, trained, params["guide"])
     if args.pair_only:
         return 0
     return _live_and_offline(args, params_file, params, model_ms)
@@ -92,18 +92,18 @@ def _weights(params, output: pathlib.Path) -> tuple[pathlib.Path, bool]:
     return path, trained
 
 
-def _single_pair(predictor: StereoPredictor, output: pathlib.Path, trained: bool) -> float:
+def _single_pair(predictor: StereoPredictor, output: pathlib.Path, trained: bool, guide: str) -> float:
     sample = load_sample_pair()
     predictor.predict(sample.left, sample.right)  # warm-up: first call pays allocation and kernel choice
     start = time.perf_counter()
-    prediction = predictor.predict(sample.left, sample.right)
+    predictor.predict(sample.left, sample.right)
     elapsed = time.perf_counter() - start
+    picture, prediction = picture_of(predictor, sample.left, sample.right, guide=guide)
     geometry = StereoGeometry(fx=sample.fx, baseline=sample.baseline, cx_offset=sample.cx_left - sample.cx_right)
     depth = geometry.disparity_to_depth(prediction.disparity - geometry.cx_offset)
     out = output / f"{sample.name}_{predictor.config.variant_name}.png"
-    # SGBM (the classical matcher the network must beat) on the same colour scale, holes black.
-    cv2.imwrite(str(out), beside_sgbm(sample.left, sample.right, prediction.disparity, prediction.confidence,
-                                      max_disparity=predictor.config.max_disparity))
+    # The served output (guided by default), the network alone and SGBM on one colour scale, holes black.
+    cv2.imwrite(str(out), picture)
     height, width = sample.left.shape
     finite = np.isfinite(depth)
     print(predictor.describe())

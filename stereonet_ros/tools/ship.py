@@ -319,16 +319,16 @@ def _follow_in_docs(args, shipped: pathlib.Path) -> None:
 
 
 def write_picture(weights: pathlib.Path, path: pathlib.Path) -> pathlib.Path:
-    """The demo's picture of the bundled pair with ``weights`` (fp32), at half size, as JPEG."""
+    """The demo's picture of the bundled pair with ``weights`` (fp32) and the default guide, at half
+    size, as JPEG."""
     import cv2
 
     from stereonet_ros.data.sample import load_sample_pair
-    from stereonet_ros.tools.visualize import beside_sgbm
+    from stereonet_ros.pipeline.parameters import SPECS
+    from stereonet_ros.tools.visualize import picture_of
     sample = load_sample_pair()
     predictor = StereoPredictor.from_checkpoint(weights, device="cpu", precision="fp32")
-    prediction = predictor.predict(sample.left, sample.right)
-    picture = beside_sgbm(sample.left, sample.right, prediction.disparity, prediction.confidence,
-                          max_disparity=predictor.config.max_disparity)
+    picture, _ = picture_of(predictor, sample.left, sample.right, guide=SPECS["guide"].default)  # the default
     picture = cv2.resize(picture, (picture.shape[1] // 2, picture.shape[0] // 2), interpolation=cv2.INTER_AREA)
     path.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(path), picture, [cv2.IMWRITE_JPEG_QUALITY, 90]):

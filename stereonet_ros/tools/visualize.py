@@ -34,13 +34,27 @@ def side_by_side(*images_bgr: np.ndarray) -> np.ndarray:
 
 
 def beside_sgbm(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, confidence: np.ndarray, *,
-                max_disparity: int) -> np.ndarray:
-    """The demo's picture of one pair: left | the network's disparity | OpenCV SGBM's on the same
-    colour scale, holes black | confidence. left, right: (H, W) or (H, W, 3) uint8 views;
-    disparity (px), confidence (0..1): (H, W) float32. Returns (H, 4 W, 3) uint8 BGR."""
+                max_disparity: int, network: np.ndarray | None = None) -> np.ndarray:
+    """The demo's picture of one pair: left | the served disparity | (with ``network``, the network
+    alone's, when the served one is guided) | OpenCV SGBM's on the same colour scale, holes black |
+    the served confidence. left, right: (H, W) or (H, W, 3) uint8 views; disparity, network (px),
+    confidence (0..1): (H, W) float32. Returns (H, 4 W or 5 W, 3) uint8 BGR."""
     from stereonet_ros.training.baselines import sgbm_matcher
     sgbm = sgbm_matcher(max_disparity).compute(left, right).astype(np.float32) / 16.0
     scale = float(np.percentile(disparity, 99))
-    return side_by_side(left, colorize_disparity(disparity, max_disparity=scale),
+    alone = () if network is None else (colorize_disparity(network, max_disparity=scale),)
+    return side_by_side(left, colorize_disparity(disparity, max_disparity=scale), *alone,
                         colorize_disparity(np.where(sgbm > 0, sgbm, np.nan), max_disparity=scale),
                         colorize_confidence(confidence))
+
+
+def picture_of(predictor, left: np.ndarray, right: np.ndarray, *, guide: str):
+    """(picture, served prediction) of one pair as the node serves it with ``guide``: beside_sgbm
+    with the guided output, the network alone and SGBM when the guide is on."""
+    from stereonet_ros.core.guide import Guide
+    network = predictor.predict(left, right)
+    served = Guide(predictor).predict_batch([left], [right])[0] if guide == "sgbm" else network
+    picture = beside_sgbm(left, right, served.disparity, served.confidence,
+                          max_disparity=predictor.config.max_disparity,
+                          network=network.disparity if guide == "sgbm" else None)
+    return picture, served

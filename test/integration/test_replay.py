@@ -85,7 +85,10 @@ def run_process(command, *, timeout, **kwargs) -> subprocess.CompletedProcess:
 
 
 def run_replay(*args):
-    return replay.main([str(a) for a in args] + ["--no-progress", "--no-compile"])
+    """The replay of the network alone (its constant checkpoints' answers are exact); the guide has
+    its own tests (test_replay_guide.py)."""
+    guide = [] if "--guide" in args else ["--guide", "none"]
+    return replay.main([str(a) for a in args] + ["--no-progress", "--no-compile", *guide])
 
 
 @pytest.mark.parametrize("storage,compress", [("mcap", "none"), ("sqlite3", "none"), ("mcap", "jpeg"),
@@ -567,7 +570,8 @@ def test_play_into_running_node_gives_one_disparity_per_pair(tmp_path, pairs, we
     node = StereoNetNode(context=context, parameter_overrides=[
         Parameter("k", value=3), Parameter("refinement_levels", value=3), Parameter("weights", value=str(weights)),
         Parameter("device", value="cpu"), Parameter("max_disparity", value=CONSTANT_D),
-        Parameter("compile", value=False), Parameter("qos_reliability", value="reliable")], namespace="/play")
+        Parameter("compile", value=False), Parameter("qos_reliability", value="reliable"),
+        Parameter("guide", value="none")], namespace="/play")  # the constant network's answer, compared below
     peer = Node("play_peer", context=context)
     out = Collector(peer, prefix="/play/")
     spinner = Spinner(node, peer, context=context)

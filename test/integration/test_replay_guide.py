@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from bag_helpers import write_recording
 from ros_helpers import CONSTANT_D, CONSTANT_DISPARITY, write_constant_checkpoint
-from test_replay import read_bag, run_replay
+from test_replay import read_bag
 
+from stereonet_ros.bag import replay
 from stereonet_ros.data.sample import load_sample_pair
 
 WIDTH, HEIGHT = 320, 240  # the bundled 640 x 480 pair, halved: a real textured scene, quick to match
@@ -40,7 +41,9 @@ def replayed(tmp_path, bag, weights, guide, capsys) -> tuple[list[np.ndarray], s
     params.write_text(f"/**:\n  ros__parameters:\n    k: 3\n    refinement_levels: 1\n    weights: {weights}\n"
                       f"    max_disparity: {CONSTANT_D}\n    guide: {guide}\n")
     capsys.readouterr()
-    assert run_replay(bag, tmp_path / f"out_{guide}", "--params-file", params) == 0
+    # the YAML's guide as the user wrote it (run_replay pins the network alone)
+    assert replay.main([str(bag), str(tmp_path / f"out_{guide}"), "--params-file", str(params), "--no-progress",
+                        "--no-compile"]) == 0
     disparities = [np.frombuffer(message.image.data, np.float32).reshape(HEIGHT, WIDTH)
                    for _, message, _ in read_bag(tmp_path / f"out_{guide}")["/stereo/disparity"]]
     return disparities, capsys.readouterr().out
