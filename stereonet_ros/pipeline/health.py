@@ -177,9 +177,10 @@ def _loss_message(losing: list[str], lost: dict[str, int], arrived: dict[str, in
 
 
 FIRST_FRAMES = 5  # the median of the first frames' inference: one compilation does not skew it
-SLOW_CPU_ADVICE = ("what helps on this CPU: input_scale 0.75 or 0.5 (the network sees 56 % or 25 % of the pixels), "
-                   "the K=4 single variant (k: 4, refinement_levels: 1), or a CUDA GPU (device: auto uses it); "
-                   "docs/speed.md has the figures for CPUs without native bf16")
+SLOW_CPU_ADVICE = ("what helps on this CPU: input_scale 0.5 (the network sees 25 % of the pixels; with guide: sgbm it "
+                   "still beats SGBM in EPE and bad-2 on both sets measured, docs/guide.md), the K=4 single variant "
+                   "(k: 4, refinement_levels: 1), or a CUDA GPU (device: auto uses it); docs/speed.md has the figures "
+                   "for CPUs without native bf16")
 BF16_UNUSED_ADVICE = "this CPU computes bf16 natively: precision auto (bf16) runs several times faster than fp32"
 
 

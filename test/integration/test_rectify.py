@@ -197,8 +197,9 @@ def test_replay_of_a_raw_bag_with_rectify_matches_the_rectified_pair(raw_pair, i
                                        p=np.array(calibration.p))
             writer.write(connections[side, "info"], stamp, factory.serialize(info))
     params = tmp_path / "params.yaml"
+    # guide none: the network's answers are compared (SGBM's pixels follow the resampling's small differences)
     params.write_text("/**:\n  ros__parameters:\n    rectify: true\n    publish_rectified: true\n    device: cpu\n"
-                      "    precision: fp32\n    compile: false\n")
+                      "    precision: fp32\n    compile: false\n    guide: none\n")
     assert replay_main([str(tmp_path / "raw"), str(tmp_path / "out"), "--params-file", str(params),
                         "--no-progress"]) == 0
     typestore = jazzy_typestore()

@@ -43,7 +43,9 @@ def _info(fields, stamp: int) -> CameraInfo:
 
 class RawRig:
     def __init__(self, context, *, image_name: str, **params) -> None:
-        overrides = {"device": "cpu", "precision": "fp32", "compile": False, "qos_reliability": "reliable", **params}
+        # guide none: the network's answers are compared (SGBM's pixels follow the resampling's small differences)
+        overrides = {"device": "cpu", "precision": "fp32", "compile": False, "qos_reliability": "reliable",
+                     "guide": "none", **params}
         self.node = StereoNetNode(context=context,
                                   parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()])
         self.peer = Node("raw_peer", context=context)
