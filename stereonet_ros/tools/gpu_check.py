@@ -1,6 +1,6 @@
 """The CUDA path measured in one command (`scripts/gpu_check.sh`), for the day a GPU is at hand.
 
-Three steps, each run as the user would run the tool, each written to one JSON report whether or
+Five steps, each run as the user would run the tool, each written to one JSON report whether or
 not the others succeed (a step that fails records why):
 
 1. model only: `stereonet_bench model` for the four variants at 1280x720 and 960x540, fp16 and fp32,
@@ -12,7 +12,10 @@ not the others succeed (a step that fails records why):
    frames for 3 minutes, steps/s;
 4. distributed training: `torchrun --nproc_per_node 1 -m stereonet_ros.training.train`, 20 steps
    under DistributedDataParallel with the trainer's process group (NCCL for the gradients on CUDA,
-   gloo for its CPU tensors), the backend it used and steps/s.
+   gloo for its CPU tensors), the backend it used and steps/s;
+5. the guide: the frame's work with `guide: sgbm` against `guide: none` (the shipped default,
+   fp16 on CUDA, in this process, alternating on the same pair), at 1280x720 and 960x540, and the
+   matcher's own time: which `guide` a GPU user should pick (docs/speed.md).
 
 On a GPU the whole check takes about 8 minutes. Where no CUDA device is found it says so and runs a
 short form of the same steps on the CPU (tiny sizes, a few frames and steps), so the suite keeps it
@@ -47,6 +50,8 @@ FORMS = {
               "params": ["k:=4", "refinement_levels:=1", "compile:=false", "device:=cpu"]}),
     "finetune": ({"minutes": 3.0, "batch": 8, "size": "544x960", "steps": 1_000_000},
                  {"minutes": 1.0, "batch": 2, "size": "64x128", "steps": 2}),
+    "guide": ({"sizes": "1280x720,960x540", "precision": "fp16", "repeats": 10},
+              {"sizes": "320x192", "precision": "fp32", "repeats": 1}),
     "ddp": ({"steps": 20, "batch": 4, "size": "256x512", "model": []},
             {"steps": 2, "batch": 1, "size": "32x64",
              "model": ["--refinement-levels", "1", "--channels", "8", "--max-disparity", "31",
@@ -135,6 +140,23 @@ def distributed_training(form: dict, device: str, folder: pathlib.Path) -> dict:
             "ranks_checksummed": len((out / "rank_checksums.txt").read_text().splitlines()), "wall_s": wall}
 
 
+def guide_cost(form: dict, device: str) -> dict:
+    """Median ms of the frame without and with the guide, and of its matcher, per size."""
+    from stereonet_ros.core.checkpoint import shipped_weights_path
+    from stereonet_ros.core.predictor import StereoPredictor
+    from stereonet_ros.tools.bench.common import guide_frame_ms, scaled_sample
+    predictor = StereoPredictor.from_checkpoint(shipped_weights_path(k=3, refinement_levels=3), device=device,
+                                                precision=form["precision"])
+    rows = []
+    for size in form["sizes"].split(","):
+        width, height = (int(v) for v in size.split("x"))
+        left, right, _ = scaled_sample(width, height)
+        timing = guide_frame_ms(predictor, left, right, repeats=form["repeats"])
+        rows.append({"size": size, **{f"{name}_ms": value for name, value in timing.items()},
+                     "ratio": timing["sgbm"] / timing["none"]})
+    return {"rows": rows}
+
+
 def _camera(size: str, *, count: int, rate: float) -> None:
     _run([sys.executable, "-m", "stereonet_ros.ros.fake_camera", "--size", size, "--count", str(count),
           "--rate", str(rate), "--reliability", "reliable"], timeout=count / rate + 120)
@@ -155,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--json", type=pathlib.Path, default=pathlib.Path("gpu_check.json"),
                         help="the report (default ./gpu_check.json)")
     parser.add_argument("--short", action="store_true", help="the CPU's short form even where a GPU is found")
-    parser.add_argument("--steps", default="bench,node,finetune,ddp", help="comma list of the steps to run")
+    parser.add_argument("--steps", default="bench,node,finetune,ddp,guide", help="comma list of the steps to run")
     return parser
 
 
@@ -172,7 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     steps = {"bench": lambda form, folder: model_only(form, device, folder),
              "node": lambda form, folder: node_end_to_end(form, folder),
              "finetune": lambda form, folder: finetune(form, device, folder),
-             "ddp": lambda form, folder: distributed_training(form, device, folder)}
+             "ddp": lambda form, folder: distributed_training(form, device, folder),
+             "guide": lambda form, folder: guide_cost(form, device)}
     with tempfile.TemporaryDirectory(prefix="gpu_check_") as scratch:
         for name in args.steps.split(","):
             form = FORMS[name][1 if short else 0]

@@ -1,5 +1,5 @@
 """scripts/gpu_check.sh keeps working on a machine without a GPU: it says so and runs the short
-form of its four steps on the CPU, each with real figures in one JSON report."""
+form of its five steps on the CPU, each with real figures in one JSON report."""
 
 from __future__ import annotations
 
@@ -26,7 +26,10 @@ def test_gpu_check_runs_its_short_form_on_the_cpu(tmp_path):
     report = json.loads(report_path.read_text())
     assert report["short_form"] and report["gpu"] is None and report["device"] == "cpu"
     steps = report["steps"]
-    assert set(steps) == {"bench", "node", "finetune", "ddp"} and all(step["ok"] for step in steps.values()), steps
+    assert set(steps) == {"bench", "node", "finetune", "ddp", "guide"} and all(step["ok"] for step in steps.values()), \
+        steps
+    guide = steps["guide"]["rows"][0]
+    assert guide["size"] == "320x192" and guide["sgbm_ms"] > 0 and guide["matcher_ms"] > 0 and guide["ratio"] > 0
     variants = {row["variant"] for row in steps["bench"]["rows"] if row.get("option") == "fp32"}
     assert variants == {"k3_single", "k3_multi", "k4_single", "k4_multi"}, steps["bench"]["rows"]
     assert all(row["median_ms"] > 0 for row in steps["bench"]["rows"]), steps["bench"]["rows"]
