@@ -31,10 +31,6 @@ from stereonet_ros.core.matcher import (
 )
 from stereonet_ros.core.predictor import Prediction, StereoPredictor
 
-# Whether a hint-aware network's output, too, takes the matcher's pixels as they are (as an
-# unguided one's does): decided by stereonet_eval --guide-ways (docs/guide.md).
-FUSE_HINT_AWARE = True
-
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
@@ -81,9 +77,6 @@ class Guide:
     def combine(self, prediction: Prediction, hints: np.ndarray) -> Prediction:
         """The network's prediction with the frame's hints in it (see the module docstring)."""
         hinted = np.isfinite(hints)
-        if self.predictor.hint_aware and not FUSE_HINT_AWARE:
-            confidence = np.where(hinted, np.maximum(prediction.confidence, HINT_CONFIDENCE), prediction.confidence)
-            return Prediction(disparity=prediction.disparity, confidence=confidence.astype(np.float32))
         background = occlusion_fill(hints)
         filled = np.where(np.isfinite(background), np.float32(OCCLUSION_CONFIDENCE), prediction.confidence)
         confidence = np.where(hinted, np.float32(HINT_CONFIDENCE), filled)

@@ -96,6 +96,17 @@ HINT_BLOCK = 32  # px: a teacher pair's hints are kept or hidden in blocks this 
 HINT_FREE_FRACTION = 0.2  # share of a hint-aware network's samples without hints (it must stand alone too)
 
 
+def split_hints(sample: dict, rng: np.random.Generator) -> dict:
+    """A teacher pair's hints split from its labels: a random half of HINT_BLOCK px blocks keeps
+    the hints, the other half the labels (the loss), so no pixel is both."""
+    hints, labels = sample["hints"], sample["disparity"]
+    height, width = hints.shape[-2:]
+    blocks = rng.random((-(-height // HINT_BLOCK), -(-width // HINT_BLOCK))) < 0.5
+    keep = torch.from_numpy(np.kron(blocks, np.ones((HINT_BLOCK, HINT_BLOCK), dtype=bool))[:height, :width])
+    nothing = torch.full_like(labels, float("nan"))
+    return {**sample, "hints": torch.where(keep, hints, nothing), "disparity": torch.where(keep, nothing, labels)}
+
+
 class MixedStereo(Dataset):
     """Real labelled pairs mixed with generated ones, endless and deterministic by index.
 
@@ -171,11 +182,7 @@ class MixedStereo(Dataset):
             return {**sample, "hints": nothing}
         if not bool(sample.get("teacher", False)):
             return sample
-        height, width = hints.shape[-2:]
-        blocks = rng.random((-(-height // HINT_BLOCK), -(-width // HINT_BLOCK))) < 0.5
-        keep = torch.from_numpy(np.kron(blocks, np.ones((HINT_BLOCK, HINT_BLOCK), dtype=bool))[:height, :width])
-        return {**sample, "hints": torch.where(keep, hints, nothing),
-                "disparity": torch.where(keep, nothing, sample["disparity"])}
+        return split_hints(sample, rng)
 
     def _draw(self, index: int, rng: np.random.Generator) -> dict:
         if self.unlabelled_fraction and rng.random() < self.unlabelled_fraction:

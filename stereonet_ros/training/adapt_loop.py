@@ -50,7 +50,7 @@ from stereonet_ros.core.loss import (
 from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.core.model import StereoNet, upsample_disparity
 from stereonet_ros.core.predictor import resolve_precision
-from stereonet_ros.data.datasets import HINT_BLOCK, HINT_FREE_FRACTION, MixedStereo
+from stereonet_ros.data.datasets import HINT_FREE_FRACTION, MixedStereo, split_hints
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
 from stereonet_ros.data.teacher import TeacherCache, with_teacher_labels
 from stereonet_ros.training.conv_backward import use_band_gradients
@@ -411,14 +411,9 @@ class LabelsAsHints(torch.utils.data.Dataset):
 
 def held_back_hints(sample: dict, index: int) -> dict:
     """A held-back frame for judging a hint-aware network: a fixed half of its teacher pixels (in
-    blocks of HINT_BLOCK px, drawn from the frame's index) as its hints, the other half as its
-    labels."""
-    labels = sample["disparity"]
-    height, width = labels.shape[-2:]
-    blocks = np.random.default_rng([index, 43]).random((-(-height // HINT_BLOCK), -(-width // HINT_BLOCK))) < 0.5
-    keep = torch.from_numpy(np.kron(blocks, np.ones((HINT_BLOCK, HINT_BLOCK), dtype=bool))[:height, :width])
-    nothing = torch.full_like(labels, float("nan"))
-    return {**sample, "hints": torch.where(keep, labels, nothing), "disparity": torch.where(keep, nothing, labels)}
+    blocks, drawn from the frame's index: data/datasets.py split_hints) as its hints, the other
+    half as its labels."""
+    return split_hints({**sample, "hints": sample["disparity"]}, np.random.default_rng([index, 43]))
 
 
 def rgb_view(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
