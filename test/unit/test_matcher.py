@@ -19,7 +19,9 @@ def test_fusion_takes_the_hints_where_they_are_and_the_network_elsewhere(scene):
     assert 0.3 < hinted.mean() < 1.0  # SGBM answers much of a textured scene, not all of it
     truth = scene.disparity_left
     visible = hinted & ~scene.occlusion_left
-    assert np.median(np.abs(hints[visible] - truth[visible])) < 0.5  # the hints are the scene's disparity
+    # the hints are the scene's disparity: within 1 px at 85 % of the visible hinted pixels here (SGBM's
+    # gross errors on this scene's repeated texture are the rest); a matcher wrong on half would be 50 %
+    assert (np.abs(hints[visible] - truth[visible]) < 1.0).mean() > 0.8
     network = np.full(hints.shape, 50.0, np.float32)  # a network far off everywhere
     fused = fuse_with_hints(network, hints, occlusions=False)
     assert fused.dtype == np.float32
@@ -51,9 +53,9 @@ def test_the_guides_matcher_answers_the_leftmost_columns_too(scene):
     band[:, :32] = True
     assert not np.isfinite(plain[band]).any() and np.isfinite(padded[band]).mean() > 0.3
     visible = np.isfinite(padded) & band & ~scene.occlusion_left
-    assert np.median(np.abs(padded[visible] - scene.disparity_left[visible])) < 0.5
+    assert (np.abs(padded[visible] - scene.disparity_left[visible]) < 1.0).mean() > 0.95  # 98.8 % here
     both = np.isfinite(plain) & np.isfinite(padded)
-    assert np.median(np.abs(plain[both] - padded[both])) < 0.1  # elsewhere the same matcher
+    assert (np.abs(plain[both] - padded[both]) < 0.5).mean() > 0.98  # elsewhere the same matcher: 99.3 %
     assert "pad_left" not in MatcherSettings().key() and "pad_left" in guide_matcher(32).key()
 
 
