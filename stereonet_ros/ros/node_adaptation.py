@@ -1,7 +1,7 @@
 """The node's side of online adaptation (`adapt: true`): start and stop the worker as the
 parameters say, offer it frames, switch to the weights it hands back, report its state.
 
-The learning runs in training/adapt_worker.py's spawned worker (AdaptationSupervisor). The node holds
+The learning runs in adaptation/worker.py's spawned worker (AdaptationSupervisor). The node holds
 one NodeAdaptation and gives it narrow callables: what is served, how to serve another
 predictor, how to warm one up, how to set its own parameters. No rclpy here: the node passes
 its logger in.
@@ -22,6 +22,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from stereonet_ros.adaptation.loop import TEACHER_DESCRIPTION
+from stereonet_ros.adaptation.worker import AdaptationSupervisor, HandedBack, WorkerSettings
 from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.parameters import (
@@ -31,8 +33,6 @@ from stereonet_ros.pipeline.parameters import (
     predictor_from_params,
     unwritable_reason,
 )
-from stereonet_ros.training.adapt_loop import TEACHER_DESCRIPTION
-from stereonet_ros.training.adapt_worker import AdaptationSupervisor, HandedBack, WorkerSettings
 
 ADAPT_OFFER_PERIOD_S = 0.5  # at most two frames a second are considered for the adaptation's reservoir
 THREAD_JOIN_S = 120.0  # at shutdown, a switch in flight may be compiling: wait for it, within reason

@@ -29,6 +29,14 @@ import sys
 import torch
 import tqdm
 
+from stereonet_ros.adaptation.loop import (
+    TEACHER_DESCRIPTION,
+    Adaptation,
+    AdaptationError,
+    AdaptationSettings,
+    image_pairs_from_samples,
+    rgb_view,
+)
 from stereonet_ros.bag.io import BagError, bag_reader, resolve_topics
 from stereonet_ros.bag.replay import BagFrames, Summary
 from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint, resolve_weights, save_checkpoint
@@ -37,14 +45,6 @@ from stereonet_ros.data.readers import read_frame_folders, read_sequence_pairs
 from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
 from stereonet_ros.pipeline.parameters import load_params_file, predictor_from_params
 from stereonet_ros.pipeline.rectify import Rectifier
-from stereonet_ros.training.adapt_loop import (
-    TEACHER_DESCRIPTION,
-    Adaptation,
-    AdaptationError,
-    AdaptationSettings,
-    image_pairs_from_samples,
-    rgb_view,
-)
 
 
 class AdaptError(Exception):

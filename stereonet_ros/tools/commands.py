@@ -28,7 +28,7 @@ COMMANDS = {
     "stereonet_replay": "stereonet_ros.bag.replay:main",
     "stereonet_play": "stereonet_ros.ros.play:main",
     "stereonet_make_sample_bag": "stereonet_ros.bag.sample_bag:main",
-    "stereonet_train": "stereonet_ros.training.train:main",
+    "stereonet_train": "stereonet_ros.training.train.main:main",
     "stereonet_eval": "stereonet_ros.training.evaluate:main",
     "stereonet_ship_weights": "stereonet_ros.tools.ship:main",
     "stereonet_bench": "stereonet_ros.tools.bench:main",

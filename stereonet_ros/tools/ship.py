@@ -47,7 +47,7 @@ from stereonet_ros.core.confidence import ConfidenceCalibration
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data import readers
 from stereonet_ros.training import calibration, evaluate
-from stereonet_ros.training.train_options import INVOCATION_OPTIONS
+from stereonet_ros.training.train.options import INVOCATION_OPTIONS
 
 # What the node's confidence_threshold buys, measured per file; calibrated: P(error <= 2 px)
 CONFIDENCE_THRESHOLDS = (0.5, 0.7, 0.8, 0.9)

@@ -148,7 +148,7 @@ def test_weights_that_go_non_finite_are_not_kept_and_the_best_come_back(weight_a
     figure never counts as the best, and the weights return to the best ones. With the moving
     average as the candidate (it skips the skipped steps, so it stays finite) the trained weights'
     own check sends them back."""
-    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
+    from stereonet_ros.adaptation.loop import Adaptation, AdaptationSettings
     torch.manual_seed(0)
     model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
     pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
@@ -175,7 +175,7 @@ def test_the_weights_moving_average_is_what_is_evaluated_kept_and_returned():
     """With weight_average_decay, every step moves the average by (1 - decay) towards the trained
     weights (the first copies them); the held-back figures are the average's, and the weights the
     run ends with reproduce the best figure it recorded."""
-    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
+    from stereonet_ros.adaptation.loop import Adaptation, AdaptationSettings
     torch.manual_seed(0)
     model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
     pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]
@@ -201,13 +201,13 @@ def test_the_weights_moving_average_is_what_is_evaluated_kept_and_returned():
 
 def test_band_weight_gradients_train_as_torch_does(monkeypatch):
     """On a CPU in fp32 the adaptation's convolutions take their weight gradients as band products
-    (training/conv_backward.py, here wherever they can: conv_backward.pays() says where they do in
+    (adaptation/conv_backward.py, here wherever they can: conv_backward.pays() says where they do in
     use), in the trained network and its moving average alike; the band products run, and from the
     same start and seed the gradients are torch's own within float rounding, and so are the losses."""
     from torch import nn
 
-    from stereonet_ros.training import conv_backward
-    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
+    from stereonet_ros.adaptation import conv_backward
+    from stereonet_ros.adaptation.loop import Adaptation, AdaptationSettings
     computed = []
     band_product = conv_backward.weight_gradient
     monkeypatch.setattr(conv_backward, "pays", lambda: True)
@@ -237,7 +237,7 @@ def test_band_weight_gradients_train_as_torch_does(monkeypatch):
 def test_the_default_teacher_cache_honours_xdg_cache_home(monkeypatch, tmp_path):
     """Without a cache given, the adaptation's teacher labels go to
     $XDG_CACHE_HOME/stereonet_ros/teacher (~/.cache by default): the held-back frame's at once."""
-    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
+    from stereonet_ros.adaptation.loop import Adaptation, AdaptationSettings
     monkeypatch.delenv("STEREONET_TEACHER_CACHE", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8)
@@ -251,7 +251,7 @@ def test_a_hint_aware_network_adapts_with_half_the_teachers_pixels_as_hints():
     """The guide's hint-aware network adapts as it is served: each crop carries a random half of
     the teacher's pixels as hints (the loss on the other half), the held-back frames a fixed half,
     judged on the rest; the hint weights learn."""
-    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
+    from stereonet_ros.adaptation.loop import Adaptation, AdaptationSettings
     torch.manual_seed(0)
     model = build_stereonet(k=3, refinement_levels=1, max_disparity=63, channels=8, hints=1)
     pairs = [(f"{index}", scene.left, scene.right) for index, scene in enumerate(SCENES)]

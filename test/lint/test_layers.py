@@ -16,11 +16,13 @@ ALLOWED = {
     "pipeline": {"pipeline", "core"},
     "data": {"data", "core"},
     "bag": {"bag", "pipeline", "core", "data"},
-    # The node wires in online adaptation (training/adapt_worker.py: the reservoir and the worker).
-    "ros": {"ros", "bag", "pipeline", "core", "data", "training"},
+    # The node wires in online adaptation (adaptation/worker.py: the reservoir and the worker).
+    "ros": {"ros", "bag", "pipeline", "core", "data", "adaptation"},
     "fleet": {"fleet", "bag", "pipeline", "core", "data"},
     "training": {"training", "data", "core"},
-    "tools": {"tools", "ros", "bag", "pipeline", "core", "data", "training", "fleet"},
+    # The adaptation reuses the trainer's steps (training/train/steps.py); ROS-free.
+    "adaptation": {"adaptation", "training", "data", "core"},
+    "tools": {"tools", "ros", "bag", "pipeline", "core", "data", "training", "adaptation", "fleet"},
 }
 ROS_MODULES = {"rclpy", "sensor_msgs", "stereo_msgs", "std_msgs", "builtin_interfaces", "rcl_interfaces",
                "diagnostic_msgs", "rosidl_runtime_py"}

@@ -14,10 +14,10 @@ from rclpy.parameter import Parameter
 from ros_helpers import RELIABLE, Rig, make_image, wait_until, write_constant_checkpoint
 from std_msgs.msg import String
 
+from stereonet_ros.adaptation.worker import MIN_SWITCH_GAIN
 from stereonet_ros.core.checkpoint import load_checkpoint
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
-from stereonet_ros.training.adapt_worker import MIN_SWITCH_GAIN
 
 WIDTH, HEIGHT = 96, 64
 # A tiny reservoir and evaluations every few steps: the constant network is far from the teacher's

@@ -36,9 +36,9 @@ from ros_helpers import (
 from sensor_msgs.msg import CameraInfo, Image
 from test_adapt_node import FAST, Watcher, _alive, feed_until, restarted_disparity, scene, send_scene
 
+from stereonet_ros.adaptation.worker import MAX_RESTARTS
 from stereonet_ros.core.checkpoint import CheckpointError, load_checkpoint
 from stereonet_ros.core.predictor import StereoPredictor
-from stereonet_ros.training.adapt_worker import MAX_RESTARTS
 
 ERROR, WARN = bytes([2]), bytes([1])
 

@@ -19,12 +19,13 @@ import pytest
 import torch
 from ros_helpers import CONSTANT_D, write_constant_checkpoint
 
+from stereonet_ros.adaptation import worker as adapt_worker
+from stereonet_ros.adaptation.reservoir import FrameReservoir
+from stereonet_ros.adaptation.worker import MIN_SWITCH_GAIN, OnlineWorker, Progress, WorkerSettings
 from stereonet_ros.core.checkpoint import load_checkpoint
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 from stereonet_ros.pipeline import parameters
 from stereonet_ros.pipeline.health import ERROR, OK, WARN, HealthMonitor
-from stereonet_ros.training import adapt_worker
-from stereonet_ros.training.adapt_worker import MIN_SWITCH_GAIN, FrameReservoir, OnlineWorker, Progress, WorkerSettings
 
 
 def noise(seed: int, shape=(48, 64, 3), dtype=np.uint8) -> np.ndarray:
@@ -220,7 +221,7 @@ def _supervisor_process(tmp_path: pathlib.Path) -> tuple[subprocess.Popen, pathl
     """A process that makes an AdaptationSupervisor (its hand-off folder under ``tmp_path``) and
     waits; returns it and the folder it made."""
     process = subprocess.Popen(
-        [sys.executable, "-c", "import time; from stereonet_ros.training.adapt_worker import AdaptationSupervisor; "
+        [sys.executable, "-c", "import time; from stereonet_ros.adaptation.worker import AdaptationSupervisor; "
          "print(AdaptationSupervisor(lambda: None, capacity=8).handoff_dir, flush=True); time.sleep(300)"],
         env={**os.environ, "TMPDIR": str(tmp_path)}, stdout=subprocess.PIPE, text=True)
     return process, pathlib.Path(process.stdout.readline().strip())

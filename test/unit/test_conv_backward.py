@@ -1,4 +1,4 @@
-"""The band weight gradient (training/conv_backward.py) against torch's own convolution backward."""
+"""The band weight gradient (adaptation/conv_backward.py) against torch's own convolution backward."""
 
 import copy
 
@@ -6,10 +6,10 @@ import pytest
 import torch
 from torch import nn
 
+from stereonet_ros.adaptation import conv_backward
+from stereonet_ros.adaptation.conv_backward import BandGradientConv2d, eligible, use_band_gradients, weight_gradient
 from stereonet_ros.core.fast import to_channels_last
 from stereonet_ros.core.model import StereoNet, StereoNetConfig
-from stereonet_ros.training import conv_backward
-from stereonet_ros.training.conv_backward import BandGradientConv2d, eligible, use_band_gradients, weight_gradient
 
 MEASURED_RULE = conv_backward.pays  # before the fixture below replaces it
 

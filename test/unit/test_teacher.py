@@ -15,10 +15,10 @@ from stereonet_ros.data import teacher
 from stereonet_ros.data.datasets import MixedStereo
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample, read_unlabelled_pairs
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
-from stereonet_ros.training import train
-from stereonet_ros.training.steps import random_crop
-from stereonet_ros.training.train_data import make_validation, split_validation_pairs
-from stereonet_ros.training.train_options import build_parser
+from stereonet_ros.training.train import main as train
+from stereonet_ros.training.train.data import make_validation, split_validation_pairs
+from stereonet_ros.training.train.options import build_parser
+from stereonet_ros.training.train.steps import random_crop
 
 TINY = ["--k", "3", "--refinement-levels", "1", "--channels", "8", "--max-disparity", "31", "--workers", "0",
         "--no-progress", "--threads", "1", "--precision", "fp32"]

@@ -20,9 +20,13 @@ import torch
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint
 from stereonet_ros.core.model import build_stereonet
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
-from stereonet_ros.training import steps, train, train_data, train_options, train_surgery
-from stereonet_ros.training.train_runtime import setup_runtime
-from stereonet_ros.training.trainer import Trainer, make_optimizer
+from stereonet_ros.training.train import data as train_data
+from stereonet_ros.training.train import main as train
+from stereonet_ros.training.train import options as train_options
+from stereonet_ros.training.train import steps
+from stereonet_ros.training.train import surgery as train_surgery
+from stereonet_ros.training.train.runtime import setup_runtime
+from stereonet_ros.training.train.trainer import Trainer, make_optimizer
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 TINY = ["--k", "3", "--refinement-levels", "1", "--channels", "8", "--max-disparity", "31", "--workers", "0",
@@ -112,7 +116,7 @@ def test_ddp_ranks_stop_together_when_one_rank_runs_out_of_time_first(tmp_path):
     launcher = tmp_path / "one_rank_out_of_time.py"
     launcher.write_text(
         "import os, pathlib, sys\n"
-        "from stereonet_ros.training import train\n"
+        "from stereonet_ros.training.train import main as train\n"
         f"pathlib.Path({str(tmp_path)!r}, 'rank' + os.environ['RANK'] + '.pid').write_text(str(os.getpid()))\n"
         "limit = '0.000001' if os.environ['RANK'] == '1' else '0'\n"
         f"sys.exit(train.main(['--out', {str(out)!r}, '--steps', '1000', '--time-limit', limit,\n"

@@ -18,7 +18,8 @@ from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.data.readers import READERS
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 from stereonet_ros.data.teacher import TeacherCache
-from stereonet_ros.training import train, validation
+from stereonet_ros.training import validation
+from stereonet_ros.training.train import main as train
 from stereonet_ros.training.validation import KINDS_SPLIT, ValidationGroup, resolve_split
 
 TINY = ["--k", "3", "--refinement-levels", "1", "--channels", "8", "--max-disparity", "31", "--workers", "0",

@@ -20,7 +20,7 @@ or bf16 (e.g. threads2+batch2+compile, threads2+batch2+bf16); what it leaves out
 (``--frames``, a folder of left/right pairs) or generated scenes, with two more option parts:
 photometric (the photometric term where the teacher is silent), average-teacher (the moving
 average's labels there), band-gradient (the weight gradients as band products,
-training/conv_backward.py, as stereonet_adapt and the worker use them on a CPU in fp32; without it
+adaptation/conv_backward.py, as stereonet_adapt and the worker use them on a CPU in fp32; without it
 the step is torch's own convolution backward) and aten-gradient (the band path's modules, their
 weight gradient from aten with oneDNN off: im2col + GEMM). Without channels-last the 2D
 convolutions run NCHW, oneDNN's blocked kernels, where the band path does not apply:
@@ -45,9 +45,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from stereonet_ros.data.datasets import SyntheticStereo
 from stereonet_ros.data.synthetic import SceneConfig
-from stereonet_ros.training.train_options import parse_settings
-from stereonet_ros.training.train_runtime import setup_runtime
-from stereonet_ros.training.trainer import Trainer
+from stereonet_ros.training.train.options import parse_settings
+from stereonet_ros.training.train.runtime import setup_runtime
+from stereonet_ros.training.train.trainer import Trainer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,8 +175,8 @@ def measure(option: StepOption, args, out: pathlib.Path, samples: list[dict]) ->
 
 def adaptation_pairs(args) -> list[tuple[str, object, object]]:
     """(name, left, right) RGB uint8 views the adaptation step trains on."""
+    from stereonet_ros.adaptation.loop import image_pairs_from_samples
     from stereonet_ros.data.readers import read_frame_folders
-    from stereonet_ros.training.adapt_loop import image_pairs_from_samples
     if args.frames is not None:
         pairs = image_pairs_from_samples([found.load() for found in read_frame_folders(args.frames)])
         if len(pairs) < 4:
@@ -192,9 +192,9 @@ def adaptation_pairs(args) -> list[tuple[str, object, object]]:
 
 def run_adaptation(args: argparse.Namespace) -> int:
     """--loop adaptation: the adaptation's step for each option, ratios to the first."""
+    from stereonet_ros.adaptation.conv_backward import BandGradientConv2d
+    from stereonet_ros.adaptation.loop import Adaptation, AdaptationSettings
     from stereonet_ros.core.checkpoint import load_checkpoint, shipped_or_random_weights
-    from stereonet_ros.training.adapt_loop import Adaptation, AdaptationSettings
-    from stereonet_ros.training.conv_backward import BandGradientConv2d
     height, width = (int(v) for v in args.crop.split("x"))
     pairs = adaptation_pairs(args)
     levels = args.k if args.refinement_levels is None else args.refinement_levels

@@ -33,7 +33,7 @@ import torch
 from stereonet_ros.core.loss import PAPER_LOSS_SCALE
 from stereonet_ros.core.matcher import MatcherSettings
 from stereonet_ros.data.datasets import HINT_FREE_FRACTION
-from stereonet_ros.training.train_settings import TrainSettings
+from stereonet_ros.training.train.settings import TrainSettings
 from stereonet_ros.training.validation import SPLITS
 
 

@@ -2,7 +2,7 @@
 the teacher's pairs, unlabelled pairs, mixed as asked) and the validation groups, with the pairs
 a validation split holds out kept out of every training source.
 
-Every function takes the run's TrainSettings (train_settings.py; anything with those attributes
+Every function takes the run's TrainSettings (settings.py; anything with those attributes
 does) and raises TrainingError for settings that name no usable data.
 """
 
@@ -20,8 +20,8 @@ from stereonet_ros.core.model import StereoNetConfig
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo
 from stereonet_ros.data.synthetic import TEXTURE_KINDS, SceneConfig
 from stereonet_ros.data.teacher import TeacherCache, with_hints, with_teacher_labels, without_labelled_images
-from stereonet_ros.training.steps import TrainingError
-from stereonet_ros.training.train_settings import TrainSettings
+from stereonet_ros.training.train.settings import TrainSettings
+from stereonet_ros.training.train.steps import TrainingError
 from stereonet_ros.training.validation import SPLITS, HeldOut, ValidationSplitError, resolve_split
 
 VALIDATION_SEED = 10_000_000  # scenes no training seed reaches (training uses seed + index)

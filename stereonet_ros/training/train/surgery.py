@@ -8,7 +8,7 @@ import math
 import torch
 
 from stereonet_ros.core.model import StereoNet, StereoNetConfig
-from stereonet_ros.training.steps import TrainingError
+from stereonet_ros.training.train.steps import TrainingError
 
 REINIT_SEED = 12345  # the refinement networks' fresh weights are the same in every run and on every rank
 

@@ -1,4 +1,4 @@
-"""A training run's settings, frozen: what `stereonet_train`'s command line (train_options.py)
+"""A training run's settings, frozen: what `stereonet_train`'s command line (options.py)
 resolves to, and what the trainer, the data assembly and the state file read. One field per
 option (the same names as the parser's destinations, so a new option without a field fails at
 once); units: px for disparities and crops ("HxW"), minutes for the time limit, steps for
@@ -11,7 +11,7 @@ import argparse
 import dataclasses
 import pathlib
 
-from stereonet_ros.training.steps import TrainingError
+from stereonet_ros.training.train.steps import TrainingError
 
 __all__ = ["TrainSettings", "TrainingError"]
 

@@ -28,7 +28,17 @@ from stereonet_ros.core.loss import (
 )
 from stereonet_ros.core.model import StereoNet, StereoNetConfig, make_hint_aware, upsample_disparity
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo
-from stereonet_ros.training.steps import (
+from stereonet_ros.training.train.data import make_dataset, make_held_out, make_validation, with_validation_hints
+from stereonet_ros.training.train.log import TrainingLog
+from stereonet_ros.training.train.runtime import (
+    ResumableDistributedSampler,
+    Runtime,
+    agreed_stop,
+    gather_from_ranks,
+    report_checksums,
+)
+from stereonet_ros.training.train.settings import TrainSettings
+from stereonet_ros.training.train.steps import (
     TrainingError,
     autocast_context,
     autocast_dtype,
@@ -36,17 +46,7 @@ from stereonet_ros.training.steps import (
     set_training_mode,
     training_views,
 )
-from stereonet_ros.training.train_data import make_dataset, make_held_out, make_validation, with_validation_hints
-from stereonet_ros.training.train_log import TrainingLog
-from stereonet_ros.training.train_runtime import (
-    ResumableDistributedSampler,
-    Runtime,
-    agreed_stop,
-    gather_from_ranks,
-    report_checksums,
-)
-from stereonet_ros.training.train_settings import TrainSettings
-from stereonet_ros.training.train_surgery import initialise_from_other_variant, reinitialise_refinement
+from stereonet_ros.training.train.surgery import initialise_from_other_variant, reinitialise_refinement
 from stereonet_ros.training.validation import score, validate_groups
 
 STATE_FORMAT = "stereonet_ros.train_state"

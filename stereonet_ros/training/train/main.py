@@ -1,12 +1,8 @@
-"""`stereonet_train`'s entry point (the console script and ``python -m``, torchrun's too): the
-command line (train_options.py) resolved to frozen settings, the runtime (train_runtime.py: a
-process group under torchrun), one Trainer run (trainer.py), exit status 2 for a TrainingError.
-
-The run's parts, each in a module of its own: train_options (the command line and its resume
-defaults), train_settings (the frozen settings), train_data (the training and validation sets),
-train_surgery (--init-from, --reinit-refinement), train_runtime (DDP), trainer and train_log (the
-loop, checkpoints and log.csv); steps.py holds what the trainer shares with the adaptation and
-the benchmarks. `stereonet_train --help` lists the options.
+"""`stereonet_train`'s entry point (the console script and ``python -m stereonet_ros.training.train``,
+torchrun's too): the command line (options.py) resolved to frozen settings, the runtime
+(runtime.py: a process group under torchrun), one Trainer run (trainer.py), exit status 2 for a
+TrainingError. The run's other parts are listed in this folder's __init__.py; `stereonet_train
+--help` lists the options.
 """
 
 from __future__ import annotations
@@ -16,10 +12,10 @@ import sys
 import torch
 import torch.distributed as dist
 
-from stereonet_ros.training.steps import TrainingError
-from stereonet_ros.training.train_options import parse_settings
-from stereonet_ros.training.train_runtime import setup_runtime
-from stereonet_ros.training.trainer import Trainer
+from stereonet_ros.training.train.options import parse_settings
+from stereonet_ros.training.train.runtime import setup_runtime
+from stereonet_ros.training.train.steps import TrainingError
+from stereonet_ros.training.train.trainer import Trainer
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,7 +6,7 @@ on the kept pixels, scale and photometric augmentation, random crops, frozen bat
 a batch of ``batch_size`` frames a step, each cropped on its own (the trainer's training_views),
 channels-last: on a CPU torch's fp32 3D convolution falls to its reference kernel at batch 1, so
 two crops a step cost about what one does; on a CPU in fp32 the refinement's weight gradients are
-band products (training/conv_backward.py: torch's are slow there). Optional terms
+band products (adaptation/conv_backward.py: torch's are slow there). Optional terms
 where the teacher is silent (off by default unless measured to pay): a photometric term (the right
 view warped into the left) and a second teacher, a moving average of the network, used where its
 left and right views agree.
@@ -39,6 +39,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from stereonet_ros.adaptation.conv_backward import use_band_gradients
 from stereonet_ros.core.fast import to_channels_last
 from stereonet_ros.core.loss import (
     hierarchical_loss,
@@ -53,8 +54,7 @@ from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import HINT_FREE_FRACTION, MixedStereo, split_hints
 from stereonet_ros.data.readers import BenchmarkDataset, SampleFile, StereoSample
 from stereonet_ros.data.teacher import TeacherCache, with_teacher_labels
-from stereonet_ros.training.conv_backward import use_band_gradients
-from stereonet_ros.training.steps import (
+from stereonet_ros.training.train.steps import (
     AUTOCAST_DTYPES,
     autocast_context,
     moving_average,
@@ -89,7 +89,7 @@ class AdaptationSettings:
     unlabelled (0 = off); weight_average_decay: decay a step of the weights' moving average, which
     is what is evaluated, kept and handed back (0 = the trained weights themselves); band_gradients:
     the refinement's convolutions compute their weight gradient as band products when training on
-    a CPU in fp32 (training/conv_backward.py; the same gradients, faster)."""
+    a CPU in fp32 (adaptation/conv_backward.py; the same gradients, faster)."""
 
     minutes: float = 10.0
     max_steps: int = 0
@@ -108,7 +108,7 @@ class AdaptationSettings:
     photometric_weight: float = 0.0
     average_teacher_decay: float = 0.0
     weight_average_decay: float = 0.95  # the average sits closer to the minimum the weights wander around
-    band_gradients: bool = True  # the same gradients, faster on a CPU in fp32 (training/conv_backward.py)
+    band_gradients: bool = True  # the same gradients, faster on a CPU in fp32 (adaptation/conv_backward.py)
 
 
 @dataclasses.dataclass
@@ -146,7 +146,7 @@ class Adaptation:
     """One adaptation run of ``model`` on ``pairs`` ((name, left, right) with (H, W, 3) RGB uint8
     views), resumable from ``state_path`` (written at every evaluation, atomically).
 
-    ``pairs`` None: no frames yet; the online worker (training/adapt_worker.py) gives them, and changes
+    ``pairs`` None: no frames yet; the online worker (adaptation/worker.py) gives them, and changes
     them, with use_frames(), keeping the model and the optimiser's state."""
 
     def __init__(self, model: StereoNet, pairs: list[tuple[str, np.ndarray, np.ndarray]] | None,
