@@ -4,33 +4,35 @@ Shared by the frame's work (pipeline/frame.py: the node, the replay, the fleet) 
 so that what `stereonet_eval --guide sgbm` measures is what the node serves. ROS-free.
 
 The matcher (core/matcher.py: guide_matcher, SGBM with the teacher's left-right check, the
-leftmost columns matched too) runs on each frame at its full resolution, on a thread of its own:
-beside the network when the network is unguided, before its refinements when it is hint-aware
-(they take the hints). Then the result is fused (core/matcher.py: fuse_with_hints): the
-matcher's pixels where it has them, the background in its occlusion-like holes, the network
-elsewhere. A pixel a hint decides has the confidence HINT_CONFIDENCE, one the occlusion fill
-decides OCCLUSION_CONFIDENCE, the rest the network's.
+leftmost columns matched too) runs on each frame on a thread of its own: beside the network when
+the network is unguided, before its refinements when it is hint-aware (they take the hints). Its
+search range covers what the network covers at the frame's input_scale (max_disparity /
+input_scale), so a near object the network can see is not given a false hint (issue 49). Then
+the result is fused on the network's device (core/fusion.py): the matcher's pixels where it has
+them, the background in its occlusion-like holes, the network elsewhere. A pixel a hint decides
+has the confidence HINT_CONFIDENCE, one the occlusion fill decides OCCLUSION_CONFIDENCE, the rest
+the network's. A matcher that fails (a cv2.error, anything) leaves that frame to the network.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
+import math
 import threading
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 
+import cv2
 import numpy as np
+import torch
 
-from stereonet_ros.core.matcher import (
-    HINT_CONFIDENCE,
-    OCCLUSION_CONFIDENCE,
-    fuse_with_hints,
-    guide_hints,
-    guide_matcher,
-    occlusion_fill,
-)
-from stereonet_ros.core.predictor import Prediction, StereoPredictor
+from stereonet_ros.core import fusion
+from stereonet_ros.core.matcher import MatcherSettings, guide_hints, guide_matcher
+from stereonet_ros.core.predictor import Prediction, StereoPredictor, scaled_views
 
+LOGGER = logging.getLogger("stereonet_ros.core.guide")
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
@@ -45,40 +47,110 @@ def _matcher_pool() -> ThreadPoolExecutor:
         return _POOL
 
 
+def matcher_settings(max_disparity: int, *, input_scale: float = 1.0, matcher_scale: float = 1.0) -> MatcherSettings:
+    """The guide's matcher for a network searching ``max_disparity`` px at ``input_scale``, run
+    on the images scaled by ``matcher_scale``: its range covers the network's, max_disparity /
+    input_scale px of the full image, in the matcher's own pixels."""
+    return guide_matcher(math.ceil(max_disparity / min(input_scale, 1.0) * matcher_scale))
+
+
+@dataclasses.dataclass
+class StageSeconds:
+    """One guided batch's time, by stage (s). matcher: the matcher's own time, summed over the
+    batch's pairs (on its own thread, beside the network); network: the predictor's call; wait:
+    how long the frame waited for the matcher after the network (the matcher's share that did
+    not hide behind it); fusion: the fusion on the network's device, with the copy back."""
+
+    matcher: float = 0.0
+    network: float = 0.0
+    wait: float = 0.0
+    fusion: float = 0.0
+
+
 class Guide:
-    """The guide for one predictor. matcher_seconds: the last predict_batch's matcher time (s)."""
+    """The guide for one predictor. matcher_scale: the matcher runs on the images resized by this
+    factor (1: full resolution; below 1, its hints are brought back to the full size, nearest
+    neighbour); stages: the last predict_batch's StageSeconds; matcher_failures: frames the
+    matcher failed on since this guide was made (each one served by the network alone)."""
 
-    def __init__(self, predictor: StereoPredictor) -> None:
+    def __init__(self, predictor: StereoPredictor, *, matcher_scale: float = 1.0) -> None:
+        if not 0.0 < matcher_scale <= 1.0:
+            raise ValueError(f"matcher_scale must be in (0, 1], got {matcher_scale}")
         self.predictor = predictor
-        self.settings = guide_matcher(predictor.config.max_disparity)  # the network's search range
-        self.matcher_seconds = 0.0
+        self.matcher_scale = matcher_scale
+        self.settings = matcher_settings(predictor.config.max_disparity, matcher_scale=matcher_scale)
+        self.stages = StageSeconds()
+        self.matcher_failures = 0
+        self.last_failure = ""
 
-    def hints(self, left: np.ndarray, right: np.ndarray, color_order: str = "rgb") -> tuple[np.ndarray, float]:
-        """One frame's hints ((H, W) float32 px, NaN where the matcher is silent) and the seconds
-        they took."""
+    @property
+    def matcher_seconds(self) -> float:
+        """The last predict_batch's matcher time (s), overlapped or not."""
+        return self.stages.matcher
+
+    def hints(self, left: np.ndarray, right: np.ndarray, color_order: str = "rgb", *,
+              input_scale: float = 1.0) -> tuple[np.ndarray, float]:
+        """One frame's hints ((H, W) float32 px of the full image, NaN where the matcher is silent)
+        and the seconds they took; raises what the matcher raises."""
         start = time.perf_counter()
-        found = guide_hints(left, right, self.settings, color_order=color_order)
+        settings = matcher_settings(self.predictor.config.max_disparity, input_scale=input_scale,
+                                    matcher_scale=self.matcher_scale)
+        if self.matcher_scale < 1.0:
+            height, width = left.shape[:2]
+            small_left, small_right = scaled_views([left, right], self.matcher_scale)
+            found = guide_hints(small_left, small_right, settings, color_order=color_order)
+            ratio = np.float32(width / found.shape[1])
+            found = cv2.resize(found, (width, height), interpolation=cv2.INTER_NEAREST) * ratio
+        else:
+            found = guide_hints(left, right, settings, color_order=color_order)
         return found, time.perf_counter() - start
+
+    def _collect(self, jobs: Sequence[Future], shapes: Sequence[tuple[int, int]]) -> list[np.ndarray]:
+        """The jobs' hints; a failed one is all NaN (the network serves that frame), counted."""
+        found, self.stages.matcher = [], 0.0
+        for job, shape in zip(jobs, shapes):
+            try:
+                hints, seconds = job.result()
+            except Exception as error:  # any matcher failure costs the frame its hints, not its output
+                self.matcher_failures += 1
+                lines = str(error).strip().splitlines()  # cv2.error's last line holds the reason
+                self.last_failure = f"{type(error).__name__}: {lines[-1] if lines else ''}"
+                LOGGER.debug("matcher failed: %s", self.last_failure)
+                hints, seconds = np.full(shape, np.nan, dtype=np.float32), 0.0
+            found.append(hints)
+            self.stages.matcher += seconds
+        return found
 
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str = "rgb",
                       input_scale: float = 1.0) -> list[Prediction]:
         """The guided predictions of frames of one size (StereoPredictor.predict_batch's inputs)."""
-        jobs = [_matcher_pool().submit(self.hints, left, right, color_order) for left, right in zip(lefts, rights)]
-        if self.predictor.hint_aware:
-            found = [job.result() for job in jobs]
-            predictions = self.predictor.predict_batch(lefts, rights, color_order=color_order,
-                                                       input_scale=input_scale, hints=[hints for hints, _ in found])
-        else:
-            predictions = self.predictor.predict_batch(lefts, rights, color_order=color_order, input_scale=input_scale)
-            found = [job.result() for job in jobs]
-        self.matcher_seconds = sum(seconds for _, seconds in found)
-        return [self.combine(prediction, hints) for prediction, (hints, _) in zip(predictions, found)]
-
-    def combine(self, prediction: Prediction, hints: np.ndarray) -> Prediction:
-        """The network's prediction with the frame's hints in it (see the module docstring)."""
-        hinted = np.isfinite(hints)
-        background = occlusion_fill(hints)
-        filled = np.where(np.isfinite(background), np.float32(OCCLUSION_CONFIDENCE), prediction.confidence)
-        confidence = np.where(hinted, np.float32(HINT_CONFIDENCE), filled)
-        return Prediction(disparity=fuse_with_hints(prediction.disparity, hints, background=background),
-                          confidence=confidence.astype(np.float32))
+        self.stages = StageSeconds()
+        jobs = [_matcher_pool().submit(self.hints, left, right, color_order, input_scale=input_scale)
+                for left, right in zip(lefts, rights)]
+        shapes = [left.shape[:2] for left in lefts]
+        try:
+            start = time.perf_counter()
+            found = self._collect(jobs, shapes) if self.predictor.hint_aware else None
+            waited = time.perf_counter()
+            disparity, confidence = self.predictor.predict_tensors(lefts, rights, color_order=color_order,
+                                                                   input_scale=input_scale, hints=found)
+            if self.predictor.device.type == "cuda":
+                torch.cuda.synchronize(self.predictor.device)  # the network's time, not its launch
+            ran = time.perf_counter()
+            if found is None:
+                found = self._collect(jobs, shapes)
+                self.stages.wait = time.perf_counter() - ran
+            else:
+                self.stages.wait = waited - start
+            self.stages.network = ran - waited
+        finally:  # a failed frame leaves no matcher work queued behind it
+            for job in jobs:
+                job.cancel()
+        start = time.perf_counter()
+        hints = torch.from_numpy(np.stack(found)).to(self.predictor.device, non_blocking=True)
+        with torch.inference_mode():
+            disparity, confidence = fusion.fuse(disparity, confidence, hints)
+        predictions = [Prediction(disparity=d, confidence=c)
+                       for d, c in zip(disparity.cpu().numpy(), confidence.cpu().numpy())]
+        self.stages.fusion = time.perf_counter() - start
+        return predictions

@@ -247,6 +247,18 @@ class StereoPredictor:
         hints: one (H, W) float32 array per pair, the matcher's disparities in px of the input,
         NaN where it is silent; a hint-aware network refines with them, and ``volume_guide``
         (gain, width) applies them to the cost volume (StereoNet.forward); otherwise unused."""
+        disparity, confidence = self.predict_tensors(lefts, rights, color_order=color_order, input_scale=input_scale,
+                                                     hints=hints, volume_guide=volume_guide)
+        return [Prediction(disparity=d, confidence=c)
+                for d, c in zip(disparity.cpu().numpy(), confidence.cpu().numpy())]
+
+    def predict_tensors(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *,
+                        color_order: str = "rgb", input_scale: float = 1.0,
+                        hints: Sequence[np.ndarray] | None = None,
+                        volume_guide: tuple[float, float] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """predict_batch's answers left on the device, for work that follows there (the guide's
+        fusion, core/fusion.py): (disparity, confidence), each (B, H, W) float32 on self.device,
+        px and probability."""
         if hints is not None and len(hints) != len(lefts):
             raise ValueError(f"need one hint map per pair (got {len(hints)} for {len(lefts)} pairs)")
         if hints is not None and not self.hint_aware and volume_guide is None:
@@ -267,12 +279,11 @@ class StereoPredictor:
         hint_batch = None if hints is None else self._hint_batch(hints, height, width)
         with torch.inference_mode(), self._autocast():
             output = self._forward(left_batch, right_batch, hint_batch, volume_guide)
-        disparity = output["disparity"][:, 0, :height, :width].float().cpu().numpy()
+        disparity = output["disparity"][:, 0, :height, :width].float()
         confidence = output["confidence"][:, 0, :height, :width].float()
         if self.calibration is not None:
             confidence = self.calibration.apply(confidence)
-        confidence = confidence.cpu().numpy()
-        return [Prediction(disparity=d, confidence=c) for d, c in zip(disparity, confidence)]
+        return disparity, confidence
 
     def _check_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray],
                      color_order: str) -> tuple[int, int]:
@@ -309,7 +320,7 @@ class StereoPredictor:
 
     def _predict_scaled(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str,
                         input_scale: float, hints: Sequence[np.ndarray] | None = None,
-                        volume_guide: tuple[float, float] | None = None) -> list[Prediction]:
+                        volume_guide: tuple[float, float] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         if not 0.0 < input_scale < 1.0:
             raise ValueError(f"input_scale must be in (0, 1], got {input_scale}")
         height, width = lefts[0].shape[:2]
@@ -320,11 +331,17 @@ class StereoPredictor:
                              f"than the network's {self.minimum_size} pixels")
         ratio = np.float32(width / size[0])
         small_hints = None if hints is None else [scaled_hints(hint, size, 1.0 / ratio) for hint in hints]
-        predictions = self.predict_batch(small[:len(lefts)], small[len(lefts):], color_order=color_order,
-                                         hints=small_hints, volume_guide=volume_guide)
-        return [Prediction(disparity=cv2.resize(p.disparity, (width, height), interpolation=cv2.INTER_LINEAR) * ratio,
-                           confidence=cv2.resize(p.confidence, (width, height), interpolation=cv2.INTER_LINEAR))
-                for p in predictions]
+        disparity, confidence = self.predict_tensors(small[:len(lefts)], small[len(lefts):], color_order=color_order,
+                                                     hints=small_hints, volume_guide=volume_guide)
+        if self.device.type == "cpu":  # OpenCV's bilinear, as the figures were measured (torch's differs by ~1e-3)
+            def up(maps: torch.Tensor) -> torch.Tensor:
+                return torch.from_numpy(np.stack([cv2.resize(m, (width, height), interpolation=cv2.INTER_LINEAR)
+                                                  for m in maps.numpy()]))
+        else:  # on the device: no round trip through the host
+            def up(maps: torch.Tensor) -> torch.Tensor:
+                return torch.nn.functional.interpolate(maps[:, None], size=(height, width), mode="bilinear",
+                                                       align_corners=False)[:, 0]
+        return up(disparity) * ratio, up(confidence)
 
     def _forward(self, left: torch.Tensor, right: torch.Tensor, hints: torch.Tensor | None = None,
                  volume_guide: tuple[float, float] | None = None) -> dict:

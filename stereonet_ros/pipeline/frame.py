@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
-from stereonet_ros.core.guide import Guide
+from stereonet_ros.core.guide import Guide, StageSeconds
 from stereonet_ros.core.matcher import GUIDES
 from stereonet_ros.core.predictor import Prediction, StereoPredictor
 from stereonet_ros.pipeline.messages import (
@@ -75,14 +75,15 @@ class StereoPipeline:
     may be changed between frames: with "sgbm" the classical matcher's confident pixels guide the
     result (see infer)."""
 
-    def __init__(self, predictor: StereoPredictor, *, guide: str = "none") -> None:
+    def __init__(self, predictor: StereoPredictor, *, guide: str = "none", matcher_scale: float = 1.0) -> None:
         self.predictor = predictor
         metrics = predictor.metadata.get("metrics")
         measured = metrics.get("subpixel_precision_px") if isinstance(metrics, dict) else None
         self.delta_d = float(measured) if measured else DEFAULT_DELTA_D
         self.guide = guide
-        self._guided = Guide(predictor)
+        self._guided = Guide(predictor, matcher_scale=matcher_scale)
         self.matcher_seconds = 0.0  # the last infer's matcher time (0 without the guide)
+        self.stages: StageSeconds | None = None  # the last guided infer's stages (None without the guide)
 
     @property
     def guide(self) -> str:
@@ -146,12 +147,23 @@ class StereoPipeline:
         lefts, rights = [p.left for p in prepared], [p.right for p in prepared]
         order = prepared[0].color_order
         if self.guide == "none":
-            self.matcher_seconds = 0.0
+            self.matcher_seconds, self.stages = 0.0, None
             predictions = self.predictor.predict_batch(lefts, rights, color_order=order, input_scale=input_scale)
         else:
             predictions = self._guided.predict_batch(lefts, rights, color_order=order, input_scale=input_scale)
-            self.matcher_seconds = self._guided.matcher_seconds
+            self.matcher_seconds, self.stages = self._guided.matcher_seconds, self._guided.stages
         return predictions, time.perf_counter() - start
+
+    @property
+    def matcher_failures(self) -> int:
+        """Frames the guide's matcher failed on (each served by the network alone) since this
+        pipeline was made."""
+        return self._guided.matcher_failures
+
+    @property
+    def last_matcher_failure(self) -> str:
+        """The last matcher failure's type and message ("" if none)."""
+        return self._guided.last_failure
 
     def outputs(self, prepared: PreparedFrame, prediction: Prediction, *, depth: bool = True,
                 points: bool = False, min_depth: float = 0.0, max_depth: float = 0.0,

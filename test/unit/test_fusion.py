@@ -1,0 +1,144 @@
+"""The guide on the network's device (issue 49): the torch fusion (core/fusion.py) gives what the
+numpy reference (core/matcher.py) gives, the matcher's range follows input_scale, and a failing
+matcher costs the frame its hints, not its output."""
+
+import threading
+import time
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from stereonet_ros.core import fusion, guide
+from stereonet_ros.core.checkpoint import shipped_weights_path
+from stereonet_ros.core.matcher import (
+    HINT_CONFIDENCE,
+    OCCLUSION_CONFIDENCE,
+    confident_disparity,
+    fuse_with_hints,
+    occlusion_fill,
+)
+from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.data.sample import load_sample_pair
+from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+from stereonet_ros.pipeline.frame import PreparedFrame, StereoPipeline
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    return StereoPredictor.from_checkpoint(shipped_weights_path(k=3, refinement_levels=3), device="cpu",
+                                           precision="fp32")
+
+
+def _prepared(left, right):
+    return PreparedFrame(frame=None, left=left, right=right, color_order="rgb", geometry=None, calibration_error=None)
+
+
+def _numpy_reference(disparity, confidence, hints):
+    """The issue-43 numpy fusion the torch one replaced (core/matcher.py)."""
+    background = occlusion_fill(hints)
+    filled = np.where(np.isfinite(background), np.float32(OCCLUSION_CONFIDENCE), confidence)
+    return (fuse_with_hints(disparity, hints, background=background),
+            np.where(np.isfinite(hints), np.float32(HINT_CONFIDENCE), filled).astype(np.float32))
+
+
+def _pairs():
+    sample = load_sample_pair()
+    scene = generate_pair(11, SceneConfig(height=120, width=400, max_disparity=40))
+    return {"bedroom": (sample.left, sample.right), "synthetic": (scene.left, scene.right)}
+
+
+@pytest.mark.parametrize("name", ["bedroom", "synthetic"])
+def test_the_torch_fusion_equals_the_numpy_one(name):
+    left, right = _pairs()[name]
+    hints = confident_disparity(left, right, guide.matcher_settings(192))
+    rng = np.random.default_rng(0)
+    disparity = (rng.random(hints.shape) * 60).astype(np.float32)
+    confidence = rng.random(hints.shape).astype(np.float32)
+    background = occlusion_fill(hints)
+    assert np.isfinite(hints).mean() > 0.3 and np.isfinite(background).sum() > 50  # every rule has pixels to act on
+    want_d, want_c = _numpy_reference(disparity, confidence, hints)
+    # a batch of two, the second frame's hints flipped: each frame fused with its own hints
+    batch = [torch.from_numpy(np.stack([a, a[:, ::-1].copy()])) for a in (disparity, confidence, hints)]
+    got_d, got_c = fusion.fuse(*batch)
+    np.testing.assert_allclose(got_d[0].numpy(), want_d, atol=1e-4, rtol=0)
+    np.testing.assert_allclose(got_c[0].numpy(), want_c, atol=1e-6, rtol=0)
+    flipped = _numpy_reference(disparity[:, ::-1], confidence[:, ::-1], hints[:, ::-1].copy())
+    np.testing.assert_allclose(got_d[1].numpy(), flipped[0], atol=1e-4, rtol=0)
+
+
+def test_the_fusion_refuses_maps_of_another_size():
+    with pytest.raises(ValueError, match="hints of shape"):
+        fusion.fuse(torch.zeros(1, 4, 6), torch.zeros(1, 4, 6), torch.zeros(1, 4, 5))
+
+
+def _near_object_pair(*, background_d=30, object_d=250, height=96, width=640):
+    """A textured wall at ``background_d`` px with a textured box at ``object_d`` px in front of
+    it (columns 300-420 of the left view): beyond the shipped network's 192 px at full size."""
+    rng = np.random.default_rng(5)
+    wall = cv2.GaussianBlur(rng.integers(0, 255, (height, width + 400)).astype(np.uint8), (3, 3), 0)
+    box = cv2.GaussianBlur(rng.integers(0, 255, (height, width + 400)).astype(np.uint8), (3, 3), 0)
+    columns = np.arange(width)
+    left = wall[:, :width].copy()
+    inside = (columns >= 300) & (columns < 420)
+    left[:, inside] = box[:, columns[inside]]
+    right = wall[:, background_d:background_d + width].copy()
+    seen = (columns + object_d >= 300) & (columns + object_d < 420)
+    right[:, seen] = box[:, columns[seen] + object_d]
+    truth = np.where(inside, object_d, background_d).astype(np.float32)
+    return left, right, np.broadcast_to(truth, (height, width))
+
+
+def test_the_matchers_range_follows_the_networks_input_scale(predictor):
+    """At input_scale 0.5 the network searches 384 px of the full image: the matcher does too,
+    so the box at 250 px gets its true disparity, not a false one within 192 px."""
+    left, right, truth = _near_object_pair()
+    assert guide.matcher_settings(192, input_scale=0.5).max_disparity == 384
+    assert guide.matcher_settings(192, input_scale=0.5, matcher_scale=0.5).max_disparity == 192
+    hints, _ = guide.Guide(predictor).hints(left, right, input_scale=0.5)
+    box = np.zeros(truth.shape, bool)
+    box[8:-8, 310:410] = True
+    found = np.isfinite(hints) & box
+    assert found.mean() / box.mean() > 0.5
+    error = np.abs(hints - truth)[found]
+    assert np.mean(error <= 1.0) > 0.98, np.percentile(error, [50, 90, 99])
+    # and never a hint beyond what was searched
+    assert np.nanmax(hints) < 384
+
+
+def test_a_failing_matcher_leaves_the_frame_to_the_network(predictor, monkeypatch):
+    scene = generate_pair(3, SceneConfig(height=64, width=160, max_disparity=20))
+
+    def broken(*args, **kwargs):
+        raise cv2.error("OpenCV(4.x) stereosgbm.cpp: error: (-215:Assertion failed) in function 'compute'")
+    monkeypatch.setattr(guide, "guide_hints", broken)
+    pipeline = StereoPipeline(predictor, guide="sgbm")
+    (served,), _ = pipeline.infer([_prepared(scene.left, scene.right)])
+    alone = predictor.predict(scene.left, scene.right)
+    np.testing.assert_array_equal(served.disparity, alone.disparity)
+    np.testing.assert_array_equal(served.confidence, alone.confidence)
+    assert pipeline.matcher_failures == 1 and "error" in pipeline.last_matcher_failure
+
+
+def test_a_failed_network_leaves_no_matcher_work_queued(predictor, monkeypatch):
+    """Three frames in a batch, the network fails at once: the matcher job already running
+    finishes, the two queued behind it never run."""
+    scene = generate_pair(4, SceneConfig(height=64, width=160, max_disparity=20))
+    calls, started = [], threading.Event()
+
+    def slow(*args, **kwargs):
+        calls.append(1)
+        started.set()
+        time.sleep(0.3)
+        return np.full(args[0].shape[:2], np.nan, np.float32)
+
+    def failing(*args, **kwargs):
+        started.wait(5.0)  # the first job is on the matcher's thread
+        raise RuntimeError("CUDA out of memory")
+    monkeypatch.setattr(guide, "guide_hints", slow)
+    monkeypatch.setattr(predictor, "predict_tensors", failing)
+    with pytest.raises(RuntimeError, match="out of memory"):
+        guide.Guide(predictor).predict_batch([scene.left] * 3, [scene.right] * 3)
+    guide._matcher_pool().submit(lambda: None).result(timeout=10)  # whatever was queued has run by now
+    assert len(calls) == 1
