@@ -3,10 +3,14 @@ alone, `sgbm` puts the matcher's confident pixels in the result (exact where the
 pair (the matcher finds nothing) leaves the network's answer, and the guide changes between
 frames without a new predictor."""
 
+import time
+
 import numpy as np
 import pytest
+import torch
 
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint, shipped_weights_path
+from stereonet_ros.core.guide import matcher_settings
 from stereonet_ros.core.matcher import (
     HINT_CONFIDENCE,
     OCCLUSION_CONFIDENCE,
@@ -91,28 +95,52 @@ def test_a_pair_too_narrow_for_the_matcher_is_served_by_the_network(predictor):
     np.testing.assert_array_equal(guided.disparity, predictor.predict(left, right).disparity)
 
 
-def test_a_hint_aware_network_gets_the_hints_at_every_input_scale(tmp_path, scene, monkeypatch):
+def test_a_hint_aware_network_gets_the_hints_at_every_input_scale(tmp_path, scene):
+    """Hint weights that are not zero (make_hint_aware's are, so any hints would change nothing):
+    at each input_scale the served network pixels are the hinted network's, not the hint-free one's."""
     checkpoint = load_checkpoint(SHIPPED)
+    model = make_hint_aware(checkpoint.build_model())
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for module in model.modules():
+            if getattr(module, "hint_input", None) is not None:
+                module.hint_input.weight.copy_(torch.randn(module.hint_input.weight.shape, generator=generator) * 0.1)
     path = tmp_path / "aware.pt"
-    save_checkpoint(path, make_hint_aware(checkpoint.build_model()), metadata=dict(checkpoint.metadata))
+    save_checkpoint(path, model, metadata=dict(checkpoint.metadata))
     aware = StereoPredictor.from_checkpoint(path, device="cpu", precision="fp32")
-    seen = []
-    original = aware.predict_batch
-
-    def spy(*args, **kwargs):
-        seen.append(kwargs.get("hints"))
-        return original(*args, **kwargs)
-    monkeypatch.setattr(aware, "predict_batch", spy)
     pipeline = StereoPipeline(aware, guide="sgbm")
     for scale in (1.0, 0.5):
+        # the matcher's range covers the network's at this scale (core/guide.py: matcher_settings)
+        hints = confident_disparity(scene.left, scene.right, matcher_settings(aware.config.max_disparity,
+                                                                               input_scale=scale))
+        network_px = ~np.isfinite(hints) & ~np.isfinite(occlusion_fill(hints))
+        assert network_px.mean() > 0.02
         (guided,), _ = pipeline.infer([_prepared(scene.left, scene.right)], input_scale=scale)
-        assert seen[-1] is not None and np.isfinite(seen[-1][0]).mean() > 0.3
         assert guided.disparity.shape == scene.left.shape[:2]
+        hinted = aware.predict_batch([scene.left], [scene.right], input_scale=scale, hints=[hints])[0].disparity
+        hint_free = aware.predict_batch([scene.left], [scene.right], input_scale=scale)[0].disparity
+        np.testing.assert_array_equal(guided.disparity[network_px], hinted[network_px])
+        # these weights move the network's pixels by about 1 px on average (measured 1.06 and 1.15)
+        assert np.abs(hinted - hint_free)[network_px].mean() > 0.3, scale
 
 
-def test_the_bench_times_the_frame_with_and_without_the_guide(predictor, scene):
+def test_the_bench_times_the_frame_with_and_without_the_guide(predictor, scene, monkeypatch):
+    """The matcher made slower than the network by a known delay (the real matcher, then a sleep):
+    the guided frame and the matcher's figure hold the delay, and only the guided frames ran it."""
+    from stereonet_ros.core import guide
     from stereonet_ros.tools.bench.common import guide_frame_ms
-    timing = guide_frame_ms(predictor, scene.left, scene.right, repeats=2)
+    delay_s, calls, matcher = 0.5, [], guide.guide_hints
+
+    def slow_matcher(*args, **kwargs):
+        calls.append(1)
+        time.sleep(delay_s)
+        return matcher(*args, **kwargs)
+    monkeypatch.setattr(guide, "guide_hints", slow_matcher)
+    # a small crop: the network (tens of ms here, hundreds on a loaded machine) is quicker than the delay
+    left, right = scene.left[:32, :64], scene.right[:32, :64]
+    timing = guide_frame_ms(predictor, left, right, repeats=2)
     assert set(timing) == {"none", "sgbm", "matcher"}
-    assert timing["none"] > 0 and timing["matcher"] > 0
-    assert timing["sgbm"] > timing["matcher"] * 0.5  # the frame holds the matcher's work, overlapped or not
+    assert len(calls) == 3  # the warm-up and two guided frames; the unguided ones run no matcher
+    assert timing["matcher"] >= delay_s * 1e3
+    assert timing["sgbm"] >= delay_s * 1e3  # the frame waits for its matcher
+    assert timing["none"] > 0
