@@ -94,6 +94,33 @@ def test_two_process_ddp_with_gloo_ends_with_identical_weights(tmp_path):
     assert load_checkpoint(out / "model.pt").metadata["iterations"] == 4
 
 
+def test_world_size_1_without_a_rendezvous_trains_in_one_process(tmp_path):
+    """WORLD_SIZE=1 alone (some launchers set it, no MASTER_ADDR/PORT or RANK): one process trains."""
+    out = tmp_path / "one"
+    env = {key: value for key, value in os.environ.items()
+           if key not in ("MASTER_ADDR", "MASTER_PORT", "RANK", "LOCAL_RANK")}
+    env.update(WORLD_SIZE="1", OMP_NUM_THREADS="1")
+    result = subprocess.run([sys.executable, "-m", "stereonet_ros.training.train", "--out", str(out), "--steps", "2",
+                             "--synthetic-size", "32x64", "--synthetic-max-disparity", "20", "--checkpoint-every", "2",
+                             "--validate-every", "1000", *TINY], cwd=REPO, env=env, capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    assert "1 process(es)" in result.stdout
+    assert load_checkpoint(out / "model.pt").metadata["iterations"] == 2
+
+
+@pytest.mark.parametrize(("world", "message"), [("2", "MASTER_ADDR, MASTER_PORT, RANK are not set"),
+                                                 ("two", "whole number"), ("0", "whole number")])
+def test_world_size_without_what_a_group_needs_is_one_clear_error(tmp_path, monkeypatch, capsys, world, message):
+    for name in ("MASTER_ADDR", "MASTER_PORT", "RANK", "LOCAL_RANK"):
+        monkeypatch.delenv(name, raising=False)
+    monkeypatch.setenv("WORLD_SIZE", world)
+    assert train.main(["--out", str(tmp_path / "run"), "--steps", "1", *TINY]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith("stereonet_train: error: WORLD_SIZE=") and message in error, error
+    assert not (tmp_path / "run" / "model.pt").exists()
+
+
 def _kill_left_over(process: subprocess.Popen, pid_files: list[pathlib.Path]) -> None:
     """Ends torchrun and its ranks, whatever state they are in: torchrun forwards SIGTERM to its ranks,
     and a rank it left behind (its own session) is killed by the pid it wrote."""

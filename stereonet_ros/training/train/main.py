@@ -24,8 +24,9 @@ def main(argv: list[str] | None = None) -> int:
     settings = parse_settings(argv)
     if settings.threads:
         torch.set_num_threads(settings.threads)
-    runtime = setup_runtime()
+    runtime = None
     try:
+        runtime = setup_runtime()
         Trainer(settings, runtime).run()
         if runtime.distributed:
             # Every rank reaches teardown together: a rank that destroyed its gloo group while its peer
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stereonet_train: error: {error}", file=sys.stderr)
         return 2
     finally:
-        if runtime.distributed:
+        if runtime is not None and runtime.distributed:
             dist.destroy_process_group()
     return 0
 

@@ -14,6 +14,8 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import Dataset, DistributedSampler, Sampler
 
+from stereonet_ros.training.train.steps import TrainingError
+
 
 class ResumableDistributedSampler(Sampler):
     """Endless indices from torch's DistributedSampler, epoch after epoch, starting at any sample
@@ -51,23 +53,43 @@ class Runtime:
         return self.rank == 0
 
 
+# What torch's env:// rendezvous reads; torchrun sets all four (and LOCAL_RANK) in every process.
+RENDEZVOUS_VARIABLES = ("MASTER_ADDR", "MASTER_PORT", "RANK", "WORLD_SIZE")
+
+
 def setup_runtime() -> Runtime:
-    """The process's rank and device; under torchrun (WORLD_SIZE set, even to 1) a process group.
+    """The process's rank and device, and a process group where a launcher asks for one.
+
+    A group (DDP) when WORLD_SIZE > 1, or WORLD_SIZE = 1 with the whole rendezvous set (torchrun
+    --nproc_per_node 1). WORLD_SIZE = 1 without one (what some launchers and job schedulers set
+    alone) is one process training on its own: there is nobody to meet. WORLD_SIZE > 1 without a
+    complete rendezvous is a TrainingError naming what is missing.
 
     On CUDA the group has two backends: NCCL for the gradients (CUDA tensors) and gloo for the
     small CPU tensors the trainer exchanges (the stop flag, crop generator states, checksums),
     which NCCL refuses."""
-    launched = "WORLD_SIZE" in os.environ
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    text = os.environ.get("WORLD_SIZE")
+    try:
+        world = int(text) if text is not None else 1
+    except ValueError:
+        world = 0
+    if world < 1:
+        raise TrainingError(f"WORLD_SIZE={text!r}: expected a whole number of processes, 1 or more")
+    missing = [name for name in RENDEZVOUS_VARIABLES if not os.environ.get(name)]
+    if world > 1 and missing:
+        raise TrainingError(f"WORLD_SIZE={world} needs a rendezvous, but {', '.join(missing)} "
+                            f"{'is' if len(missing) == 1 else 'are'} not set (torchrun sets them: "
+                            "torchrun --nproc_per_node N -m stereonet_ros.training.train ...)")
+    distributed = not missing  # WORLD_SIZE unset counts as missing
+    rank = int(os.environ.get("RANK", "0")) if distributed else 0
+    local_rank = int(os.environ.get("LOCAL_RANK", "0")) if distributed else 0
     cuda = torch.cuda.is_available()
     device = torch.device(f"cuda:{local_rank}" if cuda else "cpu")
     if cuda:
         torch.cuda.set_device(device)
-    if launched:
+    if distributed:
         dist.init_process_group(backend="cpu:gloo,cuda:nccl" if cuda else "gloo")
-    return Runtime(rank=rank, world=world, device=device, distributed=launched)
+    return Runtime(rank=rank, world=world, device=device, distributed=distributed)
 
 
 def agreed_stop(wants_to_stop: bool, runtime: Runtime) -> bool:
