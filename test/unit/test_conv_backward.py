@@ -97,17 +97,50 @@ def test_only_eligible_convolutions_change_and_the_model_trains_alike(monkeypatc
         torch.testing.assert_close(ours.grad, theirs.grad, rtol=2e-3, atol=1e-5, msg=name)
 
 
-def test_torch_path_off_the_cpu_fp32_training_case():
+def _channels_last(shape, **kwargs):
+    return torch.randn(*shape, **kwargs).contiguous(memory_format=torch.channels_last)
+
+
+# Each case leaves one condition of the band path (CPU, fp32, training with a trainable weight,
+# channels-last, no autocast, at least MIN_PIXELS): torch's own convolution answers.
+OFF_THE_BAND_PATH = {
+    "inference": lambda conv: _no_grad(conv, _channels_last((1, 4, 80, 80))),
+    "not channels-last": lambda conv: conv(torch.randn(1, 4, 80, 80)),
+    "autocast bf16": lambda conv: _autocast(conv, _channels_last((1, 4, 80, 80))),
+    "fp64": lambda conv: conv.double()(_channels_last((1, 4, 80, 80), dtype=torch.float64)),
+    "frozen weight": lambda conv: conv.requires_grad_(False)(_channels_last((1, 4, 80, 80), requires_grad=True)),
+    "below MIN_PIXELS": lambda conv: conv(_channels_last((1, 4, 16, 16))),
+    # a device other than the CPU (meta: shapes only, no kernels; the band product is CPU code)
+    "off the CPU": lambda conv: conv.to("meta")(_channels_last((1, 4, 80, 80), device="meta")),
+}
+
+
+def _no_grad(conv, inputs):
+    with torch.no_grad():
+        return conv(inputs)
+
+
+def _autocast(conv, inputs):
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        return conv(inputs)
+
+
+def test_the_band_path_is_taken_in_the_cpu_fp32_training_case():
     conv = nn.Conv2d(4, 4, 3, padding=1)
     use_band_gradients(conv)
     assert type(conv) is BandGradientConv2d
-    big = torch.randn(1, 4, 80, 80).contiguous(memory_format=torch.channels_last)
-    with torch.no_grad():  # inference: torch's convolution, no custom node
-        assert conv(big).grad_fn is None
-    assert conv(big.contiguous()).grad_fn.name() != "_BandConvolutionBackward"  # not channels-last
-    assert conv(big).grad_fn.name() == "_BandConvolutionBackward"
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        assert conv(big).grad_fn.name() != "_BandConvolutionBackward"
+    assert conv(_channels_last((1, 4, 80, 80))).grad_fn.name() == "_BandConvolutionBackward"
+
+
+@pytest.mark.parametrize("case", OFF_THE_BAND_PATH)
+def test_torch_path_off_the_cpu_fp32_training_case(case, monkeypatch):
+    taken, band = [], conv_backward._BandConvolution.apply
+    monkeypatch.setattr(conv_backward._BandConvolution, "apply", lambda *args: taken.append(1) or band(*args))
+    conv = nn.Conv2d(4, 4, 3, padding=1)
+    use_band_gradients(conv)
+    out = OFF_THE_BAND_PATH[case](conv)
+    assert not taken, case  # inference included, where no grad_fn would tell
+    assert out.grad_fn is None or out.grad_fn.name() != "_BandConvolutionBackward", case
 
 
 @pytest.mark.parametrize("conv,expected", [
