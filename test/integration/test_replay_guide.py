@@ -13,6 +13,8 @@ from ros_helpers import CONSTANT_D, CONSTANT_DISPARITY, write_constant_checkpoin
 from test_replay import read_bag
 
 from stereonet_ros.bag import replay
+from stereonet_ros.core.guide import matcher_settings
+from stereonet_ros.core.matcher import confident_disparity, fuse_with_hints
 from stereonet_ros.data.sample import load_sample_pair
 
 WIDTH, HEIGHT = 320, 240  # the bundled 640 x 480 pair, halved: a real textured scene, quick to match
@@ -59,10 +61,14 @@ def test_guide_sgbm_in_the_yaml_guides_every_frame_and_the_summary_names_it(tmp_
     assert len(unguided) == len(guided) == 2
     np.testing.assert_allclose(np.stack(unguided), CONSTANT_DISPARITY, atol=1e-3)
     assert not re.search(r"^guide:", unguided_summary, re.M), unguided_summary
+    # What the frame must serve, from the recorded pixels (grey, as the bag holds them): the guide's
+    # matcher's confident pixels, the background in its occlusion-like holes, the network's 28 px elsewhere.
+    _, left_path, right_path = chair[0]
+    left, right = (cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) for path in (left_path, right_path))
+    hints = confident_disparity(left, right, matcher_settings(CONSTANT_D))
+    assert np.isfinite(hints).mean() > 0.3  # SGBM is confident on much of the textured scene
+    expected = fuse_with_hints(np.full(hints.shape, CONSTANT_DISPARITY, np.float32), hints)
     for frame in guided:
-        changed = np.abs(frame - CONSTANT_DISPARITY) > 1.0
-        assert changed.mean() > 0.3, changed.mean()  # SGBM is confident on much of the textured scene
-        assert np.median(frame[changed]) < CONSTANT_DISPARITY - 10  # its disparities, not the network's
-        np.testing.assert_allclose(frame[~changed], CONSTANT_DISPARITY, atol=1.0)  # the network's elsewhere
+        np.testing.assert_allclose(frame, expected, atol=1e-3)
     found = re.search(r"^guide: sgbm .*matcher time per frame \(median\): ([0-9.]+) ms", guided_summary, re.M)
     assert found and float(found.group(1)) > 0, guided_summary
