@@ -175,3 +175,33 @@ def fuse_with_hints(disparity: np.ndarray, hints: np.ndarray, *, occlusions: boo
         background = occlusion_fill(hints) if background is None else background
         fused = np.where(np.isfinite(background), background, fused)
     return fused.astype(np.float32)
+
+
+def fill_from_left(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """KITTI devkit-style hole filling: each invalid pixel takes the nearest valid value to its left
+    in the same row (rows starting invalid take the first valid value, the nearest to their right;
+    a row with no valid pixel is 0). disparity, valid: (H, W) -> (H, W) float32 px."""
+    filled = disparity.astype(np.float32).copy()
+    height, width = filled.shape
+    columns = np.where(valid, np.arange(width)[None, :], -1)
+    last_valid = np.maximum.accumulate(columns, axis=1)
+    rows = np.arange(height)[:, None]
+    has_left = last_valid >= 0
+    filled = np.where(has_left, filled[rows, np.maximum(last_valid, 0)], filled)
+    first_valid = np.argmax(valid, axis=1)
+    any_valid = valid.any(axis=1)
+    leading = ~has_left & any_valid[:, None]
+    filled[leading] = np.broadcast_to(filled[np.arange(height), first_valid][:, None], filled.shape)[leading]
+    filled[~any_valid] = 0.0
+    return filled
+
+
+def matcher_fill(hints: np.ndarray, *, margin_px: float = OCCLUSION_MARGIN_PX) -> np.ndarray:
+    """The guide's matcher with no network (issue 48's yardstick for what the network adds): its
+    confident pixels, the background in its occlusion-like holes (occlusion_fill), every other
+    hole from the nearest known pixel to its left in the row, those with none to their left from
+    the nearest to their right (fill_from_left; a row without any hint is 0).
+    hints: (H, W) float px, NaN where the matcher is silent -> (H, W) float32 px, every pixel set."""
+    background = occlusion_fill(hints, margin_px=margin_px)
+    known = np.isfinite(hints) | np.isfinite(background)
+    return fill_from_left(np.where(np.isfinite(hints), hints, np.where(known, background, 0.0)), known)

@@ -17,25 +17,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from stereonet_ros.core.matcher import grey, make_sgbm
-
-
-def fill_from_left(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """KITTI devkit-style hole filling: each invalid pixel takes the nearest valid value to its left
-    in the same row (rows starting invalid take the first valid value)."""
-    filled = disparity.astype(np.float32).copy()
-    height, width = filled.shape
-    columns = np.where(valid, np.arange(width)[None, :], -1)
-    last_valid = np.maximum.accumulate(columns, axis=1)
-    rows = np.arange(height)[:, None]
-    has_left = last_valid >= 0
-    filled = np.where(has_left, filled[rows, np.maximum(last_valid, 0)], filled)
-    first_valid = np.argmax(valid, axis=1)
-    any_valid = valid.any(axis=1)
-    leading = ~has_left & any_valid[:, None]
-    filled[leading] = np.broadcast_to(filled[np.arange(height), first_valid][:, None], filled.shape)[leading]
-    filled[~any_valid] = 0.0
-    return filled
+# fill_from_left lives with the matcher (the guide's no-network row fills its holes alike)
+from stereonet_ros.core.matcher import fill_from_left, grey, make_sgbm
 
 
 def _search_range(max_disparity: float) -> int:

@@ -5,14 +5,19 @@ Per-level figures: the coarse cost-volume disparity and each refinement level, b
 upsampled to full size, from the reference network in fp32, so every run shows whether each
 refinement level earns its keep (each should be better than the one before).
 
---guide sgbm adds the row stereonet+sgbm: what the node serves with `guide: sgbm`
-(pipeline/frame.py: the matcher's confident pixels, core/matcher.py, guide the frame; a hint-aware
-checkpoint also refines with them). --guide-ways adds a row per way of docs/guide.md, from the
-same hints: fusion (a: the network alone, the hints where they are), fill-min (a, in the
-matcher's holes the smaller of the network's value and the hints filled from the left), volume
-and volume+fusion (b: the guided cost volume, Poggi et al. 2019, k = 10, c = 1 coarse px), and
-for a hint-aware checkpoint aware (c: its refinements take the hints, nothing replaced) and
-aware+fusion.
+By default (--guide sgbm, the node's default) the first row, stereonet+sgbm, is what the node
+serves (core/guide.py: the matcher's confident pixels guide the frame; a hint-aware checkpoint also
+refines with them) and the row stereonet beside it is the network alone; --guide none measures the
+network alone only. --guide-ways adds a row per way of docs/guide.md, from the same hints: fusion
+(a: the network alone, the hints where they are), fill-min (a, in the matcher's holes the smaller
+of the network's value and the hints filled from the left), occlusion-fill (the served rule),
+no-network (the guide's matcher alone: its pixels, the occlusion fill, the other holes filled from
+the left, core/matcher.py: matcher_fill), volume and volume+fusion (b: the guided cost volume,
+Poggi et al. 2019, k = 10, c = 1 coarse px), and for a hint-aware checkpoint aware (c: its
+refinements take the hints, nothing replaced) and aware+fusion; and the served output's error
+budget by where each pixel came from (hinted: the matcher answered; network: the matcher silent,
+the network decides; occlusion: the occlusion fill decides): each class's share of the
+ground-truth pixels, its EPE and bad-2, and its share of the served bad-2 pixels.
 
 --baseline sgbm and/or stereo_image_proc (training/baselines.py) run in the same process on the
 same pairs. Their invalid pixels are filled from the nearest valid pixel to the left (KITTI devkit
@@ -40,17 +45,23 @@ import torch
 
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.guide import Guide
-from stereonet_ros.core.matcher import fuse_with_hints
+from stereonet_ros.core.matcher import fill_from_left, fuse_with_hints, matcher_fill, occlusion_fill
 from stereonet_ros.core.model import pad_to_multiple, upsample_disparity
 from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
 from stereonet_ros.data import readers
 from stereonet_ros.data.readers import StereoSample
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 from stereonet_ros.training import calibration
-from stereonet_ros.training.baselines import BASELINES, fill_from_left
+from stereonet_ros.training.baselines import BASELINES
 from stereonet_ros.training.metrics import Accumulator
 
-GUIDED = "stereonet+sgbm"  # --guide sgbm's row
+GUIDED = "stereonet+sgbm"  # --guide sgbm's row: what the node serves
+# The node's default guide (pipeline/parameters.py: SPECS["guide"], which this layer may not
+# import; a test holds the two equal): with no flag the evaluator measures what the node serves.
+NODE_GUIDE = "sgbm"
+# The served output's pixel classes (Evaluation.budget): the matcher answered, the network alone
+# decided, the occlusion fill decided.
+BUDGET_CLASSES = ("hinted", "network", "occlusion")
 VOLUME_GUIDE = (10.0, 1.0)  # (k, c) of the guided cost volume: Guided Stereo Matching's demo values
 TEST_SEED = 20_000_000  # synthetic test split; training uses seed + index from 0, validation 10,000,000
 
@@ -107,11 +118,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-disparity", type=int, default=192, help="model search range D")
     parser.add_argument("--baseline", action="append", choices=tuple(BASELINES) + ("none",), default=[],
                         help="a classical matcher to run beside the network (repeat for several)")
-    parser.add_argument("--guide", choices=("none", "sgbm"), default="none",
-                        help="sgbm: also the network fused with the teacher's confident SGBM pixels "
-                             "(row stereonet+sgbm)")
+    parser.add_argument("--guide", choices=("none", "sgbm"), default=NODE_GUIDE,
+                        help="sgbm (the node's default): first the served output, the network guided by the "
+                             "matcher's confident pixels (row stereonet+sgbm), then the network alone; none: the "
+                             "network alone only")
     parser.add_argument("--guide-ways", action="store_true",
-                        help="with --guide sgbm: also a row per way of combining the two (docs/guide.md)")
+                        help="with --guide sgbm: also a row per way of combining the two, the matcher with no "
+                             "network among them, and the served output's error budget by pixel class "
+                             "(docs/guide.md)")
     parser.add_argument("--input-scale", type=float, default=1.0,
                         help="run the network at this fraction of the resolution, as the node's input_scale does")
     parser.add_argument("--no-levels", action="store_true", help="skip the per-level figures (one forward pass less)")
@@ -132,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def guide_ways(predictor: StereoPredictor) -> tuple[str, ...]:
     """The ways --guide-ways measures for this checkpoint (its hint-aware rows only when it is)."""
-    ways = ("fusion", "fill-min", "occlusion-fill", "volume", "volume+fusion")
+    ways = ("fusion", "fill-min", "occlusion-fill", "no-network", "volume", "volume+fusion")
     return ways + (("aware", "aware+fusion") if predictor.hint_aware else ())
 
 
@@ -172,8 +186,11 @@ class Evaluation:
         self.guide = Guide(predictor) if guide == "sgbm" else None
         self._way_outputs: dict[str, tuple[str, np.ndarray]] = {}  # a way's network output, by its scene's name
         ways = guide_ways(predictor) if guide_rows and self.guide is not None else ()
-        self.methods = {"stereonet": None, **({GUIDED: None} if self.guide is not None else {}),
+        # the served output first, the network alone beside it (the ways start from its output)
+        self.methods = {**({GUIDED: None} if self.guide is not None else {}), "stereonet": None,
                         **{f"sgbm:{way}": None for way in ways}, **{name: BASELINES[name]() for name in baselines}}
+        # the served output's error by pixel class (with the ways: their hints are the served ones)
+        self.budget = {name: Accumulator() for name in BUDGET_CLASSES} if ways else None
         self.totals = {name: Accumulator() for name in self.methods}
         self.valid_only = {name: Accumulator() for name in baselines}
         self.level_totals: list[Accumulator] = []
@@ -186,14 +203,16 @@ class Evaluation:
         search = sample.max_disparity or float(np.nanmax(sample.disparity)) * 1.1
         bound = self.predictor.config.max_disparity
         network = None  # the network's disparity of this scene, which the ways' rows start from
+        served = None  # the served output of this scene (GUIDED), which the budget splits
         for name, method in self.methods.items():
             start = time.perf_counter()
             if name == GUIDED:  # ms: the frame as the node serves it, the matcher beside the network
                 (output,) = self.guide.predict_batch([sample.left], [sample.right], input_scale=self.input_scale)
                 prediction, valid, hints = output.disparity, None, None
+                served = prediction
             elif name.startswith("sgbm:"):  # the ways: ms of the way's own work, the hints' excluded
-                if hints is None:
-                    hints = self.guide.hints(sample.left, sample.right)[0]
+                if hints is None:  # the served frame's hints (the same matcher, the same range)
+                    hints = self.guide.hints(sample.left, sample.right, input_scale=self.input_scale)[0]
                     start = time.perf_counter()
                 prediction, valid = self._way(name.partition(":")[2], sample, network, hints), None
             elif method is None:
@@ -219,10 +238,38 @@ class Evaluation:
                 self.valid_only[name].merge(own)
                 self.density[name].append(float(valid.mean()))
                 row[name].update(density=self.density[name][-1], epe_valid_only=own.metrics()["epe"])
+        if self.budget is not None:
+            row["budget"] = self._add_budget(sample, served, hints, bound)
         if self.levels:
             row["levels"] = self._add_levels(sample, bound)
         self.scenes.append(row)
         return row
+
+    def _add_budget(self, sample: StereoSample, served: np.ndarray, hints: np.ndarray, bound: float) -> dict:
+        """The scene's served output split by pixel class (BUDGET_CLASSES), each class's metrics;
+        the classes partition the image, so their pixels and bad pixels sum to the served row's."""
+        hinted = np.isfinite(hints)
+        occluded = np.isfinite(occlusion_fill(hints)) & ~hinted
+        masks = {"hinted": hinted, "network": ~hinted & ~occluded, "occlusion": occluded}
+        metrics = {}
+        for name, mask in masks.items():
+            scene = Accumulator()
+            scene.add(np.where(mask, served, np.nan), sample.disparity, max_disparity=bound)
+            self.budget[name].merge(scene)
+            metrics[name] = scene.metrics()
+        return metrics
+
+    def budget_table(self) -> dict | None:
+        """Per class of the served output: share of its ground-truth pixels (%), EPE (px), bad-2
+        (% of the class) and share of the served bad-2 pixels (%), with the pixel counts."""
+        if self.budget is None:
+            return None
+        pixels = sum(total.pixels for total in self.budget.values())
+        bad = sum(total.bad[2] for total in self.budget.values())
+        return {name: {**total.metrics(), "bad2_pixels": total.bad[2],
+                       "share_pct": 100.0 * total.pixels / pixels if pixels else float("nan"),
+                       "bad2_share_pct": 100.0 * total.bad[2] / bad if bad else float("nan")}
+                for name, total in self.budget.items()}
 
     def _way(self, way: str, sample: StereoSample, network: np.ndarray, hints: np.ndarray) -> np.ndarray:
         """One way's disparity of the scene (see the module docstring)."""
@@ -230,6 +277,8 @@ class Evaluation:
             return fuse_with_hints(network, hints, occlusions=False)
         if way == "occlusion-fill":
             return fuse_with_hints(network, hints)
+        if way == "no-network":
+            return matcher_fill(hints)
         if way == "fill-min":
             known = np.isfinite(hints)
             filled = fill_from_left(np.where(known, hints, 0).astype(np.float32), known)
@@ -263,6 +312,8 @@ class Evaluation:
                                  epe_valid_only=self.valid_only[name].metrics()["epe"])
         if self.level_totals:
             overall["levels"] = [total.metrics() for total in self.level_totals]
+        if self.budget is not None:
+            overall["budget"] = self.budget_table()
         if self.kept:
             everything = self.totals["stereonet"].pixels
             overall["confidence_thresholds"] = [{"threshold": threshold, **kept.metrics(),
@@ -296,6 +347,8 @@ def evaluate(args) -> dict:
               f"pixels; over them EPE {row['epe']:.2f} bad-2 {row['bad2']:.1f}% bad-1 {row['bad1']:.1f}%")
     if "confidence_report" in overall:
         _print_confidence_report(overall["confidence_report"], calibrated=predictor.calibration is not None)
+    if "budget" in overall:
+        _print_budget(overall["budget"])
     print(f"weights: {predictor.metadata.get('path')} ({predictor.config.variant_name}, "
           f"{predictor.metadata.get('iterations', '?')} iterations); {predictor.describe()}; model time per frame "
           f"median {overall['stereonet']['ms_median']:.0f} ms")
@@ -313,6 +366,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0
+
+
+def _print_budget(budget: dict) -> None:
+    names = {"hinted": "hinted (the matcher answered)", "network": "network (the matcher silent)",
+             "occlusion": "occlusion fill"}
+    print(f"error budget of the served output ({GUIDED}), by where each pixel came from:")
+    print(f"  {'class':32} {'share of pixels':>15} {'EPE':>6} {'bad-2':>7} {'share of the served bad-2':>26}")
+    for name, m in budget.items():
+        print(f"  {names[name]:32} {m['share_pct']:14.1f}% {m['epe']:6.2f} {m['bad2']:6.1f}% "
+              f"{m['bad2_share_pct']:25.1f}%")
 
 
 def _print_confidence_report(report: dict, *, calibrated: bool) -> None:

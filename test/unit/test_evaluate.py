@@ -1,10 +1,16 @@
 import json
 import re
 
+import cv2
 import numpy as np
 import pytest
 from ros_helpers import write_constant_checkpoint
 
+from stereonet_ros.core.matcher import confident_disparity, guide_matcher, matcher_fill
+from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.data.readers import StereoSample
+from stereonet_ros.data.synthetic import SceneConfig, generate_pair
+from stereonet_ros.pipeline.parameters import SPECS
 from stereonet_ros.training import evaluate
 from stereonet_ros.training.baselines import SGBMBaseline, StereoImageProcBaseline, fill_from_left
 from stereonet_ros.training.metrics import Accumulator
@@ -97,3 +103,89 @@ def test_shared_scenes_are_found_beside_the_working_directory(tmp_path, monkeypa
     assert evaluate.main(["--data", "shared", "--data-root", str(tmp_path / "missing"), "--weights",
                           str(write_constant_checkpoint(tmp_path / "c.pt", levels=3))]) == 2
     assert re.search("shared benchmark folder not found at .*missing", capsys.readouterr().err)
+
+
+def _occluding_box_pair():
+    """A textured background at 6 px with a box at 16 px in front of it (rows 16-47, x 80-119): the
+    left view's 10 px left of the box see background the right view does not (x 70-79).
+    Returns (left, right RGB uint8 (64, 192, 3), disparity (64, 192) px, occluded (64, 192) bool)."""
+    rng = np.random.default_rng(5)
+    height, width, back_d, box_d = 64, 192, 6, 16
+
+    def texture(w):
+        return cv2.GaussianBlur((rng.random((height, w)) * 255).astype(np.float32), (3, 3), 0)
+    back, front = texture(width + back_d), texture(width)
+    left, right = back[:, :width].copy(), back[:, back_d:back_d + width].copy()  # x_right = x_left - 6
+    rows, box = slice(16, 48), slice(80, 120)
+    left[rows, box] = front[rows, box]
+    right[rows, 80 - box_d:120 - box_d] = front[rows, box]
+    truth = np.full((height, width), float(back_d), np.float32)
+    truth[rows, box] = box_d
+    occluded = np.zeros((height, width), bool)
+    occluded[rows, 80 - (box_d - back_d):80] = True
+
+    def rgb(grey):
+        return np.repeat(grey.clip(0, 255).astype(np.uint8)[..., None], 3, axis=2)
+    return rgb(left), rgb(right), truth, occluded
+
+
+@pytest.fixture(scope="module")
+def constant_predictor(tmp_path_factory):
+    path = write_constant_checkpoint(tmp_path_factory.mktemp("w") / "c.pt", levels=3)  # 28 px everywhere
+    return StereoPredictor.from_checkpoint(path, device="cpu", precision="fp32")
+
+
+def test_the_evaluators_default_is_what_the_node_serves_first_and_the_network_beside_it(constant_predictor):
+    args = evaluate.build_parser().parse_args([])
+    assert args.guide == evaluate.NODE_GUIDE == SPECS["guide"].default
+    evaluation = evaluate.Evaluation(constant_predictor, ["sgbm"], levels=False, guide=args.guide)
+    assert list(evaluation.methods)[:2] == [evaluate.GUIDED, "stereonet"]
+    assert list(evaluate.Evaluation(constant_predictor, [], levels=False, guide="none").methods) == ["stereonet"]
+
+
+def test_the_no_network_row_is_the_matcher_filled_from_the_left():
+    """Exact where the matcher answered, the background in the occlusion beside the box, every
+    pixel answered; hand-made: holes from the left, a row's leading holes from the right."""
+    left, right, truth, occluded = _occluding_box_pair()
+    hints = confident_disparity(left, right, guide_matcher(63))
+    filled = matcher_fill(hints)
+    hinted = np.isfinite(hints)
+    assert hinted.mean() > 0.8 and np.isfinite(filled).all()
+    np.testing.assert_array_equal(filled[hinted], hints[hinted])
+    holes = occluded & ~hinted
+    assert holes.sum() > 200  # most of the 320 occluded pixels: SGBM's left-right check refuses them
+    np.testing.assert_allclose(filled[holes], 6.0, atol=1.0)  # the background, not the box's 16 px
+    nan = np.nan
+    hand_made = np.array([[nan, 3, nan, nan, 9, nan],  # an occlusion-like hole: the background
+                          [nan, 9, nan, nan, 3, nan],  # a fall: from the left too
+                          [nan] * 6], np.float32)  # nothing to fill from
+    np.testing.assert_array_equal(matcher_fill(hand_made), [[3, 3, 3, 3, 9, 9], [9, 9, 9, 9, 3, 3], [0] * 6])
+
+
+def test_the_no_network_row_and_the_error_budget_in_the_evaluation(constant_predictor):
+    """The no-network row scores the matcher alone (the constant network is 10-22 px off); the
+    budget's classes (hinted, network, occlusion) partition the served output: their pixels and
+    bad-2 pixels sum to the served row's, their shares to 100 %, and each class is what it says."""
+    left, right, truth, occluded = _occluding_box_pair()
+    evaluation = evaluate.Evaluation(constant_predictor, [], levels=False, guide="sgbm", guide_rows=True)
+    scene = SceneConfig(height=64, width=192, max_disparity=24)
+    generated = generate_pair(3, scene)
+    samples = [StereoSample(name="box", left=left, right=right, disparity=truth, nonoccluded=~occluded),
+               StereoSample(name="generated", left=generated.left, right=generated.right,
+                            disparity=generated.disparity_left, nonoccluded=~generated.occlusion_left)]
+    rows = [evaluation.add(sample) for sample in samples]
+    alone = Accumulator()
+    alone.add(matcher_fill(confident_disparity(left, right, guide_matcher(63))), truth, max_disparity=63)
+    assert rows[0]["sgbm:no-network"]["epe"] == pytest.approx(alone.metrics()["epe"]) and alone.metrics()["epe"] < 0.5
+    assert rows[0]["stereonet"]["epe"] > 10
+    budget = evaluation.overall()["budget"]
+    served = evaluation.totals[evaluate.GUIDED]
+    assert set(budget) == set(evaluate.BUDGET_CLASSES)
+    assert sum(m["pixels"] for m in budget.values()) == served.pixels
+    assert sum(m["bad2_pixels"] for m in budget.values()) == served.bad[2] > 0
+    assert sum(m["share_pct"] for m in budget.values()) == pytest.approx(100.0)
+    assert sum(m["bad2_share_pct"] for m in budget.values()) == pytest.approx(100.0)
+    assert sum(m["epe"] * m["pixels"] for m in budget.values()) == pytest.approx(served.abs_error, rel=1e-5)
+    assert budget["hinted"]["share_pct"] > 50 and budget["hinted"]["epe"] < 1.0  # the matcher's own pixels
+    assert budget["network"]["epe"] > 10  # the constant network's 28 px decides there
+    assert budget["occlusion"]["pixels"] > 0 and budget["occlusion"]["epe"] < 2.0  # the background, 6 px
