@@ -45,6 +45,13 @@ def occlusion_fill(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_P
     return torch.where(occluded, left_value, torch.nan)
 
 
+def network_decided(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_PX) -> torch.Tensor:
+    """Where the served output is the network's own: neither hinted nor occlusion-filled.
+    hints: (..., H, W) float px, NaN where the matcher is silent -> bool of the same shape. What
+    the trainer weights up and its model selection scores (issue 48)."""
+    return ~torch.isfinite(hints) & ~torch.isfinite(occlusion_fill(hints, margin_px=margin_px))
+
+
 def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor, *,
          margin_px: float = OCCLUSION_MARGIN_PX) -> tuple[torch.Tensor, torch.Tensor]:
     """The served output of a guided batch. disparity, confidence: (B, H, W) float32, the

@@ -54,6 +54,15 @@ def matcher_settings(max_disparity: int, *, input_scale: float = 1.0, matcher_sc
     return guide_matcher(math.ceil(max_disparity / min(input_scale, 1.0) * matcher_scale))
 
 
+def served_hints(left: np.ndarray, right: np.ndarray, *, max_disparity: int, input_scale: float = 1.0,
+                 color_order: str = "rgb") -> np.ndarray:
+    """The hints the node serves a frame with (the trainer makes its own with this too, so a
+    network learns on the holes it will be served): the guide's matcher at the frame's full
+    resolution over what a network searching ``max_disparity`` px at ``input_scale`` covers.
+    left, right: (H, W) or (H, W, 3) images -> (H, W) float32 px, NaN where the matcher is silent."""
+    return guide_hints(left, right, matcher_settings(max_disparity, input_scale=input_scale), color_order=color_order)
+
+
 @dataclasses.dataclass
 class StageSeconds:
     """One guided batch's time, by stage (s). matcher: the matcher's own time, summed over the
@@ -93,16 +102,17 @@ class Guide:
         """One frame's hints ((H, W) float32 px of the full image, NaN where the matcher is silent)
         and the seconds they took; raises what the matcher raises."""
         start = time.perf_counter()
-        settings = matcher_settings(self.predictor.config.max_disparity, input_scale=input_scale,
-                                    matcher_scale=self.matcher_scale)
+        max_disparity = self.predictor.config.max_disparity
         if self.matcher_scale < 1.0:
             height, width = left.shape[:2]
             small_left, small_right = scaled_views([left, right], self.matcher_scale)
+            settings = matcher_settings(max_disparity, input_scale=input_scale, matcher_scale=self.matcher_scale)
             found = guide_hints(small_left, small_right, settings, color_order=color_order)
             ratio = np.float32(width / found.shape[1])
             found = cv2.resize(found, (width, height), interpolation=cv2.INTER_NEAREST) * ratio
         else:
-            found = guide_hints(left, right, settings, color_order=color_order)
+            found = served_hints(left, right, max_disparity=max_disparity, input_scale=input_scale,
+                                 color_order=color_order)
         return found, time.perf_counter() - start
 
     def _collect(self, jobs: Sequence[Future], shapes: Sequence[tuple[int, int]]) -> list[np.ndarray]:

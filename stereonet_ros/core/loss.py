@@ -39,7 +39,8 @@ def valid_ground_truth(target, max_disparity: float):
 
 def hierarchical_loss(disparities: Sequence[torch.Tensor], target: torch.Tensor, *, max_disparity: float,
                       valid: torch.Tensor | None = None, scale: float = PAPER_LOSS_SCALE,
-                      weights: Sequence[float] | None = None) -> torch.Tensor:
+                      weights: Sequence[float] | None = None,
+                      pixel_weights: torch.Tensor | None = None) -> torch.Tensor:
     """Sum over levels of the mean robust loss against ground truth (paper eq. 4).
 
     scale: the robust function's c in pixels (paper: 2). Below about c the loss is nearly quadratic,
@@ -50,7 +51,9 @@ def hierarchical_loss(disparities: Sequence[torch.Tensor], target: torch.Tensor,
     target: (B, 1, H, W) ground-truth disparity in pixels at full resolution; non-finite values,
     values <= 0 and values > max_disparity count as "no ground truth" and are ignored, as is any
     pixel where ``valid`` (B, 1, H, W bool) is False. Each prediction is bilinearly upsampled
-    (and rescaled) to H x W first. Returns a scalar; zero (with a gradient) if nothing is valid.
+    (and rescaled) to H x W first. ``pixel_weights`` (B, 1, H, W, >= 0) makes each level's mean a
+    weighted one (issue 48: the pixels the guide leaves to the network count more). Returns a
+    scalar; zero (with a gradient) if nothing is valid.
     """
     if target.dim() != 4 or target.shape[1] != 1:
         raise ValueError(f"target must be (B, 1, H, W), got {tuple(target.shape)}")
@@ -59,11 +62,12 @@ def hierarchical_loss(disparities: Sequence[torch.Tensor], target: torch.Tensor,
     if valid is not None:
         mask &= valid.bool()
     safe_target = torch.where(mask, target, torch.zeros_like(target))
-    count = mask.sum().clamp(min=1)
+    share = mask.float() if pixel_weights is None else mask * pixel_weights.float()
+    count = share.sum().clamp(min=1)
     total = target.new_zeros(())
     for weight, prediction in zip(weights, disparities):
         full = upsample_disparity(prediction.float(), tuple(target.shape[-2:]))
-        total = total + weight * (robust_loss(full - safe_target, scale=scale) * mask).sum() / count
+        total = total + weight * (robust_loss(full - safe_target, scale=scale) * share).sum() / count
     return total
 
 

@@ -22,6 +22,7 @@ import re
 import torch
 from torch.utils.data import Dataset
 
+from stereonet_ros.core.fusion import network_decided
 from stereonet_ros.core.loss import valid_ground_truth
 from stereonet_ros.core.model import StereoNet, pad_to_multiple, upsample_disparity
 
@@ -126,10 +127,13 @@ def resolve_split(groups: tuple[ValidationGroup, ...], root: pathlib.Path, *, te
 
 @torch.no_grad()
 def validate_groups(model: StereoNet, groups: list[tuple[str, Dataset]], *, device: torch.device,
-                    autocast, max_disparity: float) -> dict[str, list[float]]:
+                    autocast, max_disparity: float, served: bool = False) -> dict[str, list[float]]:
     """Per group, per-level EPE (px, coarse first, each level upsampled to full size) averaged over
     the group's pairs (pixels whose target, ground truth or the teacher's label, is in (0, D]).
-    ``autocast``: a callable giving the context to run the network in. The model's mode is restored."""
+    ``autocast``: a callable giving the context to run the network in. The model's mode is restored.
+    ``served`` (--hints served): each pair gets the hints the node serves it with (core/guide.py:
+    served_hints; a hint-aware network takes them), and only the pixels the fusion leaves to the
+    network count: the served output's error where the network decides (issue 48)."""
     was_training = model.training
     model.eval()
     factor = model.config.downsample_factor
@@ -140,11 +144,13 @@ def validate_groups(model: StereoNet, groups: list[tuple[str, Dataset]], *, devi
             sample = dataset[index]
             left, right = (pad_to_multiple(sample[key][None], factor).to(device) for key in ("left", "right"))
             target = pad_to_multiple(sample["disparity"][None], factor, value=float("nan")).to(device)
-            hints = sample.get("hints") if model.config.hints else None
+            hints = _served_hints(sample, max_disparity) if served else sample.get("hints")
             hints = None if hints is None else pad_to_multiple(hints[None], factor, value=float("nan")).to(device)
             with autocast():
-                levels = model(left, right, hints)["disparities"]
+                levels = model(left, right, hints if model.config.hints else None)["disparities"]
             mask = valid_ground_truth(target, max_disparity)
+            if served:
+                mask &= network_decided(hints)
             if not bool(mask.any()):
                 continue
             errors.append([(upsample_disparity(level.float(), tuple(target.shape[-2:])) - target).abs()[mask]
@@ -153,6 +159,12 @@ def validate_groups(model: StereoNet, groups: list[tuple[str, Dataset]], *, devi
                           else [float("nan")] * (model.config.refinement_levels + 1))
     model.train(was_training)
     return figures
+
+
+def _served_hints(sample: dict, max_disparity: float) -> torch.Tensor:
+    """(1, H, W) px: the node's hints for a validation pair (NaN where none)."""
+    from stereonet_ros.training.train.hints import ServedHints  # the trainer's own, so both agree
+    return ServedHints(max_disparity=int(max_disparity)).hints(sample["left"], sample["right"])
 
 
 def score(figures: dict[str, list[float]]) -> list[float]:

@@ -41,7 +41,7 @@ def make_dataset(args: TrainSettings, config: StereoNetConfig, held_out: HeldOut
     unlabelled = None
     if args.unlabelled_root:
         unlabelled = open_dataset("unlabelled", args.unlabelled_root, cache=True)
-        if held_out is not None or args.hints != "none":
+        if held_out is not None or args.hints == "sgbm":
             unlabelled = BenchmarkDataset(hinted(args, [f for f in unlabelled.files
                                                         if held_out is None or held_out.keeps(f.name)]), cache=True)
     if bool(args.teacher_fraction) != bool(args.teacher_data):
@@ -50,7 +50,7 @@ def make_dataset(args: TrainSettings, config: StereoNetConfig, held_out: HeldOut
     if args.teacher_weight and teacher is None:
         raise TrainingError("--teacher-weight needs --teacher-data")
     if (not args.synthetic_fraction and args.scale_range == "1-1" and unlabelled is None and teacher is None
-            and args.hints == "none"):
+            and args.hints != "sgbm"):
         return real
     crop = tuple(int(v) for v in args.crop.split("x")) if args.crop else (0, 0)
     synthetic = None
@@ -66,7 +66,7 @@ def make_dataset(args: TrainSettings, config: StereoNetConfig, held_out: HeldOut
                        # The photometric term compares the two views: one photometric change for both.
                        teacher_same_change=bool(args.photometric_weight),
                        # the loader cuts the crops (random_crop then keeps them whole)
-                       crop=bool(args.crop), hints=args.hints != "none", hint_free_fraction=args.hint_free_fraction)
+                       crop=bool(args.crop), hints=args.hints == "sgbm", hint_free_fraction=args.hint_free_fraction)
 
 
 def _synthetic_dataset(args: TrainSettings, config: StereoNetConfig) -> SyntheticStereo:
@@ -148,7 +148,7 @@ def hint_cache(args: TrainSettings) -> TeacherCache:
 
 def hinted(args: TrainSettings, files: list) -> list:
     """``files`` with the guide's hints when --hints asks for them (data/teacher.py: with_hints)."""
-    return with_hints(files, hint_cache(args)) if args.hints != "none" else files
+    return with_hints(files, hint_cache(args)) if args.hints == "sgbm" else files  # served: made per view
 
 
 def with_validation_hints(args: TrainSettings, groups: list[tuple[str, Dataset]]) -> list[tuple[str, Dataset]]:

@@ -90,11 +90,19 @@ def _model_and_schedule_arguments(parser) -> None:
 
 
 def _hint_arguments(parser) -> None:
-    parser.add_argument("--hints", choices=("none", "sgbm"), default="none",
+    parser.add_argument("--hints", choices=("none", "sgbm", "served"), default="none",
                         help="sgbm: train a hint-aware network (the guide's third way, docs/guide.md): every real "
                              "pair also gets the matcher's confident pixels as hints (a teacher pair a random half "
-                             "of them, its loss on the other half); an unguided --finetune file is widened by "
-                             "zero weights first, so step 0 gives its output")
+                             "of them, its loss on the other half); served: every labelled view (generated scenes "
+                             "too) gets the hints the node would serve it with, made from the view itself, the "
+                             "pixels the fusion leaves to the network weighted by --served-weight, and best.pt "
+                             "chosen where the network decides (issue 48); an unguided --finetune file is widened "
+                             "by zero weights first, so step 0 gives its output")
+    parser.add_argument("--served-weight", type=float, default=4.0, metavar="W",
+                        help="with --hints served: loss weight of the pixels the guide's fusion leaves to the "
+                             "network (the others 1)")
+    parser.add_argument("--served-scale-fraction", type=float, default=0.25,
+                        help="with --hints served: share of views whose hints are made as at input_scale 0.5")
     parser.add_argument("--hint-free-fraction", type=float, default=HINT_FREE_FRACTION,
                         help="with --hints: share of samples trained without hints, so the network still stands "
                              "alone where the matcher is silent")

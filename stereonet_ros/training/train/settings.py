@@ -41,6 +41,8 @@ class TrainSettings:
     reinit_refinement: bool
     finetune: pathlib.Path | None
     hints: str
+    served_weight: float
+    served_scale_fraction: float
     hint_free_fraction: float
     hint_lr_scale: float
     freeze_matching: bool

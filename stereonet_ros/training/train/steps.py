@@ -8,12 +8,16 @@ line or starts a process group.
 from __future__ import annotations
 
 import contextlib
+from typing import TYPE_CHECKING
 
 import torch
 
 from stereonet_ros.core.model import pad_to_multiple, pad_to_size
 from stereonet_ros.core.predictor import resolve_precision
 from stereonet_ros.data.datasets import crop_sample, swap_and_flip
+
+if TYPE_CHECKING:
+    from stereonet_ros.training.train.hints import ServedHints
 
 AUTOCAST_DTYPES = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
@@ -35,7 +39,8 @@ def random_crop(batch: dict, crop: str, generator: torch.Generator) -> dict:
 
 
 def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: int,
-                   generator: torch.Generator, hints: bool = False) -> tuple[torch.Tensor, ...]:
+                   generator: torch.Generator, hints: bool = False,
+                   served: ServedHints | None = None) -> tuple[torch.Tensor, ...]:
     """One step's network inputs from a loader's list of samples (each left, right (3, H, W),
     disparity (1, H, W) px, optional disparity_right and labelled).
 
@@ -45,7 +50,9 @@ def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: 
     (images by edge replication, ground truth with NaN, which the loss ignores). Returns left,
     right (B', 3, H', W'), target (B', 1, H', W'), labelled (B',) bool and teacher (B',) bool
     (the view's labels are the teacher's); with ``hints``, also hints (B', 1, H', W') px, NaN
-    where none (a swapped view and a sample without ``hints`` have none).
+    where none (a swapped view and a sample without ``hints`` have none). With ``served``
+    (--hints served, training/train/hints.py), each view's hints are made from the view itself as
+    the node makes them, and loss weights (B', 1, H', W') follow the hints.
     """
     views = []
     for sample in samples:
@@ -60,6 +67,12 @@ def training_views(samples: list[dict], *, crop: str, both_views: bool, factor: 
                            for key, fill in (("left", None), ("right", None), ("disparity", float("nan"))))
     labelled, teacher = (torch.tensor([bool(view[key]) for view in views]) for key in ("labelled", "teacher"))
     padded = (*pad_batch(left, right, target, factor), labelled, teacher)
+    if served is not None:
+        made = [served.for_view(view, generator) for view in views]
+        hint_maps, weights = (torch.stack([pad_to_size(pair[index], size, value=fill) for pair in made])
+                              for index, fill in ((0, float("nan")), (1, 1.0)))
+        return (*padded, pad_to_multiple(hint_maps, factor, value=float("nan")),
+                pad_to_multiple(weights, factor, value=1.0))
     if not hints:
         return padded
     hint_maps = torch.stack([pad_to_size(view["hints"] if "hints" in view else torch.full_like(view["disparity"],

@@ -29,6 +29,7 @@ from stereonet_ros.core.loss import (
 from stereonet_ros.core.model import StereoNet, StereoNetConfig, make_hint_aware, upsample_disparity
 from stereonet_ros.data.datasets import MixedStereo, SyntheticStereo
 from stereonet_ros.training.train.data import make_dataset, make_held_out, make_validation, with_validation_hints
+from stereonet_ros.training.train.hints import ServedHints
 from stereonet_ros.training.train.log import TrainingLog
 from stereonet_ros.training.train.runtime import (
     ResumableDistributedSampler,
@@ -97,7 +98,11 @@ class Trainer:
     def __init__(self, args: TrainSettings, runtime: Runtime) -> None:
         self.args, self.runtime = args, runtime
         self.config = StereoNetConfig(k=args.k, refinement_levels=args.levels, max_disparity=args.max_disparity,
-                                      channels=args.channels, hints=int(args.hints == "sgbm"))
+                                      channels=args.channels, hints=int(args.hints != "none"))
+        # --hints served: each view's hints made as the node makes them (training/train/hints.py)
+        self.served = (ServedHints(max_disparity=args.max_disparity, hint_free_fraction=args.hint_free_fraction,
+                                   weight=args.served_weight, scale_fraction=args.served_scale_fraction)
+                       if args.hints == "served" else None)
         torch.manual_seed(args.seed)  # identical initial weights on every rank
         self.model = StereoNet(self.config).to(runtime.device)
         if not args.resume:  # a resumed run's weights come from its state file
@@ -128,7 +133,7 @@ class Trainer:
         held_out = make_held_out(args)
         self.dataset = make_dataset(args, self.config, held_out)
         self.validation = make_validation(args, self.dataset, held_out)
-        if self.config.hints:
+        if args.hints == "sgbm":  # served: validate_groups makes the node's hints itself
             self.validation = with_validation_hints(args, self.validation)
         args.out.mkdir(parents=True, exist_ok=True)
         self.log = TrainingLog(args.out, enabled=runtime.is_main, resumed_at=self.step if args.resume else None)
@@ -233,11 +238,13 @@ class Trainer:
         args, device = self.args, self.runtime.device
         views = training_views(samples, crop=args.crop, both_views=not args.no_both_views,
                                factor=self.config.downsample_factor, generator=self.crop_generator,
-                               hints=bool(self.config.hints))
-        left, right, target, labelled, teacher, *hints = (t.to(device, non_blocking=True) for t in views)
+                               hints=bool(self.config.hints), served=self.served)
+        left, right, target, labelled, teacher, *extra = (t.to(device, non_blocking=True) for t in views)
         if self.channels_last:
             left, right = (t.contiguous(memory_format=torch.channels_last) for t in (left, right))
-        return left, right, target, labelled, teacher, (hints[0] if hints else None)
+        hints = extra[0] if extra else None
+        pixel_weights = extra[1] if len(extra) > 1 else None
+        return left, right, target, labelled, teacher, hints, pixel_weights
 
     def train_step(self, samples: list[dict]) -> float:
         """One optimisation step on a loader's list of samples (both views where a sample has both);
@@ -247,12 +254,12 @@ class Trainer:
         if args.freeze_matching:  # their batch statistics stay the file's too
             self.model.features.eval()
             self.model.cost_filter.eval()
-        left, right, target, labelled, teacher, hints = self._network_inputs(samples)
+        left, right, target, labelled, teacher, hints, pixel_weights = self._network_inputs(samples)
         with autocast_context(device, self.dtype):
             output = self.network(left, right) if hints is None else self.network(left, right, hints)
         disparities = output["disparities"]
         loss = hierarchical_loss(disparities, target, max_disparity=self.config.max_disparity,
-                                 scale=args.loss_scale, weights=self.level_weights)
+                                 scale=args.loss_scale, weights=self.level_weights, pixel_weights=pixel_weights)
         if not bool(labelled.all()):  # unlabelled pairs have no ground truth: photometric reconstruction
             loss = loss + args.self_supervised_weight * self_supervised_loss(
                 disparities, left, right, samples=~labelled)
@@ -288,7 +295,7 @@ class Trainer:
         if step % args.validate_every == 0 or step == args.steps or out_of_time:
             groups = validate_groups(self.output_model, self.validation, device=self.runtime.device,
                                      autocast=lambda: autocast_context(self.runtime.device, self.dtype),
-                                     max_disparity=self.config.max_disparity)
+                                     max_disparity=self.config.max_disparity, served=self.served is not None)
             level_epes = score(groups)
             self._keep_if_best(level_epes, groups)
         lr = self.scheduler.get_last_lr()[0]
