@@ -25,6 +25,7 @@
     publish_points: false   # 'points2' (PointCloud2, organised x, y, z, rgb; NaN invalid) (run time)
     confidence_threshold: 0.0  # confidence below this = invalid in disparity/depth/points; 0 = off (run time)
     image_transport: raw    # raw (Image on left|right/image_rect) | compressed (CompressedImage on .../compressed)
+    input_bit_depth: 0      # 16-bit inputs' sensor bits (mono16 from a 12-bit camera: 12); 0 = auto (10/12/14/16 from the values seen)
     rectify: false          # true: inputs are raw (left|right/image_raw + calibrated camera_info), rectified here
     publish_rectified: false  # with rectify: the rectified views on left|right/image_rect (run time)
     guide: sgbm             # sgbm: SGBM's confident pixels kept, the network fills the rest | none: the network alone (run time)

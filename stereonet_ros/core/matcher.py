@@ -125,9 +125,10 @@ def guide_hints(left: np.ndarray, right: np.ndarray, settings: MatcherSettings, 
     """The guide's hints for one frame: confident_disparity of the pair (uint8 or uint16 images,
     grey or in ``color_order``), (H, W) float32 px, NaN where the matcher is silent. A pair the
     matcher cannot take (narrower than 17 px) has no hints: all NaN."""
-    if left.dtype != np.uint8:  # SGBM takes 8-bit images: uint16 as its top byte's range, floats 0..1
+    if left.dtype != np.uint8:  # SGBM takes 8-bit images: uint16 at full scale (pipeline/bit_depth.py), floats 0..1
         scale = 255.0 / 65535.0 if left.dtype == np.uint16 else 255.0
-        left, right = ((image.astype(np.float32) * scale).clip(0, 255).astype(np.uint8) for image in (left, right))
+        # rounded, not truncated: an 8-bit level v at 16 bits (about v * 257) lands on v, not on v - 1
+        left, right = ((view.astype(np.float32) * scale + 0.5).clip(0, 255).astype(np.uint8) for view in (left, right))
     try:
         raw = sgbm_raw(grey(left, color_order), grey(right, color_order), settings)
     except ValueError:

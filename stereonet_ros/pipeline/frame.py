@@ -16,6 +16,7 @@ from stereonet_ros.core.geometry import CameraInfoError, StereoGeometry
 from stereonet_ros.core.guide import Guide, StageSeconds
 from stereonet_ros.core.matcher import GUIDES
 from stereonet_ros.core.predictor import Prediction, StereoPredictor
+from stereonet_ros.pipeline.bit_depth import InputBitDepth
 from stereonet_ros.pipeline.messages import (
     DisparityFields,
     ImageConversionError,
@@ -73,10 +74,13 @@ class FrameOutputs:
 class StereoPipeline:
     """One frame's work for a predictor. ``guide`` ("none" or "sgbm", core/matcher.py: GUIDES)
     may be changed between frames: with "sgbm" the classical matcher's confident pixels guide the
-    result (see infer)."""
+    result (see infer). ``input_bit_depth``: the 16-bit inputs' sensor bits, 0 = auto
+    (pipeline/bit_depth.py); prepare brings them to 16-bit full scale."""
 
-    def __init__(self, predictor: StereoPredictor, *, guide: str = "none", matcher_scale: float = 1.0) -> None:
+    def __init__(self, predictor: StereoPredictor, *, guide: str = "none", matcher_scale: float = 1.0,
+                 input_bit_depth: int = 0) -> None:
         self.predictor = predictor
+        self.bit_depth = InputBitDepth(input_bit_depth)
         metrics = predictor.metadata.get("metrics")
         measured = metrics.get("subpixel_precision_px") if isinstance(metrics, dict) else None
         self.delta_d = float(measured) if measured else DEFAULT_DELTA_D
@@ -101,7 +105,8 @@ class StereoPipeline:
         raises FrameSkipped naming the problem, the side and the stamp. With ``rectifier``, the
         images are raw: they are undistorted and rectified with their CameraInfo first, and the
         geometry is the rectified one. Without, ``check`` (while undecided) looks at the pair to
-        tell whether it really is rectified."""
+        tell whether it really is rectified. 16-bit images come out at 16-bit full scale
+        (``input_bit_depth``), so the network and the matcher see what an 8-bit camera gives."""
         stamp = frame.stamp_ns
         decoded = []
         for side, msg in (("left", frame.left_image), ("right", frame.right_image)):
@@ -120,6 +125,7 @@ class StereoPipeline:
         if min(left.shape[:2]) < self.predictor.minimum_size:
             raise FrameSkipped("too_small", f"frame at stamp {stamp} ns skipped: {left.shape[1]}x{left.shape[0]} is "
                                f"smaller than {self.predictor.minimum_size} pixels")
+        left, right = self.bit_depth.normalise(left, right)  # after the checks: a skipped frame sets no scale
         infos = (frame.left_info, frame.right_info)
         if rectifier is not None:
             try:

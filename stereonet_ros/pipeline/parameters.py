@@ -102,6 +102,10 @@ PARAMETERS = (
     ParameterSpec("image_transport", "raw", "input transport, as image_transport names it: raw (sensor_msgs/Image "
                   "on left/image_rect, right/image_rect) or compressed (CompressedImage, jpeg or png, on "
                   "left/image_rect/compressed, right/image_rect/compressed)", choices=("raw", "compressed")),
+    ParameterSpec("input_bit_depth", 0, "the sensor's bits in 16-bit inputs (mono16, 16UC1, 16-bit png): they are "
+                  "stretched to 16-bit full scale, so a 10- or 12-bit camera gives the depth of its 8-bit version; "
+                  "0 = auto: the smallest of 10, 12, 14, 16 bits holding the largest value seen so far (never "
+                  "falls; docs/inputs.md); 8-bit inputs are not touched", integer_range=(0, 16)),
     ParameterSpec("qos_depth", 5, "input and output QoS history depth", integer_range=(1, 100), node_only=True),
     ParameterSpec("rectify", False, "the inputs are raw (left/image_raw, right/image_raw with their calibrated "
                   "camera_info): undistort and rectify them before the network (maps built once per calibration); "

@@ -171,7 +171,8 @@ class StereoNetNode(Node):
         self.threads = _InferenceThreads(self.params, logger=self.get_logger())
         self.predictor, self.weights_source, self.adapt_output_refused = _startup_predictor(
             self.params, node_name=self.get_fully_qualified_name(), logger=self.get_logger())
-        self.pipeline = StereoPipeline(self.predictor, guide=self.params["guide"])
+        self.pipeline = StereoPipeline(self.predictor, guide=self.params["guide"],
+                                       input_bit_depth=self.params["input_bit_depth"])
         # One switch (the model's or adaptation's) builds and swaps at a time: each switch thread
         # holds this while it runs; whether one is in flight is read from the threads themselves.
         self._switching = threading.Lock()
@@ -342,7 +343,8 @@ class StereoNetNode(Node):
 
     def _serve(self, predictor: StereoPredictor, *, source: str) -> None:
         """Swap a built predictor in: the inference thread takes it up with its next frame."""
-        self.predictor, self.pipeline = predictor, StereoPipeline(predictor, guide=self.params["guide"])
+        self.predictor, self.pipeline = predictor, StereoPipeline(predictor, guide=self.params["guide"],
+                                                                  input_bit_depth=self.params["input_bit_depth"])
         self.speed = SpeedNote.of(predictor)
         self.weights_source = source
 

@@ -214,7 +214,7 @@ def _spread(count: int, limit: int) -> list[int]:
 
 def _bag_pairs(path: pathlib.Path, params: dict, predictor, *, limit: int,
                topics: dict[str, str | None]) -> tuple[list, str | None]:
-    summary, pipeline, pairs = Summary(), StereoPipeline(predictor), []
+    summary, pipeline, pairs = Summary(), StereoPipeline(predictor, input_bit_depth=params["input_bit_depth"]), []
     rectifier = Rectifier() if params["rectify"] else None  # raw recordings are rectified as the replay does
     try:
         with bag_reader(path) as reader:
