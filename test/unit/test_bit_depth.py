@@ -55,6 +55,8 @@ def test_declared_bits_saturate_above_their_range_and_one_scale_serves_both_view
     assert right.tolist() == [[14403, 1600, 0, 16]]
     left, right = InputBitDepth().normalise(grey16([4000]), grey16([900]))  # auto: the pair's largest value
     assert right.tolist() == [[14403]]
+    (colour,) = InputBitDepth(12).normalise(np.array([[[4095, 2048, 0]]], np.uint16))  # a 16-bit png's colour
+    assert colour.tolist() == [[[65535, 32776, 0]]]
 
 
 def test_8_bit_and_float_images_are_not_touched():
