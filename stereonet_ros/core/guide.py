@@ -131,12 +131,23 @@ class Guide:
             self.stages.matcher += seconds
         return found
 
-    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str = "rgb",
-                      input_scale: float = 1.0) -> list[Prediction]:
-        """The guided predictions of frames of one size (StereoPredictor.predict_batch's inputs)."""
-        self.stages = StageSeconds()
-        jobs = [_matcher_pool().submit(self.hints, left, right, color_order, input_scale=input_scale)
+    def match(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str = "rgb",
+              input_scale: float = 1.0) -> list[Future]:
+        """Start the matcher on frames (one job each, on the matcher's thread) and return at once:
+        predict_batch(matched=...) takes them up. A pipelined caller starts frame N+1's while the
+        network runs frame N."""
+        return [_matcher_pool().submit(self.hints, left, right, color_order, input_scale=input_scale)
                 for left, right in zip(lefts, rights)]
+
+    def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str = "rgb",
+                      input_scale: float = 1.0, matched: Sequence[Future] | None = None) -> list[Prediction]:
+        """The guided predictions of frames of one size (StereoPredictor.predict_batch's inputs);
+        ``matched``: these frames' matcher jobs, started earlier by match (else started here)."""
+        self.stages = StageSeconds()
+        jobs = list(matched) if matched is not None else self.match(lefts, rights, color_order=color_order,
+                                                                     input_scale=input_scale)
+        if len(jobs) != len(lefts):
+            raise ValueError(f"{len(jobs)} matcher jobs for {len(lefts)} frames")
         shapes = [left.shape[:2] for left in lefts]
         try:
             start = time.perf_counter()

@@ -144,19 +144,33 @@ class StereoPipeline:
         return PreparedFrame(frame=frame, left=left, right=right, color_order=order, geometry=geometry,
                              calibration_error=problem, rectified_infos=infos if rectifier is not None else None)
 
-    def infer(self, prepared: Sequence[PreparedFrame], *, input_scale: float = 1.0) -> tuple[list[Prediction], float]:
+    def match(self, prepared: Sequence[PreparedFrame], *, input_scale: float = 1.0) -> list | None:
+        """Start the guide's matcher on frames and return at once (None without the guide): infer
+        (matched=...) takes the jobs up. A pipelined caller starts frame N+1's while the network
+        runs frame N, so the slower stage, not their sum, sets the rate."""
+        if self.guide == "none":
+            return None
+        return self._guided.match([p.left for p in prepared], [p.right for p in prepared],
+                                  color_order=prepared[0].color_order, input_scale=input_scale)
+
+    def infer(self, prepared: Sequence[PreparedFrame], *, input_scale: float = 1.0,
+              matched: list | None = None) -> tuple[list[Prediction], float]:
         """Predictions for frames of one size and colour order in one pass, and the seconds taken;
         input_scale < 1 runs the network at that fraction of the resolution (see predict_batch).
         With the guide, the classical matcher's pixels guide them (core/guide.py: Guide), and
-        matcher_seconds is the matcher's time, overlapped or not."""
+        matcher_seconds is the matcher's time, overlapped or not; ``matched``: these frames'
+        matcher jobs from match (ignored when the guide was turned off since)."""
         start = time.perf_counter()
         lefts, rights = [p.left for p in prepared], [p.right for p in prepared]
         order = prepared[0].color_order
         if self.guide == "none":
+            for job in matched or ():
+                job.cancel()
             self.matcher_seconds, self.stages = 0.0, None
             predictions = self.predictor.predict_batch(lefts, rights, color_order=order, input_scale=input_scale)
         else:
-            predictions = self._guided.predict_batch(lefts, rights, color_order=order, input_scale=input_scale)
+            predictions = self._guided.predict_batch(lefts, rights, color_order=order, input_scale=input_scale,
+                                                     matched=matched)
             self.matcher_seconds, self.stages = self._guided.matcher_seconds, self._guided.stages
         return predictions, time.perf_counter() - start
 

@@ -14,8 +14,11 @@ not the others succeed (a step that fails records why):
    under DistributedDataParallel with the trainer's process group (NCCL for the gradients on CUDA,
    gloo for its CPU tensors), the backend it used and steps/s;
 5. the guide: the frame's work with `guide: sgbm` against `guide: none` (the shipped default,
-   fp16 on CUDA, in this process, alternating on the same pair), at 1280x720 and 960x540, and the
-   matcher's own time: which `guide` a GPU user should pick (docs/speed.md).
+   fp16 on CUDA, in this process, alternating on the same pair), at 1280x720 and 960x540, at
+   input_scale 1 and 0.5, with the guided frame's stages apart (the matcher on its thread, the
+   network, the wait for the matcher, the fusion on the device) and the rate a pipeline that
+   matches the next frame while the network runs this one holds: which stage caps a GPU's rate
+   (docs/speed.md).
 
 On a GPU the whole check takes about 8 minutes. Where no CUDA device is found it says so and runs a
 short form of the same steps on the CPU (tiny sizes, a few frames and steps), so the suite keeps it
@@ -50,8 +53,8 @@ FORMS = {
               "params": ["k:=4", "refinement_levels:=1", "compile:=false", "device:=cpu"]}),
     "finetune": ({"minutes": 3.0, "batch": 8, "size": "544x960", "steps": 1_000_000},
                  {"minutes": 1.0, "batch": 2, "size": "64x128", "steps": 2}),
-    "guide": ({"sizes": "1280x720,960x540", "precision": "fp16", "repeats": 10},
-              {"sizes": "320x192", "precision": "fp32", "repeats": 1}),
+    "guide": ({"sizes": "1280x720,960x540", "precision": "fp16", "repeats": 10, "input_scales": "1,0.5"},
+              {"sizes": "320x192", "precision": "fp32", "repeats": 1, "input_scales": "1,0.5"}),
     "ddp": ({"steps": 20, "batch": 4, "size": "256x512", "model": []},
             {"steps": 2, "batch": 1, "size": "32x64",
              "model": ["--refinement-levels", "1", "--channels", "8", "--max-disparity", "31",
@@ -141,7 +144,8 @@ def distributed_training(form: dict, device: str, folder: pathlib.Path) -> dict:
 
 
 def guide_cost(form: dict, device: str) -> dict:
-    """Median ms of the frame without and with the guide, and of its matcher, per size."""
+    """Median ms of the frame without and with the guide, and of the guided frame's stages, per
+    size and input_scale (tools/bench/common.py: guide_frame_ms)."""
     from stereonet_ros.core.checkpoint import shipped_weights_path
     from stereonet_ros.core.predictor import StereoPredictor
     from stereonet_ros.tools.bench.common import guide_frame_ms, scaled_sample
@@ -151,9 +155,10 @@ def guide_cost(form: dict, device: str) -> dict:
     for size in form["sizes"].split(","):
         width, height = (int(v) for v in size.split("x"))
         left, right, _ = scaled_sample(width, height)
-        timing = guide_frame_ms(predictor, left, right, repeats=form["repeats"])
-        rows.append({"size": size, **{f"{name}_ms": value for name, value in timing.items()},
-                     "ratio": timing["sgbm"] / timing["none"]})
+        for scale in (float(value) for value in form["input_scales"].split(",")):
+            timing = guide_frame_ms(predictor, left, right, repeats=form["repeats"], input_scale=scale)
+            rows.append({"size": size, "input_scale": scale, **{f"{name}_ms": value for name, value in timing.items()},
+                         "ratio": timing["sgbm"] / timing["none"], "pipelined_fps": 1e3 / timing["pipelined"]})
     return {"rows": rows}
 
 

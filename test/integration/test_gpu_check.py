@@ -28,8 +28,12 @@ def test_gpu_check_runs_its_short_form_on_the_cpu(tmp_path):
     steps = report["steps"]
     assert set(steps) == {"bench", "node", "finetune", "ddp", "guide"} and all(step["ok"] for step in steps.values()), \
         steps
-    guide = steps["guide"]["rows"][0]
-    assert guide["size"] == "320x192" and guide["sgbm_ms"] > 0 and guide["matcher_ms"] > 0 and guide["ratio"] > 0
+    rows = steps["guide"]["rows"]
+    assert [(row["size"], row["input_scale"]) for row in rows] == [("320x192", 1.0), ("320x192", 0.5)]
+    for guide in rows:  # each stage apart, and the pipelined rate
+        assert guide["sgbm_ms"] > 0 and guide["matcher_ms"] > 0 and guide["ratio"] > 0
+        assert guide["network_ms"] > 0 and guide["fusion_ms"] > 0 and guide["wait_ms"] >= 0
+        assert guide["pipelined_fps"] > 0
     variants = {row["variant"] for row in steps["bench"]["rows"] if row.get("option") == "fp32"}
     assert variants == {"k3_single", "k3_multi", "k4_single", "k4_multi"}, steps["bench"]["rows"]
     assert all(row["median_ms"] > 0 for row in steps["bench"]["rows"]), steps["bench"]["rows"]

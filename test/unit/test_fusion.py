@@ -142,3 +142,26 @@ def test_a_failed_network_leaves_no_matcher_work_queued(predictor, monkeypatch):
         guide.Guide(predictor).predict_batch([scene.left] * 3, [scene.right] * 3)
     guide._matcher_pool().submit(lambda: None).result(timeout=10)  # whatever was queued has run by now
     assert len(calls) == 1
+
+
+def test_a_frames_matcher_started_early_is_the_one_its_inference_uses(predictor, monkeypatch):
+    """The pipelined way (issue 49 item 4): match() starts frame N+1's matcher at once, infer
+    (matched=...) takes its result without matching again, and gives what infer alone gives."""
+    scene = generate_pair(9, SceneConfig(height=64, width=192, max_disparity=20))
+    pipeline = StereoPipeline(predictor, guide="sgbm")
+    prepared = [_prepared(scene.left, scene.right)]
+    (alone,), _ = pipeline.infer(prepared)
+    calls, matcher = [], guide.guide_hints
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return matcher(*args, **kwargs)
+    monkeypatch.setattr(guide, "guide_hints", counted)
+    matched = pipeline.match(prepared)
+    matched[0].result(timeout=30)  # done before the network starts: the frame waits for nothing
+    (early,), _ = pipeline.infer(prepared, matched=matched)
+    assert len(calls) == 1 and pipeline.stages.wait < 0.05
+    np.testing.assert_array_equal(early.disparity, alone.disparity)
+    np.testing.assert_array_equal(early.confidence, alone.confidence)
+    pipeline.guide = "none"  # turned off in between: the job is dropped, the network serves alone
+    assert pipeline.match(prepared) is None

@@ -139,8 +139,13 @@ def test_the_bench_times_the_frame_with_and_without_the_guide(predictor, scene, 
     # a small crop: the network (tens of ms here, hundreds on a loaded machine) is quicker than the delay
     left, right = scene.left[:32, :64], scene.right[:32, :64]
     timing = guide_frame_ms(predictor, left, right, repeats=2)
-    assert set(timing) == {"none", "sgbm", "matcher"}
+    assert set(timing) == {"none", "sgbm", "matcher", "network", "wait", "fusion", "pipelined"}
     assert len(calls) == 3  # the warm-up and two guided frames; the unguided ones run no matcher
     assert timing["matcher"] >= delay_s * 1e3
     assert timing["sgbm"] >= delay_s * 1e3  # the frame waits for its matcher
     assert timing["none"] > 0
+    # the stages add up to the guided frame (issue 49: within 10 %), and the wait holds the delay
+    parts = timing["network"] + timing["wait"] + timing["fusion"]
+    assert abs(parts - timing["sgbm"]) <= 0.1 * timing["sgbm"], timing
+    assert timing["wait"] >= delay_s * 1e3 - timing["network"] - 50
+    assert timing["pipelined"] == pytest.approx(timing["matcher"], rel=0.05)  # the slower stage sets the rate

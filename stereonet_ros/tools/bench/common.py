@@ -24,16 +24,23 @@ def scaled_sample(width: int, height: int) -> tuple[np.ndarray, np.ndarray, dict
                          "cx_right": sample.cx_right * scale, "cy": sample.cy * scale, "baseline": sample.baseline}
 
 
+STAGES = ("matcher", "network", "wait", "fusion")  # core/guide.py: StageSeconds
+
+
 def guide_frame_ms(predictor: StereoPredictor, left: np.ndarray, right: np.ndarray, *, input_scale: float = 1.0,
-                   repeats: int = 5) -> dict[str, float]:
+                   repeats: int = 5, matcher_scale: float = 1.0) -> dict[str, float]:
     """The frame's work (StereoPipeline.infer) without and with the guide, in this process on the
-    same pair, alternating so that both see the same machine: medians in ms of the frame
-    (``none``, ``sgbm``) and of the matcher alone (``matcher``), after one warm-up call each."""
+    same pair, alternating so that both see the same machine, after one warm-up call each: medians
+    in ms of the frame (``none``, ``sgbm``) and of the guided frame's stages (core/guide.py:
+    StageSeconds: ``matcher`` on its own thread, ``network``, ``wait`` for the matcher after it,
+    ``fusion``; network + wait + fusion is the guided frame but for the hand-over), and
+    ``pipelined``: the frame time a pipeline that matches frame N+1 while the network runs frame
+    N would hold, max(matcher, network + fusion)."""
     from stereonet_ros.pipeline.frame import PreparedFrame, StereoPipeline
-    pipeline = StereoPipeline(predictor)
+    pipeline = StereoPipeline(predictor, matcher_scale=matcher_scale)
     prepared = [PreparedFrame(frame=None, left=left, right=right, color_order="rgb", geometry=None,
                               calibration_error=None)]
-    times: dict[str, list[float]] = {"none": [], "sgbm": [], "matcher": []}
+    times: dict[str, list[float]] = {name: [] for name in ("none", "sgbm", *STAGES, "pipelined")}
     for index in range(repeats + 1):
         for guide in ("none", "sgbm"):
             pipeline.guide = guide
@@ -41,7 +48,10 @@ def guide_frame_ms(predictor: StereoPredictor, left: np.ndarray, right: np.ndarr
             if index:
                 times[guide].append(seconds)
                 if guide == "sgbm":
-                    times["matcher"].append(pipeline.matcher_seconds)
+                    stages = pipeline.stages
+                    for name in STAGES:
+                        times[name].append(getattr(stages, name))
+                    times["pipelined"].append(max(stages.matcher, stages.network + stages.fusion))
     return {name: statistics.median(values) * 1e3 for name, values in times.items()}
 
 

@@ -95,12 +95,15 @@ def run(args: argparse.Namespace) -> int:
     for row in rows:
         print(f"{row['size']:>9} | {row['model_ms']:13.0f} | {row['fps']:8.2f} | {row['latency_ms']:19.0f} | "
               f"{row['p90_ms']:7.0f} | {row['received']:>6}/{row['sent']:<6}")
-    print(f"the frame's work in this process, medians (guide sgbm against none, same pair, alternating):\n"
-          f"{'size':>9} | {'input_scale':>11} | {'none ms':>8} | {'sgbm ms':>8} | {'matcher ms':>10} | {'ratio':>6}")
+    print(f"the frame's work in this process, medians (guide sgbm against none, same pair, alternating; the "
+          f"guided frame's stages, core/guide.py StageSeconds):\n"
+          f"{'size':>9} | {'input_scale':>11} | {'none ms':>8} | {'sgbm ms':>8} | {'ratio':>6} | {'matcher':>7} | "
+          f"{'network':>7} | {'wait':>6} | {'fusion':>6} | {'pipelined ms (fps)':>18}")
     for row in rows:
-        for scale, timing in row["guide"].items():
-            print(f"{row['size']:>9} | {scale:11g} | {timing['none']:8.0f} | {timing['sgbm']:8.0f} | "
-                  f"{timing['matcher']:10.0f} | {timing['sgbm'] / timing['none']:5.2f}x")
+        for scale, t in row["guide"].items():
+            print(f"{row['size']:>9} | {scale:11g} | {t['none']:8.0f} | {t['sgbm']:8.0f} | "
+                  f"{t['sgbm'] / t['none']:5.2f}x | {t['matcher']:7.1f} | {t['network']:7.1f} | {t['wait']:6.1f} | "
+                  f"{t['fusion']:6.1f} | {t['pipelined']:8.0f} ({1e3 / t['pipelined']:6.1f})")
     return 0
 
 
