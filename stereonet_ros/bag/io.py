@@ -17,18 +17,11 @@ from rosbags.rosbag2 import Reader as Rosbag2Reader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from stereonet_ros.pipeline.messages import (
-    POINT_FIELDS,
-    POINTFIELD_FLOAT32,
-    DisparityFields,
-    ImageFields,
-    PointCloudFields,
-    rectified_camera_info_fields,
-    stamp_to_ns,
-)
+from stereonet_ros.pipeline import message_factory
+from stereonet_ros.pipeline.messages import stamp_to_ns
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
-INFO_TYPE = "sensor_msgs/msg/CameraInfo"
+INFO_TYPE = message_factory.INFO_TYPE
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 # The node's relative input names; a bag holds them under some namespace, e.g. /stereo/left/image_rect.
 DEFAULT_SUFFIXES = {"left_image": "left/image_rect", "right_image": "right/image_rect",
@@ -257,54 +250,13 @@ def topic_counts(connections) -> dict[str, dict[str, int]]:
     return {kind: dict(sorted(counter.items())) for kind, counter in counts.items()}
 
 
-class MessageFactory:
-    """Builds rosbags messages (Jazzy definitions) from the shared field values."""
+class MessageFactory(message_factory.MessageFactory):
+    """The shared message factory (pipeline/message_factory.py) over rosbags' classes (Jazzy
+    definitions), with their CDR serialisation."""
 
     def __init__(self, typestore=None) -> None:
         self.typestore = typestore or jazzy_typestore()
-        self.types = self.typestore.types
-
-    def header(self, stamp_ns: int, frame_id: str):
-        sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
-        stamp = self.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
-        return self.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
-
-    def image(self, header, fields: ImageFields):
-        return self.types["sensor_msgs/msg/Image"](header=header, height=fields.height, width=fields.width,
-                                                    encoding=fields.encoding, is_bigendian=fields.is_bigendian,
-                                                    step=fields.step, data=np.frombuffer(fields.data, dtype=np.uint8))
-
-    def compressed_image(self, header, encoded: bytes, fmt: str):
-        return self.types["sensor_msgs/msg/CompressedImage"](header=header, format=fmt,
-                                                              data=np.frombuffer(encoded, dtype=np.uint8))
-
-    def point_cloud(self, header, fields: PointCloudFields):
-        point_field = self.types["sensor_msgs/msg/PointField"]
-        return self.types["sensor_msgs/msg/PointCloud2"](
-            header=header, height=fields.height, width=fields.width,
-            fields=[point_field(name=name, offset=offset, datatype=POINTFIELD_FLOAT32, count=1)
-                    for name, offset in POINT_FIELDS],
-            is_bigendian=fields.is_bigendian, point_step=fields.point_step, row_step=fields.row_step,
-            data=np.frombuffer(fields.data, dtype=np.uint8), is_dense=fields.is_dense)
-
-    def disparity(self, header, fields: DisparityFields):
-        x, y, width, height = fields.valid_window
-        roi = self.types["sensor_msgs/msg/RegionOfInterest"](x_offset=x, y_offset=y, width=width, height=height,
-                                                              do_rectify=False)
-        return self.types["stereo_msgs/msg/DisparityImage"](
-            header=header, image=self.image(header, fields.image), f=float(fields.f), t=float(fields.t),
-            valid_window=roi, min_disparity=float(fields.min_disparity), max_disparity=float(fields.max_disparity),
-            delta_d=float(fields.delta_d))
-
-    def camera_info(self, header, **geometry):
-        """A rectified CameraInfo; ``geometry`` as for rectified_camera_info_fields."""
-        roi = self.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, width=0, height=0,
-                                                              do_rectify=False)
-        return self.types[INFO_TYPE](header=header, binning_x=0, binning_y=0, roi=roi,
-                                     **rectified_camera_info_fields(**geometry))
-
-    def with_header(self, msg, header):
-        return dataclasses.replace(msg, header=header)
+        super().__init__(self.typestore.types, byte_array=lambda data: np.frombuffer(data, dtype=np.uint8))
 
     def serialize(self, msg) -> memoryview:
         return self.typestore.serialize_cdr(msg, msg.__msgtype__)

@@ -37,7 +37,6 @@ import sys
 import time
 from collections.abc import Iterator
 
-import numpy as np
 import tqdm
 
 from stereonet_ros.bag.io import (
@@ -475,11 +474,8 @@ def _write_outputs(writer, outputs, factory: MessageFactory, pipeline: StereoPip
     if params["publish_depth"] and result.depth is not None:
         depth = depth_image_fields(result.depth, params["depth_encoding"])
         writer.write(outputs["depth/image"], stamp, factory.serialize(factory.image(header, depth)))
-        info = frame.left_info
-        if prepared.rectified_infos is not None:  # rectified here: the depth is in P's frame, undistorted
-            rectified = prepared.rectified_infos[0]
-            info = dataclasses.replace(info, d=np.zeros(0), k=np.asarray(rectified.k), r=np.asarray(rectified.r))
-        writer.write(outputs["depth/camera_info"], stamp, factory.serialize(factory.with_header(info, header)))
+        writer.write(outputs["depth/camera_info"], stamp,
+                     factory.serialize(factory.depth_camera_info(header, prepared)))
     for side in ("left", "right"):
         if f"{side}/image_rect" in outputs:
             view = prepared.left if side == "left" else prepared.right

@@ -451,11 +451,11 @@ def test_a_model_switch_that_fails_to_build_keeps_the_old_model(rig_factory, tmp
     """The checkpoint passes the quick checks but building fails (here: made to fail): the old model
     stays, the parameters go back, and the failure is counted."""
     rig = rig_factory()
-    import stereonet_ros.ros.node as node_module
+    import stereonet_ros.ros.node_switch as node_switch
 
     def broken(params):
         raise RuntimeError("out of memory while building")
-    monkeypatch.setattr(node_module, "predictor_from_params", broken)
+    monkeypatch.setattr(node_switch, "predictor_from_params", broken)
     k4 = write_constant_checkpoint(tmp_path / "constant_k4_single.pt", k=4, levels=1)
     result = rig.node.set_parameters_atomically([Parameter("k", value=4), Parameter("weights", value=str(k4))])
     assert result.successful, result.reason

@@ -27,7 +27,7 @@ from ros_helpers import (
 from std_msgs.msg import String
 
 from stereonet_ros.data.sample import load_sample_pair
-from stereonet_ros.ros.node import _status_line
+from stereonet_ros.ros.node_status import status_line
 
 WIDTH, HEIGHT = 320, 240  # the bundled 640 x 480 pair, halved: a real textured scene, quick to match
 
@@ -106,7 +106,7 @@ def test_guide_set_to_sgbm_at_run_time_guides_the_next_frame_and_an_unknown_guid
         assert wait_until(lambda: reports.latest()[0].get("frames") == 1)
         status, _ = reports.latest()
         assert (status["guide"], status["hint_aware"], status["matcher_ms_median"]) == ("none", False, 0.0)
-        assert "guide" not in _status_line(status)
+        assert "guide" not in status_line(status)
         served = rig.node.predictor
 
         client = AsyncParameterClient(rig.peer, "/stereonet_node")
@@ -116,7 +116,7 @@ def test_guide_set_to_sgbm_at_run_time_guides_the_next_frame_and_an_unknown_guid
         send_chair(rig, 10_100_000_000, chair)
         assert rig.out.wait_for(2)
         unguided, guided = disparity_of(rig, 0), disparity_of(rig, 1)
-        assert rig.node.predictor is served and rig.node._switch_thread is None  # no model switch
+        assert rig.node.predictor is served and rig.node.switch.thread is None  # no model switch
         changed = np.abs(guided - unguided) > 1.0
         assert changed.mean() > 0.3, changed.mean()  # SGBM is confident on much of the textured scene
         assert np.median(guided[changed]) < CONSTANT_DISPARITY - 10  # its disparities, not the network's
@@ -124,7 +124,7 @@ def test_guide_set_to_sgbm_at_run_time_guides_the_next_frame_and_an_unknown_guid
         status, diagnostics = reports.latest()
         assert (status["guide"], status["hint_aware"]) == ("sgbm", False)
         assert status["matcher_ms_median"] > 0, status
-        assert f"guide sgbm (matcher {status['matcher_ms_median']:.0f} ms)" in _status_line(status)  # the log line
+        assert f"guide sgbm (matcher {status['matcher_ms_median']:.0f} ms)" in status_line(status)  # the log line
         assert (diagnostics["guide"], diagnostics["hint aware"]) == ("sgbm", "false")
         assert float(diagnostics["matcher median ms"]) > 0, diagnostics
 

@@ -24,7 +24,7 @@ from ros_helpers import (
     write_constant_checkpoint,
 )
 
-import stereonet_ros.ros.node as node_module
+import stereonet_ros.ros.node_switch as node_switch
 from stereonet_ros.ros.node import StereoNetNode
 
 K4_DISPARITY = 24.0  # K = 4's constant network (ros_helpers.write_constant_checkpoint) answers 24 px
@@ -113,13 +113,13 @@ def test_a_variant_and_its_weights_in_one_param_load_request_switch_together(rig
 def gate_the_build(monkeypatch):
     """predictor_from_params made to wait for the returned event: a model switch stays in flight."""
     gate, building = threading.Event(), threading.Event()
-    real = node_module.predictor_from_params
+    real = node_switch.predictor_from_params
 
     def slow(params):
         building.set()
         assert gate.wait(timeout=60), "the test never opened the gate"
         return real(params)
-    monkeypatch.setattr(node_module, "predictor_from_params", slow)
+    monkeypatch.setattr(node_switch, "predictor_from_params", slow)
     return gate, building
 
 
@@ -132,13 +132,13 @@ def test_the_switch_lock_is_held_by_the_switching_thread_and_free_after(rig, tmp
     result = rig.node.set_parameters_atomically([Parameter("k", value=4), Parameter("weights", value=str(k4))])
     assert result.successful, result.reason
     assert building.wait(timeout=30)
-    assert not rig.node._switching.acquire(blocking=False), "the switch runs without the lock"
+    assert not rig.node.switch.lock.acquire(blocking=False), "the switch runs without the lock"
     busy = rig.node.set_parameters([Parameter("max_disparity", value=CONSTANT_D + 1)])[0]
     assert not busy.successful and "still in progress" in busy.reason
     gate.set()
-    assert wait_until(lambda: rig.node.predictor.config.k == 4 and not rig.node._model_switch_busy(), timeout=30)
-    assert rig.node._switching.acquire(blocking=False), "the lock was left held"
-    rig.node._switching.release()
+    assert wait_until(lambda: rig.node.predictor.config.k == 4 and not rig.node.switch.busy(), timeout=30)
+    assert rig.node.switch.lock.acquire(blocking=False), "the lock was left held"
+    rig.node.switch.lock.release()
     assert rig.node.status()["errors"] == {}
 
 
