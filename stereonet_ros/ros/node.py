@@ -222,7 +222,7 @@ class StereoNetNode(Node):
         if self._own.active():  # values the node sets itself (a revert, adapt off)
             return SetParametersResult(successful=True)
         try:
-            changed = validated_changes(parameters)
+            changed = validated_changes(parameters, self.params)
         except ValueError as error:
             return SetParametersResult(successful=False, reason=str(error))
         candidate = {**self.params, **changed}

@@ -67,21 +67,25 @@ def decimals_as_floats(parameters: list[Parameter]) -> list[Parameter]:
             and p.type_ == Parameter.Type.INTEGER else p for p in parameters]
 
 
-def validated_changes(parameters) -> dict[str, Any]:
-    """Name -> checked value for the node's parameters among ``parameters``; ValueError names the
-    first one refused (a value out of its choices, or one fixed for the node's life)."""
+def validated_changes(parameters, current: dict[str, Any]) -> dict[str, Any]:
+    """Name -> checked value for the node's parameters among ``parameters`` (``current``: the
+    node's values now); ValueError names the first one refused (a value out of its choices, or a
+    new value for one fixed for the node's life). A fixed parameter sent with its value as it is
+    passes and is left out: `ros2 param load` sends a whole file, fixed parameters included."""
     changed = {}
     for parameter in parameters:
         spec = SPECS.get(parameter.name)
         if spec is None:
             continue
+        value = spec.validate(parameter.value)
         if not spec.runtime_changeable:
+            if value == current[parameter.name]:
+                continue
             # Device, sync, QoS and transport are fixed for the node's life (they shape its topics
             # and threads): restart the node to change them.
-            raise ValueError(
-                f"'{parameter.name}' cannot be changed at run time; restart the node with the new value "
-                f"(runtime-changeable: {', '.join(s.name for s in PARAMETERS if s.runtime_changeable)})")
-        changed[parameter.name] = spec.validate(parameter.value)
+            raise ValueError(f"'{parameter.name}' is fixed while the node runs ({current[parameter.name]!r}, "
+                             f"asked {value!r}): restart the node with the new value")
+        changed[parameter.name] = value
     return changed
 
 
@@ -110,8 +114,20 @@ class GroupingParameterService(ParameterService):
         together = _set_atomically(node, model) if len(model) > 1 else None
         for parameter in parameters:
             grouped = together is not None and parameter.name in MODEL_PARAMETERS
-            response.results.append(together if grouped else _set_atomically(node, [parameter]))
+            if grouped:
+                response.results.append(together)
+            elif _unchanged_read_only(node, parameter):
+                # A dump (`ros2 param dump`) holds rclpy's read-only start_type_description_service:
+                # its own value sets nothing, so loading the dump back is no error.
+                response.results.append(SetParametersResult(successful=True))
+            else:
+                response.results.append(_set_atomically(node, [parameter]))
         return response
+
+
+def _unchanged_read_only(node: Node, parameter: Parameter) -> bool:
+    return (node.has_parameter(parameter.name) and node.describe_parameter(parameter.name).read_only
+            and node.get_parameter(parameter.name).get_parameter_value() == parameter.get_parameter_value())
 
 
 def _set_atomically(node: Node, parameters: list[Parameter]) -> SetParametersResult:
