@@ -27,8 +27,9 @@ class MatcherSettings:
     speckle_range: blobs of fewer pixels, within that disparity range, are removed. pad_left:
     both views are first extended on the left by the search range (edge replication), so the
     leftmost columns, which SGBM leaves empty (no candidate fits in the image), are matched too;
-    a match that falls in the extension (x - d < 0) is refused (the guide's matcher; the teacher's
-    labels are without it).
+    a match that falls in the extension (x - d < 0) is refused, and so is one in that band that
+    the right view, matched on its own, does not confirm (sgbm_raw: the band's refusal) (the guide's
+    matcher; the teacher's labels are without it).
     """
 
     max_disparity: int = 192
@@ -50,6 +51,8 @@ class MatcherSettings:
         values = dataclasses.asdict(self)
         if not self.pad_left:  # the cache keys of labels computed before the option existed
             del values["pad_left"]
+        else:  # pad_left's answers changed with the band's refusal (issue 48): no cache may mix them
+            values["band_refusal"] = 1
         return json.dumps(values, sort_keys=True)
 
 
@@ -102,7 +105,36 @@ def sgbm_raw(left: np.ndarray, right: np.ndarray, settings: MatcherSettings) -> 
     raw = matcher.compute(*views)[:, search:]
     # A match in the extension is no match: the right view's pixel x - d must be in the image.
     outside = raw.astype(np.int32) > 16 * np.arange(raw.shape[1], dtype=np.int32)[None, :]
-    return np.where(outside, np.int16(SGBM_INVALID), raw)
+    raw = np.where(outside, np.int16(SGBM_INVALID), raw)
+    return _band_refusal(raw, grey(left), grey(right), matcher, search, settings.left_right_px)
+
+
+def _band_refusal(raw: np.ndarray, left: np.ndarray, right: np.ndarray, matcher, search: int,
+                  tolerance_px: int) -> np.ndarray:
+    """The padded matcher's band (x < search, the columns only the extension lets SGBM match) kept
+    only where the right view, matched on its own, agrees: |d_R(x - d) - d| <= tolerance_px.
+
+    In the band SGBM's own left-right check shares the extension's costs, and a pixel whose true
+    match lies outside the right view (x < its disparity) takes a false match, often near zero,
+    that the occlusion fill then spreads along the row (issue 48: the bundled bedroom pair's
+    streak). d_R comes from the pair mirrored (right view first, both flipped) over the first
+    2 * search columns: there the right view's first search columns are SGBM's ordinary columns,
+    the left view's extension out of reach. raw, left, right: (H, W) int16 (1/16 px) and grey uint8 -> raw with
+    the refused band pixels SGBM_INVALID."""
+    width = min(raw.shape[1], 2 * search)
+    # narrower than two search ranges: the mirrored pair gets an extension of its own, so that every
+    # one of the right view's first search columns has its candidates
+    pad = 2 * search - width
+    views = (cv2.copyMakeBorder(np.ascontiguousarray(view[:, width - 1::-1]), 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+             for view in (right, left))
+    mirrored = matcher.compute(*views)[:, pad:][:, ::-1]  # (H, width): d_R (1/16 px) by the right view's column
+    band = raw[:, :search].astype(np.int32)
+    x_right = np.arange(search)[None, :] - np.rint(band / 16.0).astype(np.int32)
+    confirmed = mirrored[np.arange(raw.shape[0])[:, None], np.clip(x_right, 0, width - 1)].astype(np.int32)
+    agree = (confirmed > 0) & (np.abs(confirmed - band) <= 16 * tolerance_px)
+    refused = raw.copy()
+    refused[:, :search] = np.where((band > 0) & ~agree, np.int16(SGBM_INVALID), raw[:, :search])
+    return refused
 
 
 def confident_from_raw(raw: np.ndarray) -> np.ndarray:

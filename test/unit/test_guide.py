@@ -120,7 +120,7 @@ def test_a_hint_aware_network_gets_the_hints_at_every_input_scale(tmp_path, scen
         hinted = aware.predict_batch([scene.left], [scene.right], input_scale=scale, hints=[hints])[0].disparity
         hint_free = aware.predict_batch([scene.left], [scene.right], input_scale=scale)[0].disparity
         np.testing.assert_array_equal(guided.disparity[network_px], hinted[network_px])
-        # these weights move the network's pixels by about 1 px on average (measured 1.06 and 1.15)
+        # these weights move the network's pixels by about 1 px on average (measured 0.95 and 0.88)
         assert np.abs(hinted - hint_free)[network_px].mean() > 0.3, scale
 
 

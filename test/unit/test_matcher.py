@@ -1,10 +1,11 @@
 """The classical matcher's home (core/matcher.py): its confident pixels on a pair of known
 disparity, and the guide's fixed fusion, exact where the hints are."""
 
+import cv2
 import numpy as np
 import pytest
 
-from stereonet_ros.core.matcher import MatcherSettings, confident_disparity, fuse_with_hints
+from stereonet_ros.core.matcher import MatcherSettings, confident_disparity, confident_from_raw, fuse_with_hints
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
 
 
@@ -72,3 +73,35 @@ def test_occlusion_like_holes_take_the_background_and_other_holes_stay():
     fused = fuse_with_hints(network, hints)
     np.testing.assert_array_equal(fused[0, :6], [10, 10, 10, 10, 20, 20])
     np.testing.assert_array_equal(fuse_with_hints(network, hints, occlusions=False)[0, 2:4], [99, 99])
+
+
+def _pair_with_a_false_band_match(false_d: int = 2, copy: int = 20, wall_d: int = 24):
+    """A textured wall at ``wall_d`` px; the left view's first ``wall_d`` columns are out of the
+    right view, and there columns false_d .. false_d + copy - 1 repeat the right view's first
+    ``copy`` columns: a match at false_d px the right view does not confirm (its own pixels there
+    are the wall's, at wall_d px). (64, 160) grey uint8 views."""
+    rng = np.random.default_rng(2)
+    height, width = 64, 160
+    noise = (rng.random((height, width + wall_d)) * 255).astype(np.float32)
+    texture = cv2.GaussianBlur(noise, (3, 3), 0).clip(0, 255).astype(np.uint8)
+    right, left = texture[:, wall_d:wall_d + width].copy(), texture[:, :width].copy()
+    left[:, false_d:false_d + copy] = right[:, :copy]
+    return left, right
+
+
+def test_the_band_refuses_matches_the_right_view_does_not_confirm():
+    """Issue 48 item 4 (the bundled bedroom pair's streak): without the band's refusal the padded
+    matcher keeps the false 2 px matches (about 130 px here) and the occlusion fill spreads them
+    along the rows (about 700 px); with it, neither, while the band's true matches stay. The
+    teacher (no pad_left) and its cache keys are unchanged."""
+    from stereonet_ros.core.matcher import guide_matcher, make_sgbm, occlusion_fill
+    left, right = _pair_with_a_false_band_match()
+    hints = confident_disparity(left, right, guide_matcher(48))
+    assert not (hints[:, :24] < 4).any()  # out of the right view: no small disparity is true there
+    assert not (occlusion_fill(hints) < 4).any()  # so nothing near 0 px is spread along a row
+    wall = hints[:, 24:48]  # the band's columns that the right view sees: the wall, at 24 px
+    assert np.isfinite(wall).mean() > 0.8 and (np.abs(wall[np.isfinite(wall)] - 24) < 1).all()
+    teacher = confident_disparity(left, right, MatcherSettings(max_disparity=48))
+    np.testing.assert_array_equal(teacher, confident_from_raw(make_sgbm(48, uniqueness=15).compute(left, right)))
+    assert MatcherSettings().key() == ('{"block_size": 5, "left_right_px": 1, "max_disparity": 192, '
+                                       '"speckle_range": 2, "speckle_window": 100, "uniqueness": 15}')
