@@ -125,6 +125,11 @@ class Stats:
                 self.timings[name].append(value)
             self.done_at.append(time.monotonic())
 
+    def forget(self, name: str) -> None:
+        """Drop the recent timings of ``name`` (TIMINGS): what they measured no longer runs."""
+        with self.lock:
+            self.timings[name].clear()
+
     def summary(self) -> dict[str, Any]:
         with self.lock:
             span = self.done_at[-1] - self.done_at[0] if len(self.done_at) > 1 else 0.0

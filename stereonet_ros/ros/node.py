@@ -241,6 +241,8 @@ class StereoNetNode(Node):
             return SetParametersResult(successful=False, reason=refused)
         previous = {name: self.params[name] for name in changed}
         self.params.update(changed)
+        if "guide" in changed and changed["guide"] != previous["guide"]:
+            self.stats.forget("matcher")  # the last guide's times: off now, or measured afresh
         self._own.user_set(changed)
         if model_change:
             self.switch.plan(previous, candidate)

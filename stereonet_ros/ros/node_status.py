@@ -28,12 +28,13 @@ def status(node) -> dict[str, Any]:
 
 def guide_status(node) -> dict[str, Any]:
     """~/status's guide, hint_aware (the served checkpoint's refinements take the hints) and
-    matcher_ms_median (the frames of the status window that ran the matcher; 0 without the guide)."""
+    matcher_ms_median: the median over the frames of the status window that ran the matcher since
+    the guide was last set (0.0 before the first), None while the guide is off."""
     guide = node.params["guide"]
     with node.stats.lock:
-        times = list(node.stats.timings["matcher"]) if guide != "none" else []
-    return {"guide": guide, "hint_aware": node.predictor.hint_aware,
-            "matcher_ms_median": statistics.median(times) * 1e3 if times else 0.0}
+        times = list(node.stats.timings["matcher"])
+    median = None if guide == "none" else statistics.median(times) * 1e3 if times else 0.0
+    return {"guide": guide, "hint_aware": node.predictor.hint_aware, "matcher_ms_median": median}
 
 
 def diagnostics_values(node, input_qos: dict[str, str]) -> dict[str, str]:
@@ -47,14 +48,14 @@ def diagnostics_values(node, input_qos: dict[str, str]) -> dict[str, str]:
             "weights": f"{predictor.metadata.get('path', '')} ({node.weights_source})",
             "adaptation": node.online.summary(), "unmatched images": str(node.input.sync.unmatched_images),
             "guide": guide["guide"], "hint aware": str(guide["hint_aware"]).lower(),
-            "matcher median ms": f"{guide['matcher_ms_median']:.1f}",
+            "matcher median ms": "off" if guide["matcher_ms_median"] is None else f"{guide['matcher_ms_median']:.1f}",
             **{f"input QoS {side}": text for side, text in input_qos.items()}}
 
 
 def status_line(status: dict[str, Any]) -> str:
     """The status timer's log line."""
     guide = status.get("guide", "none")
-    guided = f", guide {guide} (matcher {status.get('matcher_ms_median', 0.0):.0f} ms)" if guide != "none" else ""
+    guided = f", guide {guide} (matcher {status['matcher_ms_median'] or 0.0:.0f} ms)" if guide != "none" else ""
     return (f"{status['fps']:.1f} fps, median: decode+checks {status['decode_ms_median']:.0f} ms, inference "
             f"{status['inference_ms_median']:.0f} ms{guided}, frame {status['frame_ms_median']:.0f} ms, "
             f"pair-to-publish {status['pipeline_ms_median']:.0f} ms, stamp-to-publish "

@@ -105,7 +105,7 @@ def test_guide_set_to_sgbm_at_run_time_guides_the_next_frame_and_an_unknown_guid
         np.testing.assert_allclose(disparity_of(rig, 0), CONSTANT_DISPARITY - (CX_LEFT - CX_RIGHT), atol=1e-3)
         assert wait_until(lambda: reports.latest()[0].get("frames") == 1)
         status, _ = reports.latest()
-        assert (status["guide"], status["hint_aware"], status["matcher_ms_median"]) == ("none", False, 0.0)
+        assert (status["guide"], status["hint_aware"], status["matcher_ms_median"]) == ("none", False, None)
         assert "guide" not in status_line(status)
         served = rig.node.predictor
 
@@ -136,5 +136,49 @@ def test_guide_set_to_sgbm_at_run_time_guides_the_next_frame_and_an_unknown_guid
         assert rig.out.wait_for(3)
         np.testing.assert_array_equal(disparity_of(rig, 2), guided)  # served on, guided as before
         assert set(rig.node.status()["errors"]) <= {"missing_camera_info"}  # see test_node.py
+    finally:
+        rig.close()
+
+
+def test_matcher_figures_say_off_while_the_guide_is_off_and_start_afresh_when_it_is_on_again(context, checkpoint,
+                                                                                             chair):
+    """The guide set sgbm -> none over the parameter service: ~/status's matcher_ms_median is null and
+    /diagnostics' matcher median says off (not the last guided frame's time), also after an
+    unguided frame; none -> sgbm: the figure starts afresh (0.0 until a frame has run the matcher,
+    not the old one), then it is that frame's."""
+    rig = Rig(context, checkpoint, guide="sgbm", status_period=0.3)
+    try:
+        reports = Reports(rig)
+        client = AsyncParameterClient(rig.peer, "/stereonet_node")
+        assert client.wait_for_services(timeout_sec=20.0)
+
+        def reported(guide, frames):
+            """The latest (status, diagnostics) once both name ``guide`` after ``frames`` frames."""
+            assert wait_until(lambda: reports.frames() == (frames, str(frames))
+                              and reports.latest()[0].get("guide") == reports.latest()[1].get("guide") == guide)
+            return reports.latest()
+
+        send_chair(rig, 20_000_000_000, chair)
+        assert rig.out.wait_for(1)
+        status, diagnostics = reported("sgbm", 1)
+        assert status["matcher_ms_median"] > 0 and float(diagnostics["matcher median ms"]) > 0, (status, diagnostics)
+
+        assert call(client.set_parameters([Parameter("guide", value="none")])).results[0].successful
+        for frames in (1, 2):  # before and after an unguided frame
+            status, diagnostics = reported("none", frames)
+            assert status["matcher_ms_median"] is None and diagnostics["matcher median ms"] == "off", status
+            assert "matcher" not in status_line(status)
+            if frames == 1:
+                send_chair(rig, 20_100_000_000, chair)
+                assert rig.out.wait_for(2)
+
+        assert call(client.set_parameters([Parameter("guide", value="sgbm")])).results[0].successful
+        status, diagnostics = reported("sgbm", 2)
+        assert (status["matcher_ms_median"], diagnostics["matcher median ms"]) == (0.0, "0.0"), status
+        send_chair(rig, 20_200_000_000, chair)
+        assert rig.out.wait_for(3)
+        status, diagnostics = reported("sgbm", 3)
+        assert status["matcher_ms_median"] > 0 and float(diagnostics["matcher median ms"]) > 0, (status, diagnostics)
+        assert rig.node.stats.summary()["frames"] == 3
     finally:
         rig.close()
