@@ -10,7 +10,6 @@ be told apart from the measured ones.
 
 from __future__ import annotations
 
-import array
 import contextlib
 import json
 import pathlib
@@ -29,7 +28,8 @@ from std_msgs.msg import String
 from stereo_msgs.msg import DisparityImage
 
 from stereonet_ros.bag.io import OUTPUT_TOPICS, bag_writer, jazzy_typestore
-from stereonet_ros.pipeline.messages import mono8_image_fields, rectified_camera_info_fields, stamp_to_ns
+from stereonet_ros.pipeline.messages import mono8_image_fields, stamp_to_ns
+from stereonet_ros.ros.node_outputs import ROS_MESSAGES
 
 OUTPUT_CLASSES = {"disparity": DisparityImage, "depth/image": Image, "depth/camera_info": CameraInfo,
                   "confidence": Image}
@@ -160,10 +160,7 @@ class NodeClient:
             tx = 0.0 if side == "left" else -fx * baseline
             info = camera_info_message(stamp_ns, frame_id, width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy,
                                        tx=tx)
-            fields = mono8_image_fields(image)
-            msg = Image(height=fields.height, width=fields.width, encoding=fields.encoding, step=fields.step,
-                        is_bigendian=fields.is_bigendian, data=array.array("B", fields.data))
-            msg.header = info.header
+            msg = ROS_MESSAGES.image(info.header, mono8_image_fields(image))
             self.publishers[f"{side}/camera_info"].publish(info)
             self.publishers[f"{side}/image_rect"].publish(msg)
 
@@ -185,11 +182,5 @@ class NodeClient:
 
 
 def camera_info_message(stamp_ns: int, frame_id: str, **geometry) -> CameraInfo:
-    """An rclpy rectified CameraInfo; ``geometry`` as for rectified_camera_info_fields (its numpy
-    matrices become the lists of float that rclpy's class takes)."""
-    fields = rectified_camera_info_fields(**geometry)
-    info = CameraInfo(**{key: value.tolist() if isinstance(value, np.ndarray) else value
-                         for key, value in fields.items()})
-    info.header.frame_id = frame_id
-    info.header.stamp.sec, info.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    return info
+    """An rclpy rectified CameraInfo; ``geometry`` as for rectified_camera_info_fields."""
+    return ROS_MESSAGES.camera_info(ROS_MESSAGES.header(stamp_ns, frame_id), **geometry)
