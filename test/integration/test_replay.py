@@ -514,7 +514,7 @@ from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.bag import replay
 marker = pathlib.Path(sys.argv[1])
 calls = []
-original = StereoPredictor.predict_batch
+original = StereoPredictor.predict_tensors  # the network's call, guided or not (input_scale 1 here)
 def held(self, *args, **kwargs):
     calls.append(1)
     if len(calls) > 2:
@@ -522,7 +522,7 @@ def held(self, *args, **kwargs):
         while True:
             time.sleep(0.05)
     return original(self, *args, **kwargs)
-StereoPredictor.predict_batch = held
+StereoPredictor.predict_tensors = held
 sys.exit(replay.main(sys.argv[2:]))
 """
 
