@@ -114,7 +114,10 @@ class GroupingParameterService(ParameterService):
         together = _set_atomically(node, model) if len(model) > 1 else None
         for parameter in parameters:
             grouped = together is not None and parameter.name in MODEL_PARAMETERS
-            if grouped:
+            if grouped and not together.successful and _unchanged(node, parameter):
+                # the group's refusal belongs to what changed: a file's unchanged values set nothing
+                response.results.append(SetParametersResult(successful=True))
+            elif grouped:
                 response.results.append(together)
             elif _unchanged_read_only(node, parameter):
                 # A dump (`ros2 param dump`) holds rclpy's read-only start_type_description_service:
@@ -125,9 +128,13 @@ class GroupingParameterService(ParameterService):
         return response
 
 
-def _unchanged_read_only(node: Node, parameter: Parameter) -> bool:
-    return (node.has_parameter(parameter.name) and node.describe_parameter(parameter.name).read_only
+def _unchanged(node: Node, parameter: Parameter) -> bool:
+    return (node.has_parameter(parameter.name)
             and node.get_parameter(parameter.name).get_parameter_value() == parameter.get_parameter_value())
+
+
+def _unchanged_read_only(node: Node, parameter: Parameter) -> bool:
+    return _unchanged(node, parameter) and node.describe_parameter(parameter.name).read_only
 
 
 def _set_atomically(node: Node, parameters: list[Parameter]) -> SetParametersResult:

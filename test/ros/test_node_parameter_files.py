@@ -103,3 +103,17 @@ def test_what_ros2_param_dump_writes_loads_back(started_from_the_shipped_file, t
     results = load(client, dump)
     assert set(results) == set(names)
     assert {name: result.reason for name, result in results.items() if not result.successful} == {}
+
+
+def test_a_changed_k_without_weights_for_it_fails_in_one_line_naming_k(started_from_the_shipped_file, tmp_path):
+    """k switches the model at run time (not a restart): the shipped file with k 3 -> 4 and
+    refinement_levels 3 asks for weights that do not exist, so k fails in one line naming it and
+    the model keeps serving; the file's other parameters are set."""
+    node, client = started_from_the_shipped_file
+    changed = tmp_path / "k4.yaml"
+    changed.write_text(yaml.safe_dump({"/**": {"ros__parameters": {**shipped_values(), "k": 4}}}))
+    results = load(client, changed, use_wildcard=True)
+    refused = {name: result.reason for name, result in results.items() if not result.successful}
+    assert set(refused) == {"k"}, refused
+    assert "k=4" in refused["k"] and "\n" not in refused["k"] and len(refused["k"]) <= 300, refused["k"]
+    assert node.params["k"] == 3 and node.switch.thread is None
