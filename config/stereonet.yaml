@@ -29,6 +29,7 @@
     rectify: false          # true: inputs are raw (left|right/image_raw + calibrated camera_info), rectified here
     publish_rectified: false  # with rectify: the rectified views on left|right/image_rect (run time)
     guide: sgbm             # sgbm: SGBM's confident pixels kept, the network fills the rest | none: the network alone (run time)
+    matcher_scale: 0.0      # the guide's matcher at this fraction of the resolution; 0 = input_scale's (run time)
     input_scale: 1.0        # 0.25..1: run the network at this fraction of the resolution; outputs stay full size (run time)
     inference_threads: 0    # CPU threads of inference; 0 = every core, less adapt_threads while adapting
     # Online adaptation to this camera (node only; the replay and the fleet ignore these):

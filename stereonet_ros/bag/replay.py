@@ -328,7 +328,7 @@ class _Replayer:
                  summary: Summary, progress, sync: StereoSynchronizer) -> None:
         self.writer, self.stereo, self.params, self.summary, self.progress = writer, stereo, params, summary, progress
         self.factory = MessageFactory()
-        self.pipeline = StereoPipeline(predictor, guide=params["guide"], input_bit_depth=params["input_bit_depth"])
+        self.pipeline = StereoPipeline.from_params(predictor, params)
         summary.guide = params["guide"]
         self.batch_size = batch_size
         self.sync = sync

@@ -79,18 +79,26 @@ class StageSeconds:
 class Guide:
     """The guide for one predictor. matcher_scale: the matcher runs on the images resized by this
     factor (1: full resolution; below 1, its hints are brought back to the full size, nearest
-    neighbour); stages: the last predict_batch's StageSeconds; matcher_failures: frames the
-    matcher failed on since this guide was made (each one served by the network alone)."""
+    neighbour); 0: the frame's input_scale, the network's own (MATCHER_SCALES); stages: the last
+    predict_batch's StageSeconds; matcher_failures: frames the matcher failed on since this guide
+    was made (each one served by the network alone)."""
 
-    def __init__(self, predictor: StereoPredictor, *, matcher_scale: float = 1.0) -> None:
-        if not 0.0 < matcher_scale <= 1.0:
-            raise ValueError(f"matcher_scale must be in (0, 1], got {matcher_scale}")
+    def __init__(self, predictor: StereoPredictor, *, matcher_scale: float = 0.0) -> None:
         self.predictor = predictor
         self.matcher_scale = matcher_scale
-        self.settings = matcher_settings(predictor.config.max_disparity, matcher_scale=matcher_scale)
         self.stages = StageSeconds()
         self.matcher_failures = 0
         self.last_failure = ""
+
+    @property
+    def matcher_scale(self) -> float:
+        return self._matcher_scale
+
+    @matcher_scale.setter
+    def matcher_scale(self, value: float) -> None:
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"matcher_scale must be 0 (the network's input_scale) or in (0, 1], got {value}")
+        self._matcher_scale = value
 
     @property
     def matcher_seconds(self) -> float:
@@ -103,10 +111,11 @@ class Guide:
         and the seconds they took; raises what the matcher raises."""
         start = time.perf_counter()
         max_disparity = self.predictor.config.max_disparity
-        if self.matcher_scale < 1.0:
+        scale = self.matcher_scale or min(input_scale, 1.0)
+        if scale < 1.0:
             height, width = left.shape[:2]
-            small_left, small_right = scaled_views([left, right], self.matcher_scale)
-            settings = matcher_settings(max_disparity, input_scale=input_scale, matcher_scale=self.matcher_scale)
+            small_left, small_right = scaled_views([left, right], scale)
+            settings = matcher_settings(max_disparity, input_scale=input_scale, matcher_scale=scale)
             found = guide_hints(small_left, small_right, settings, color_order=color_order)
             ratio = np.float32(width / found.shape[1])
             found = cv2.resize(found, (width, height), interpolation=cv2.INTER_NEAREST) * ratio

@@ -77,7 +77,7 @@ class StereoPipeline:
     result (see infer). ``input_bit_depth``: the 16-bit inputs' sensor bits, 0 = auto
     (pipeline/bit_depth.py); prepare brings them to 16-bit full scale."""
 
-    def __init__(self, predictor: StereoPredictor, *, guide: str = "none", matcher_scale: float = 1.0,
+    def __init__(self, predictor: StereoPredictor, *, guide: str = "none", matcher_scale: float = 0.0,
                  input_bit_depth: int = 0) -> None:
         self.predictor = predictor
         self.bit_depth = InputBitDepth(input_bit_depth)
@@ -88,6 +88,29 @@ class StereoPipeline:
         self._guided = Guide(predictor, matcher_scale=matcher_scale)
         self.matcher_seconds = 0.0  # the last infer's matcher time (0 without the guide)
         self.stages: StageSeconds | None = None  # the last guided infer's stages (None without the guide)
+
+    @classmethod
+    def from_params(cls, predictor: StereoPredictor, params: dict) -> StereoPipeline:
+        """The pipeline the node and the replay serve with, from the parameter table's values."""
+        return cls(predictor, guide=params["guide"], matcher_scale=params["matcher_scale"],
+                   input_bit_depth=params["input_bit_depth"])
+
+    @property
+    def matcher_scale(self) -> float:
+        """The guide's matcher scale (core/guide.py: Guide), changeable between frames."""
+        return self._guided.matcher_scale
+
+    @matcher_scale.setter
+    def matcher_scale(self, value: float) -> None:
+        self._guided.matcher_scale = value
+
+    def warm_up(self, shape: tuple[int, ...], dtype, color_order: str, *, input_scale: float = 1.0) -> None:
+        """One frame of zeros of the camera's shape, dtype and colour order through infer, as a
+        frame will be served (the guide's hints to a hint-aware network, the input_scale), so a
+        compiled network meets its first real frame already compiled."""
+        blank = np.zeros(shape, dtype)
+        self.infer([PreparedFrame(frame=None, left=blank, right=blank, color_order=color_order, geometry=None,
+                                  calibration_error=None)], input_scale=input_scale)
 
     @property
     def guide(self) -> str:

@@ -120,6 +120,10 @@ PARAMETERS = (
                   "background, the network fills the rest, and a hint-aware checkpoint refines with them: better "
                   "than either alone on every set measured (docs/guide.md); none = the network alone",
                   choices=GUIDES, runtime_changeable=True),
+    ParameterSpec("matcher_scale", 0.0, "with the guide: the matcher runs on the images scaled by this; 0 = the "
+                  "network's input_scale (at input_scale 0.5 a quarter of the matcher's work, its range still "
+                  "covering the network's; docs/speed.md measures both ways); 1 = full resolution",
+                  float_range=(0.0, 1.0), runtime_changeable=True),
     ParameterSpec("publish_disparity", True, "publish stereo_msgs/DisparityImage on 'disparity'",
                   runtime_changeable=True),
     ParameterSpec("publish_depth", True, "publish 'depth/image' (in depth_encoding) and 'depth/camera_info'",

@@ -11,6 +11,7 @@ import time
 from collections import deque
 from typing import Any
 
+import cv2
 import torch
 
 
@@ -77,8 +78,13 @@ class InferenceThreads:
         return self._params["inference_threads"] or max(1, self.cores - held_by_adaptation)
 
     def use(self, *, held_by_adaptation: int) -> None:
-        """On the inference thread, between frames: torch's thread count is the calling thread's."""
+        """On the inference thread, between frames: torch's thread count is the calling thread's.
+        OpenCV (the guide's matcher) gets the same cores: it runs beside the network on them, and
+        at 960x540 one thread fewer for it measured no faster at full size and slower at
+        input_scale 0.5 (docs/speed.md); the adaptation worker's core stays out of both."""
         wanted = self.in_use = self.wanted(held_by_adaptation)
+        if cv2.getNumThreads() != wanted:
+            cv2.setNumThreads(wanted)
         if torch.get_num_threads() != wanted:
             torch.set_num_threads(wanted)
             left = self.cores - wanted if not self._params["inference_threads"] else 0
@@ -93,6 +99,7 @@ class Stats:
         self.lock = threading.Lock()
         self.frames = 0
         self.dropped_stale = 0
+        self.matcher_failures = 0  # frames the guide's matcher failed on (served by the network alone)
         self.skipped_no_subscriber = 0
         self.size_changes = 0
         self.input_size = ""

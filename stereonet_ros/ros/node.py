@@ -25,7 +25,6 @@ import time
 from operator import attrgetter
 from typing import Any
 
-import numpy as np
 import rclpy
 import torch
 from rcl_interfaces.msg import SetParametersResult
@@ -166,8 +165,7 @@ class StereoNetNode(Node):
         self.threads = InferenceThreads(self.params, logger=self.get_logger())
         self.predictor, self.weights_source, self.adapt_output_refused = _startup_predictor(
             self.params, node_name=self.get_fully_qualified_name(), logger=self.get_logger())
-        self.pipeline = StereoPipeline(self.predictor, guide=self.params["guide"],
-                                       input_bit_depth=self.params["input_bit_depth"])
+        self.pipeline = StereoPipeline.from_params(self.predictor, self.params)
         self.switch = ModelSwitch(served=lambda: self.predictor, weights_source=lambda: self.weights_source,
                                   warm_up=self._warm_up, serve=self._serve, report_error=self._error,
                                   set_own_parameters=self._set_own_parameters, started=self._switched)
@@ -259,15 +257,16 @@ class StereoNetNode(Node):
         self.get_logger().info(self.speed.start_message())
 
     def _warm_up(self, predictor: StereoPredictor) -> None:
-        """Run (and so compile) a new predictor once at the camera's last size, before it serves."""
+        """Run (and so compile) a new predictor once at the camera's last size, before it serves,
+        as it will serve: with the guide's hints and at input_scale."""
         if self._last_input is not None:
             shape, dtype, order = self._last_input
-            predictor.predict(np.zeros(shape, dtype), np.zeros(shape, dtype), color_order=order)
+            StereoPipeline.from_params(predictor, self.params).warm_up(shape, dtype, order,
+                                                                       input_scale=self.params["input_scale"])
 
     def _serve(self, predictor: StereoPredictor, *, source: str) -> None:
         """Swap a built predictor in: the inference thread takes it up with its next frame."""
-        self.predictor, self.pipeline = predictor, StereoPipeline(predictor, guide=self.params["guide"],
-                                                                  input_bit_depth=self.params["input_bit_depth"])
+        self.predictor, self.pipeline = predictor, StereoPipeline.from_params(predictor, self.params)
         self.speed = SpeedNote.of(predictor)
         self.weights_source = source
 
@@ -342,7 +341,8 @@ class StereoNetNode(Node):
     def _infer(self, pipeline: StereoPipeline, frame, prepared):
         """(prediction, seconds) for the prepared pair; None when it is skipped (counted, logged).
         The guide is the one set now: a run-time change takes effect on the next frame."""
-        pipeline.guide = self.params["guide"]
+        pipeline.guide, pipeline.matcher_scale = self.params["guide"], self.params["matcher_scale"]
+        failures = pipeline.matcher_failures
         try:
             (prediction,), inference_s = pipeline.infer([prepared], input_scale=self.params["input_scale"])
         except ValueError as error:
@@ -353,6 +353,12 @@ class StereoNetNode(Node):
                         frame_failed=True)
             _release_cuda_memory()
             return None
+        if pipeline.matcher_failures > failures:  # the frame was served, by the network alone
+            self.stats.matcher_failures += 1
+            message = (f"frame at stamp {frame.stamp_ns} ns: the guide's matcher failed "
+                       f"({pipeline.last_matcher_failure}); served the network's answer alone")
+            if self.stats.count_error("matcher", message, throttle_s=ERROR_THROTTLE_S):
+                self.get_logger().warning(message)
         return prediction, inference_s
 
     def _warn_if_not_rectified(self) -> None:

@@ -34,7 +34,8 @@ def guide_status(node) -> dict[str, Any]:
     with node.stats.lock:
         times = list(node.stats.timings["matcher"])
     median = None if guide == "none" else statistics.median(times) * 1e3 if times else 0.0
-    return {"guide": guide, "hint_aware": node.predictor.hint_aware, "matcher_ms_median": median}
+    return {"guide": guide, "hint_aware": node.predictor.hint_aware, "matcher_ms_median": median,
+            "matcher_failures": node.stats.matcher_failures}
 
 
 def diagnostics_values(node, input_qos: dict[str, str]) -> dict[str, str]:

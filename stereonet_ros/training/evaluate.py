@@ -128,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "(docs/guide.md)")
     parser.add_argument("--input-scale", type=float, default=1.0,
                         help="run the network at this fraction of the resolution, as the node's input_scale does")
+    parser.add_argument("--matcher-scale", type=float, default=0.0,
+                        help="with the guide: the matcher runs on the images scaled by this (the node's "
+                             "matcher_scale; 0, the default: the network's --input-scale)")
     parser.add_argument("--no-levels", action="store_true", help="skip the per-level figures (one forward pass less)")
     parser.add_argument("--confidence-thresholds", default="", metavar="T,T,...",
                         help="also the network's figures over the pixels whose confidence is at least T, with the "
@@ -178,12 +181,12 @@ class Evaluation:
 
     def __init__(self, predictor: StereoPredictor, baselines: list[str], *, levels: bool,
                  thresholds: tuple[float, ...] = (), input_scale: float = 1.0, confidence_report: bool = False,
-                 guide: str = "none", guide_rows: bool = False) -> None:
+                 guide: str = "none", guide_rows: bool = False, matcher_scale: float = 0.0) -> None:
         self.predictor, self.levels, self.input_scale = predictor, levels, input_scale
         self.confidence_pixels: list | None = [] if confidence_report else None
         self._pixel_rng = np.random.default_rng(0)
         self.kept = {threshold: Accumulator() for threshold in thresholds}
-        self.guide = Guide(predictor) if guide == "sgbm" else None
+        self.guide = Guide(predictor, matcher_scale=matcher_scale) if guide == "sgbm" else None
         self._way_outputs: dict[str, tuple[str, np.ndarray]] = {}  # a way's network output, by its scene's name
         ways = guide_ways(predictor) if guide_rows and self.guide is not None else ()
         # the served output first, the network alone beside it (the ways start from its output)
@@ -335,7 +338,7 @@ def evaluate(args) -> dict:
         raise EvaluationError("--input-scale below 1 goes with --no-levels (the levels are measured at full size)")
     evaluation = Evaluation(predictor, baselines, levels=not args.no_levels, thresholds=thresholds,
                             input_scale=args.input_scale, confidence_report=args.confidence_report, guide=args.guide,
-                            guide_rows=args.guide_ways)
+                            guide_rows=args.guide_ways, matcher_scale=args.matcher_scale)
     for sample in _samples(args):
         _print_row(evaluation.add(sample), evaluation.methods)
     if not evaluation.scenes:

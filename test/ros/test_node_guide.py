@@ -182,3 +182,32 @@ def test_matcher_figures_say_off_while_the_guide_is_off_and_start_afresh_when_it
         assert rig.node.stats.summary()["frames"] == 3
     finally:
         rig.close()
+
+
+def test_a_failing_matcher_serves_the_networks_answer_counts_and_warns_once_a_period(context, checkpoint, chair,
+                                                                                       monkeypatch):
+    """The guide's matcher raising cv2.error (as OpenCV does on a bad input): each frame is still
+    published, with the network's answer alone (the constant 28 px), ~/status counts the failures
+    under matcher_failures and errors, and the node warns once per period, not once per frame."""
+    from stereonet_ros.core import guide
+
+    def broken(*args, **kwargs):
+        raise cv2.error("OpenCV(4.x) stereosgbm.cpp:1504: error: (-215:Assertion failed) in function 'compute'")
+    monkeypatch.setattr(guide, "guide_hints", broken)
+    rig = Rig(context, checkpoint, guide="sgbm", status_period=0.3)
+    try:
+        warnings = []
+        logger = rig.node.get_logger()
+        monkeypatch.setattr(type(logger), "warning", lambda self, message, **kw: warnings.append(message))
+        reports = Reports(rig)
+        for index in range(3):
+            send_chair(rig, 30_000_000_000 + index * 100_000_000, chair)
+            assert rig.out.wait_for(index + 1)
+            np.testing.assert_allclose(disparity_of(rig, index), CONSTANT_DISPARITY - (CX_LEFT - CX_RIGHT), atol=1e-3)
+        assert wait_until(lambda: reports.frames() == (3, "3"))
+        status, _ = reports.latest()
+        assert status["matcher_failures"] == 3 and status["errors"]["matcher"] == 3, status
+        matcher_warnings = [text for text in warnings if "matcher failed" in text]
+        assert len(matcher_warnings) == 1 and "served the network's answer" in matcher_warnings[0], warnings
+    finally:
+        rig.close()

@@ -106,7 +106,7 @@ def test_what_ros2_param_dump_writes_loads_back(started_from_the_shipped_file, t
 
 
 def test_a_changed_k_without_weights_for_it_fails_in_one_line_naming_k(started_from_the_shipped_file, tmp_path):
-    """k switches the model at run time (not a restart): the shipped file with k 3 -> 4 and
+    """A changed k switches the model at run time (not a restart): the shipped file with k 3 -> 4 and
     refinement_levels 3 asks for weights that do not exist, so k fails in one line naming it and
     the model keeps serving; the file's other parameters are set."""
     node, client = started_from_the_shipped_file

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint, shipped_weights_path
-from stereonet_ros.core.guide import matcher_settings
+from stereonet_ros.core.guide import Guide
 from stereonet_ros.core.matcher import (
     HINT_CONFIDENCE,
     OCCLUSION_CONFIDENCE,
@@ -110,9 +110,9 @@ def test_a_hint_aware_network_gets_the_hints_at_every_input_scale(tmp_path, scen
     aware = StereoPredictor.from_checkpoint(path, device="cpu", precision="fp32")
     pipeline = StereoPipeline(aware, guide="sgbm")
     for scale in (1.0, 0.5):
-        # the matcher's range covers the network's at this scale (core/guide.py: matcher_settings)
-        hints = confident_disparity(scene.left, scene.right, matcher_settings(aware.config.max_disparity,
-                                                                               input_scale=scale))
+        # the frame's hints as the guide makes them at this scale (its matcher at the network's scale,
+        # its range covering the network's: test_fusion.py checks those)
+        hints = Guide(aware).hints(scene.left, scene.right, input_scale=scale)[0]
         network_px = ~np.isfinite(hints) & ~np.isfinite(occlusion_fill(hints))
         assert network_px.mean() > 0.02
         (guided,), _ = pipeline.infer([_prepared(scene.left, scene.right)], input_scale=scale)

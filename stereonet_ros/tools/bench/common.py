@@ -28,7 +28,7 @@ STAGES = ("matcher", "network", "wait", "fusion")  # core/guide.py: StageSeconds
 
 
 def guide_frame_ms(predictor: StereoPredictor, left: np.ndarray, right: np.ndarray, *, input_scale: float = 1.0,
-                   repeats: int = 5, matcher_scale: float = 1.0) -> dict[str, float]:
+                   repeats: int = 5, matcher_scale: float = 0.0) -> dict[str, float]:
     """The frame's work (StereoPipeline.infer) without and with the guide, in this process on the
     same pair, alternating so that both see the same machine, after one warm-up call each: medians
     in ms of the frame (``none``, ``sgbm``) and of the guided frame's stages (core/guide.py:
