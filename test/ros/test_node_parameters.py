@@ -124,21 +124,31 @@ def gate_the_build(monkeypatch):
 
 
 def test_the_switch_lock_is_held_by_the_switching_thread_and_free_after(rig, tmp_path, monkeypatch):
-    """The model-switch lock is taken and released by the thread that switches (owner-checked: a
-    release on another thread raises), a second model change during the switch is refused, and
-    after it the lock is free and the new model serves."""
+    """The model-switch lock is taken and released by the thread that switches, a second model
+    change during the switch is refused, and after it the lock is free and the new model serves.
+
+    The node's plain Lock cannot say who holds it, so the test gives the switch an RLock, which
+    can: its owner is in its repr, and a release by any other thread raises. Before b91c9a1 the
+    parameter callback took the lock, on the caller's thread, and the switching thread released it.
+    """
+    owner_checked = threading.RLock()
+    monkeypatch.setattr(rig.node.switch, "lock", owner_checked)  # adaptation's copy unused here: adapt is off
     gate, building = gate_the_build(monkeypatch)
     k4 = write_constant_checkpoint(tmp_path / "constant_k4_single.pt", k=4, levels=1)
     result = rig.node.set_parameters_atomically([Parameter("k", value=4), Parameter("weights", value=str(k4))])
     assert result.successful, result.reason
     assert building.wait(timeout=30)
-    assert not rig.node.switch.lock.acquire(blocking=False), "the switch runs without the lock"
+    switching = rig.node.switch.thread
+    assert switching is not None and switching.name == "stereonet_model_switch" and switching.is_alive()
+    assert f"owner={switching.ident} " in repr(owner_checked), f"not held by the switching thread: {owner_checked!r}"
+    with pytest.raises(RuntimeError):  # and not by this one, whose set_parameters call ran the callbacks
+        owner_checked.release()
     busy = rig.node.set_parameters([Parameter("max_disparity", value=CONSTANT_D + 1)])[0]
     assert not busy.successful and "still in progress" in busy.reason
     gate.set()
     assert wait_until(lambda: rig.node.predictor.config.k == 4 and not rig.node.switch.busy(), timeout=30)
-    assert rig.node.switch.lock.acquire(blocking=False), "the lock was left held"
-    rig.node.switch.lock.release()
+    assert owner_checked.acquire(blocking=False), f"the lock was left held: {owner_checked!r}"
+    owner_checked.release()
     assert rig.node.status()["errors"] == {}
 
 
