@@ -148,6 +148,43 @@ def stamp_ns(msg):
     return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
 
 
+class Driver:
+    """Stands in for a camera driver beside a node running as its own process: a peer node that
+    publishes the four rectified inputs (reliable) under ``namespace`` and collects the node's
+    outputs (``out``); close() when done."""
+
+    def __init__(self, context, *, namespace: str = "", name: str = "test_driver") -> None:
+        prefix = f"{namespace}/" if namespace else ""
+        self.peer = Node(name, context=context)
+        self.pubs = {topic: self.peer.create_publisher(kind, prefix + topic, RELIABLE) for topic, kind in
+                     (("left/image_rect", Image), ("right/image_rect", Image),
+                      ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
+        self.out = Collector(self.peer, prefix=prefix)
+        self.spinner = Spinner(self.peer, context=context)
+
+    def connected(self) -> bool:
+        """The node subscribes to every input and publishes every output."""
+        return (all(p.get_subscription_count() > 0 for p in self.pubs.values())
+                and all(s.get_publisher_count() > 0 for s in self.out.subscriptions))
+
+    def send(self, stamp: int, *, views: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """One pair stamped ``stamp`` (ns) with its camera infos: ``views`` (left, right RGB uint8
+        images of make_info's size) as rgb8, or make_image's mono8 texture."""
+        for side in ("left", "right"):
+            self.pubs[f"{side}/camera_info"].publish(make_info(stamp, side=side))
+        for side, seed in (("left", 0), ("right", 3)):
+            if views is None:
+                image = make_image(stamp, seed=seed)
+            else:
+                view = views[0 if side == "left" else 1]
+                image = make_image(stamp, encoding="rgb8", frame_id=f"{side}_optical", data=view.tobytes())
+            self.pubs[f"{side}/image_rect"].publish(image)
+
+    def close(self) -> None:
+        self.spinner.stop()
+        self.peer.destroy_node()
+
+
 class Rig:
     """A StereoNet node plus a test node that publishes inputs and collects outputs."""
 

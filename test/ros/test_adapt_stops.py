@@ -17,23 +17,17 @@ import time
 
 import numpy as np
 import pytest
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import (
     CONSTANT_DISPARITY,
     CX_LEFT,
     CX_RIGHT,
-    RELIABLE,
-    Collector,
+    Driver,
     Rig,
-    Spinner,
     ended,
-    make_image,
-    make_info,
     wait_until,
     write_constant_checkpoint,
 )
-from sensor_msgs.msg import CameraInfo, Image
 from test_adapt_node import FAST, Watcher, _alive, feed_until, restarted_disparity, scene, send_scene
 
 from stereonet_ros.adaptation.worker import MAX_RESTARTS
@@ -120,29 +114,6 @@ def test_a_worker_killed_more_often_than_the_restart_limit_leaves_failed_with_an
         rig.close()
 
 
-class Driver:
-    """Stands in for a camera driver beside a node running as its own process."""
-
-    def __init__(self, context) -> None:
-        self.peer = Node("test_driver", context=context)
-        self.pubs = {name: self.peer.create_publisher(kind, name, RELIABLE) for name, kind in
-                     (("left/image_rect", Image), ("right/image_rect", Image),
-                      ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
-        self.out = Collector(self.peer)
-        self.spinner = Spinner(self.peer, context=context)
-
-    def send(self, stamp: int, seed: int) -> None:
-        left, right = scene(seed)
-        for side, view in (("left", left), ("right", right)):
-            self.pubs[f"{side}/camera_info"].publish(make_info(stamp, side=side))
-            self.pubs[f"{side}/image_rect"].publish(make_image(stamp, encoding="rgb8", frame_id=f"{side}_optical",
-                                                               data=view.tobytes()))
-
-    def close(self) -> None:
-        self.spinner.stop()
-        self.peer.destroy_node()
-
-
 # stereonet_node with the second write of adapted weights caught in the middle: the first file
 # torch.save writes for the node's second save_checkpoint call gets half its bytes, the node says
 # so on stdout, and that write blocks until the process is killed. Everything else is the real
@@ -192,7 +163,7 @@ def _wait_for_line(lines: queue.Queue, text: str, *, driver: Driver, timeout: fl
     stamp, seed, seen = 1_700_000_000_000_000_000, 0, []
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        driver.send(stamp, seed % 6)
+        driver.send(stamp, views=scene(seed % 6))
         stamp, seed = stamp + 100_000_000, seed + 1
         try:
             while True:

@@ -16,7 +16,6 @@ import numpy as np
 import pytest
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from ros_helpers import (
     BASELINE,
@@ -26,9 +25,8 @@ from ros_helpers import (
     CX_RIGHT,
     FX,
     RELIABLE,
-    Collector,
+    Driver,
     Rig,
-    Spinner,
     ended,
     make_image,
     make_info,
@@ -552,32 +550,19 @@ def test_entry_point_with_params_file_across_processes(tmp_path, context):
                       f"    weights: {weights}\n    device: cpu\n    qos_reliability: reliable\n    compile: false\n"
                       "    input_scale: 1\n    adapt_minutes: 2\n")  # integers for decimals, as people write them
     with ended(run_node(["--ros-args", "--params-file", str(params), "-r", "__ns:=/cam"])) as process:
-        peer = Node("cross_process_peer", context=context)
+        driver = Driver(context, namespace="/cam", name="cross_process_peer")
         try:
-            pubs = {name: peer.create_publisher(kind, f"/cam/{name}", RELIABLE) for name, kind in
-                    (("left/image_rect", Image), ("right/image_rect", Image),
-                     ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))}
-            out = Collector(peer, prefix="/cam/")
-            spinner = Spinner(peer, context=context)
-            try:
-                assert wait_until(lambda: all(p.get_subscription_count() > 0 for p in pubs.values())
-                                  and all(s.get_publisher_count() > 0 for s in out.subscriptions), timeout=60)
-                for index in range(3):
-                    # One pair at a time: a pair arriving while the model is busy would (by design)
-                    # replace the waiting one, and this test is about pairing across processes.
-                    stamp = (70 + index) * 1_000_000_000
-                    pubs["left/camera_info"].publish(make_info(stamp, side="left"))
-                    pubs["right/camera_info"].publish(make_info(stamp, side="right"))
-                    pubs["left/image_rect"].publish(make_image(stamp))
-                    pubs["right/image_rect"].publish(make_image(stamp, seed=3))
-                    assert out.wait_for(index + 1, timeout=60), f"no output for pair {index}"
-                assert [stamp_ns(m) for m in out.messages["disparity"]] == [70_000_000_000, 71_000_000_000,
-                                                                            72_000_000_000]
-                assert out.messages["disparity"][0].t == pytest.approx(BASELINE)
-            finally:
-                spinner.stop()
+            assert wait_until(driver.connected, timeout=60)
+            for index in range(3):
+                # One pair at a time: a pair arriving while the model is busy would (by design)
+                # replace the waiting one, and this test is about pairing across processes.
+                driver.send((70 + index) * 1_000_000_000)
+                assert driver.out.wait_for(index + 1, timeout=60), f"no output for pair {index}"
+            assert [stamp_ns(m) for m in driver.out.messages["disparity"]] == [70_000_000_000, 71_000_000_000,
+                                                                               72_000_000_000]
+            assert driver.out.messages["disparity"][0].t == pytest.approx(BASELINE)
         finally:
-            peer.destroy_node()
+            driver.close()
         process.send_signal(2)  # SIGINT: clean shutdown, no hang
         output, _ = process.communicate(timeout=20)
     assert process.returncode == 0, output
