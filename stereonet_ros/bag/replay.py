@@ -100,6 +100,8 @@ class Summary:
     processed: int = 0
     skipped: collections.Counter = dataclasses.field(default_factory=collections.Counter)
     warnings: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    # Each frame's share of its batch's StereoPipeline.infer: the network at input_scale with its
+    # confidence calibration and, with the guide, the matcher (overlapped) and the fusion; not the outputs.
     model_s: list = dataclasses.field(default_factory=list)
     guide: str = "none"  # the guide parameter the frames ran with
     matcher_s: list = dataclasses.field(default_factory=list)  # the guide's matcher, per frame (sgbm only)
@@ -500,7 +502,9 @@ def _print_summary(summary: Summary, stereo: StereoTopics, final: pathlib.Path, 
     frames_per_s = summary.processed / wall_s if wall_s > 0 else 0.0
     # No frame through the model (every pair skipped): no model time to give, rather than "nan ms".
     model = f"{statistics.median(summary.model_s) * 1e3:.1f} ms" if summary.model_s else "none (no frame processed)"
-    print(f"model time per frame (median): {model}; wall time {wall_s:.1f} s "
+    work = "network + confidence calibration" if summary.guide == "none" else \
+        f"network + guide {summary.guide}: matcher and fusion + confidence calibration"
+    print(f"frame time (median; {work}; outputs not included): {model}; wall time {wall_s:.1f} s "
           f"({frames_per_s:.2f} frames/s end to end)")
     if summary.guide != "none":
         matcher = f"{statistics.median(summary.matcher_s) * 1e3:.1f} ms" if summary.matcher_s else "none"

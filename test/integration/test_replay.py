@@ -502,7 +502,8 @@ def test_per_frame_problems_are_counted(tmp_path, weights, capsys):
     assert run_replay(tmp_path / "in", tmp_path / "out", "--weights", weights) == 0
     out = capsys.readouterr().out
     assert "pairs found: 2, processed: 0, skipped: 2" in out and "size_mismatch" in out
-    assert "model time per frame (median): none (no frame processed)" in out and "nan" not in out
+    assert "frame time (median; network + confidence calibration; outputs not included): none (no frame " \
+        "processed)" in out and "nan" not in out
     assert source == 2
 
 

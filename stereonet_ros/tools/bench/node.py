@@ -23,7 +23,9 @@ import tempfile
 import time
 
 from stereonet_ros.core.checkpoint import shipped_or_random_weights
+from stereonet_ros.core.matcher import GUIDES
 from stereonet_ros.core.predictor import StereoPredictor
+from stereonet_ros.pipeline.parameters import SPECS
 from stereonet_ros.pipeline.resources import fastdds_profile
 from stereonet_ros.tools.bench.common import guide_frame_ms, model_only_ms, scaled_sample
 from stereonet_ros.tools.node_process import start_node, stop_node
@@ -33,18 +35,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_bench node", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="640x480,960x540", help="comma-separated WxH list")
-    parser.add_argument("--k", type=int, default=3)
-    parser.add_argument("--refinement-levels", type=int, default=3)
+    # The node's own defaults (the parameter table's), so a bare run measures what the node serves.
+    parser.add_argument("--k", type=int, default=SPECS["k"].default)
+    parser.add_argument("--refinement-levels", type=int, default=SPECS["refinement_levels"].default)
     parser.add_argument("--weights", default="", help="checkpoint (default: shipped, else random weights: speed "
                                                        "does not depend on their values)")
-    parser.add_argument("--precision", default="auto")
+    parser.add_argument("--precision", default=SPECS["precision"].default)
     parser.add_argument("--no-compile", action="store_true", help="node and model-only timing without torch.compile")
     parser.add_argument("--rate", type=float, default=15.0, help="publish rate in Hz")
     parser.add_argument("--seconds", type=float, default=10.0, help="measurement time per size")
-    parser.add_argument("--guide", choices=("none", "sgbm"), default="none",
-                        help="the node's guide parameter; the frame's work is also timed in this process without "
-                             "and with the guide (its ratio, the issue-43 budget)")
-    parser.add_argument("--input-scales", default="1", metavar="S,S,...",
+    parser.add_argument("--guide", choices=GUIDES, default=SPECS["guide"].default,
+                        help="the node's guide parameter (default: the node's, %(default)s); the frame's work is "
+                             "also timed in this process without and with the guide (its ratio, the issue-43 budget)")
+    parser.add_argument("--input-scales", default=f"{SPECS['input_scale'].default:g}", metavar="S,S,...",
                         help="input_scale values of the in-process guide timing (the node runs at the first)")
     parser.add_argument("--soak", type=float, default=0.0, metavar="MINUTES",
                         help="soak mode: run the first size this long, report every minute")

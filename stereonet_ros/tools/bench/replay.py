@@ -2,10 +2,13 @@
 
 For each size, writes a temporary bag of the bundled pair resized (raw mono8, mcap), replays it
 with the given variant and reports the replay's frames/s and ms per frame next to the model-only
-median measured in this process on the same frame (the gap is the bag I/O, decoding and
-message building overhead), and the replay's own "model time per frame" (its summary: inference
-with the tensor conversions and the confidence calibration around the network) against OpenCV
-SGBM (MODE_SGBM, as stereo_image_proc runs it) on the same frame in the same process.
+median measured in this process on the same frame (the network alone: the gap is the guide,
+when on, and the bag I/O, decoding and message building), and the replay's own "frame time" (its
+summary: the network with the tensor conversions and the confidence calibration around it, and
+with the guide its matcher and fusion; not the outputs) against OpenCV SGBM (MODE_SGBM, as
+stereo_image_proc runs it) on the same frame in the same process. The replay runs with the
+node's defaults (the parameter table's: guide, input_scale, matcher_scale, ...) except what the
+options set.
 --breakdown times each stage of one frame's work outside the network (the same functions the
 node and the replay call), as ms and as % of the network's own time (predict: normalisation,
 padding, forward pass, confidence calibration and copy back):
@@ -35,6 +38,7 @@ from stereonet_ros.bag.io import MessageFactory, bag_reader
 from stereonet_ros.bag.sample_bag import write_bag
 from stereonet_ros.core.checkpoint import shipped_or_random_weights
 from stereonet_ros.core.fast import input_transform
+from stereonet_ros.core.matcher import GUIDES
 from stereonet_ros.core.model import pad_to_multiple
 from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
 from stereonet_ros.pipeline.frame import StereoPipeline
@@ -45,7 +49,7 @@ from stereonet_ros.pipeline.messages import (
     point_cloud_fields,
     stereo_geometry,
 )
-from stereonet_ros.pipeline.parameters import load_params_file
+from stereonet_ros.pipeline.parameters import SPECS, load_params_file
 from stereonet_ros.pipeline.sync import StereoFrame
 from stereonet_ros.tools.bench.common import model_only_ms, scaled_sample
 from stereonet_ros.training.baselines import sgbm_matcher
@@ -56,9 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="640x480,960x540")
     parser.add_argument("--frames", type=int, default=10)
-    parser.add_argument("--k", type=int, default=3)
-    parser.add_argument("--refinement-levels", type=int, default=3)
-    parser.add_argument("--precision", default="auto")
+    # The node's own defaults (the parameter table's), so a bare run measures what the node serves.
+    parser.add_argument("--k", type=int, default=SPECS["k"].default)
+    parser.add_argument("--refinement-levels", type=int, default=SPECS["refinement_levels"].default)
+    parser.add_argument("--precision", default=SPECS["precision"].default)
+    parser.add_argument("--guide", choices=GUIDES, default=SPECS["guide"].default,
+                        help="the replay's guide parameter (default: the node's, %(default)s)")
     parser.add_argument("--no-compile", action="store_true")
     parser.add_argument("--breakdown", action="store_true", help="also time each stage outside the network")
     return parser
@@ -76,10 +83,10 @@ def run(args: argparse.Namespace) -> int:
             return 1
         rows.append((size, *row))
     print(f"stereonet_bench replay: K={args.k}, refinement_levels={args.refinement_levels}, {args.precision}"
-          f"{'' if args.no_compile else ' compiled'}, "
+          f"{'' if args.no_compile else ' compiled'}, guide {args.guide}, "
           f"{args.frames} frames per size, weights {'shipped' if trained else 'random (timing only)'}")
     print(f"{'size':>9} | {'model-only ms':>13} | {'replay frames/s':>15} | {'replay ms/frame':>15} | overhead | "
-          f"replay model time ms | SGBM ms | model time / SGBM")
+          f"replay frame time ms | SGBM ms | frame time / SGBM")
     for size, model_ms, fps, per_frame, replay_model_ms, sgbm_ms in rows:
         print(f"{size:>9} | {model_ms:13.0f} | {fps:15.2f} | {per_frame:15.0f} | {per_frame / model_ms - 1:+7.1%} | "
               f"{replay_model_ms:20.1f} | {sgbm_ms:7.1f} | {replay_model_ms / sgbm_ms:16.2f}x")
@@ -87,8 +94,9 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _bench_size(args, weights, folder: pathlib.Path, width: int, height: int) -> tuple[float, ...] | None:
-    """(model-only ms, replay frames/s, replay ms/frame, the replay's median model time per frame
-    in ms, SGBM's median ms on the same frame) for a bag of the pair at this size."""
+    """(model-only ms, replay frames/s, replay ms/frame, the replay's median frame time (network,
+    calibration and, with the guide, its matcher and fusion) in ms, SGBM's median ms on the same
+    frame) for a bag of the pair at this size."""
     folder.mkdir()
     left, right, calibration = scaled_sample(width, height)
     for side, image in (("left", left), ("right", right)):
@@ -107,7 +115,8 @@ def _bench_size(args, weights, folder: pathlib.Path, width: int, height: int) ->
         sgbm_ms = float("nan")
     replay_args = replay.build_parser().parse_args([str(folder / "in"), str(folder / "out"), "--no-progress"])
     params = {**load_params_file(None), "k": args.k, "refinement_levels": args.refinement_levels,
-              "weights": str(weights), "device": "cpu", "precision": args.precision, "compile": not args.no_compile}
+              "weights": str(weights), "device": "cpu", "precision": args.precision, "compile": not args.no_compile,
+              "guide": args.guide}
     start = time.perf_counter()
     try:
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
