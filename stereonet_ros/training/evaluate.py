@@ -43,9 +43,10 @@ import time
 import numpy as np
 import torch
 
+from stereonet_ros.core import fusion
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.guide import Guide
-from stereonet_ros.core.matcher import fill_from_left, fuse_with_hints, matcher_fill, occlusion_fill
+from stereonet_ros.core.matcher import fill_from_left, fuse_with_hints, matcher_fill
 from stereonet_ros.core.model import pad_to_multiple, upsample_disparity
 from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
 from stereonet_ros.data import readers
@@ -252,8 +253,8 @@ class Evaluation:
         """The scene's served output split by pixel class (BUDGET_CLASSES), each class's metrics;
         the classes partition the image, so their pixels and bad pixels sum to the served row's."""
         hinted = np.isfinite(hints)
-        occluded = np.isfinite(occlusion_fill(hints)) & ~hinted
-        masks = {"hinted": hinted, "network": ~hinted & ~occluded, "occlusion": occluded}
+        network = fusion.network_decided(torch.from_numpy(hints)).numpy()  # the served rule itself
+        masks = {"hinted": hinted, "network": network, "occlusion": ~hinted & ~network}
         metrics = {}
         for name, mask in masks.items():
             scene = Accumulator()
