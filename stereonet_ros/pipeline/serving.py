@@ -27,9 +27,12 @@ class Mailbox:
 
     def put(self, item) -> bool:
         """Leave ``item`` for the taker; True when it replaced one not taken yet."""
+        return self.replace(item) is not None
+
+    def replace(self, item):
+        """Leave ``item`` for the taker; the one it replaced (not taken yet), else None."""
         with self._ready:
-            replaced = self._item is not None
-            self._item = item
+            replaced, self._item = self._item, item
             self._ready.notify()
         return replaced
 

@@ -20,13 +20,10 @@ import contextlib
 import json
 import os
 import sys
-import threading
-import time
 from operator import attrgetter
 from typing import Any
 
 import rclpy
-import torch
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -38,11 +35,8 @@ from std_msgs.msg import String
 from stereonet_ros.adaptation.worker import AdaptationSupervisor
 from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.predictor import StereoPredictor
-from stereonet_ros.pipeline.frame import FrameSkipped, StereoPipeline
+from stereonet_ros.pipeline.frame import StereoPipeline
 from stereonet_ros.pipeline.health import HealthMonitor, SpeedNote
-from stereonet_ros.pipeline.messages import (
-    stamp_to_ns,
-)
 from stereonet_ros.pipeline.parameters import (
     MODEL_PARAMETERS,
     PARAMETERS,
@@ -66,8 +60,8 @@ from stereonet_ros.ros.node_parameters import (
     with_advice,
 )
 from stereonet_ros.ros.node_switch import ModelSwitch
+from stereonet_ros.ros.node_worker import ERROR_THROTTLE_S, InferenceWorker
 
-ERROR_THROTTLE_S = 2.0
 DIAGNOSTICS_PERIOD_S = 1.0  # diagnostic_updater's default rate
 ADAPT_POLL_S = 0.5  # how often the adaptation worker's news are read
 
@@ -176,10 +170,10 @@ class StereoNetNode(Node):
         self.rectifier = Rectifier() if self.params["rectify"] else None
         self.input_check = None if self.params["rectify"] else RectificationCheck()
         self._input_warned = False
-        self._mailbox = Mailbox()
+        self.mailbox = Mailbox()
         self.stats = Stats()
         self.health = HealthMonitor(window_s=self.params["status_period"])
-        self.input = NodeInputs(self, self.params, mailbox=self._mailbox, stats=self.stats, health=self.health,
+        self.input = NodeInputs(self, self.params, mailbox=self.mailbox, stats=self.stats, health=self.health,
                                 report_error=self._error)
         self.outputs = Outputs(self, params=self.params)
         self.online = NodeAdaptation(
@@ -193,8 +187,7 @@ class StereoNetNode(Node):
         self.add_pre_set_parameters_callback(decimals_as_floats)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self.add_post_set_parameters_callback(self._after_set_parameters)
-        self._worker = threading.Thread(target=self._work, name="stereonet_inference", daemon=True)
-        self._worker.start()
+        self.worker = InferenceWorker(self, pipelined=self.predictor.device.type == "cuda")
         self.create_timer(self.params["status_period"], self._report_status)
         self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
         self.create_timer(ADAPT_POLL_S, self.online.poll)
@@ -275,116 +268,6 @@ class StereoNetNode(Node):
         not checked again, no switch started; a value the user set since this call wins."""
         self._own.set(values)
 
-    # ---- worker thread: prepare, infer, publish -------------------------------------------------
-    def _work(self) -> None:
-        while (taken := self._mailbox.take()) is not None:
-            frame, queued_at = taken
-            try:
-                self._process(frame, queued_at)
-            except Exception as error:  # never let one frame kill the worker
-                if not self.context.ok():  # SIGINT/SIGTERM shut the context down mid-frame: a clean stop
-                    return
-                self._error(f"unexpected:{type(error).__name__}", f"frame {frame.stamp_ns} failed: {error!r}",
-                            frame_failed=True)
-
-    def _process(self, frame, queued_at: float) -> None:
-        started = time.perf_counter()
-        if self.predictor.device.type == "cpu":
-            self.threads.use(held_by_adaptation=self.online.cores_held())
-        pipeline = self.pipeline  # one model for the whole frame, even if a switch lands meanwhile
-        prepared = self._prepare(pipeline, frame)
-        if prepared is None:
-            return
-        wanted = self.outputs.wanted(prepared)
-        self.outputs.publish_rectified(frame.left_image.header, prepared)
-        if not any(wanted.values()):
-            self.stats.skipped_no_subscriber += 1
-            self.health.record("unwatched")
-            self.online.offer(prepared)
-            return
-        decode_s = time.perf_counter() - started
-        self._note_input(prepared)
-        inferred = self._infer(pipeline, frame, prepared)
-        if inferred is None:
-            return
-        prediction, inference_s = inferred
-        outputs = pipeline.outputs(prepared, prediction, depth=wanted["depth"], points=wanted["points"],
-                                   min_depth=self.params["min_depth"], max_depth=self.params["max_depth"],
-                                   confidence_threshold=self.params["confidence_threshold"],
-                                   input_scale=self.params["input_scale"])
-        header = frame.left_image.header
-        self.outputs.publish(header, prepared, outputs, wanted)
-        self.health.published(_stamp_age_s(self, header.stamp))
-        self.stats.record(decode=decode_s, inference=inference_s, frame=time.perf_counter() - started,
-                          pipeline=time.monotonic() - queued_at, latency=_stamp_age_s(self, header.stamp),
-                          **({"matcher": pipeline.matcher_seconds} if pipeline.guide != "none" else {}))
-        first_frames = self.speed.record(inference_s)
-        if first_frames:
-            self.get_logger().info(first_frames)
-        self.online.offer(prepared)  # after publishing: the frame's latency is not the adaptation's
-
-    def _prepare(self, pipeline: StereoPipeline, frame):
-        """Decode and check the pair; None when it is skipped (the error names the topic)."""
-        try:
-            prepared = pipeline.prepare(frame, rectifier=self.rectifier, check=self.input_check)
-        except FrameSkipped as skipped:
-            topics = [self.input.image_topics[skipped.side]] if skipped.side else list(self.input.image_topics.values())
-            self._error(skipped.kind, f"{', '.join(topics)}: {skipped}", frame_failed=True)
-            return None
-        self._warn_if_not_rectified()
-        # Disparity is still published without usable calibration; the status says why depth is not.
-        self.stats.depth_missing = prepared.calibration_error or ""
-        if prepared.calibration_error:
-            self._error("camera_info", f"{self.input.info_topics}: {prepared.calibration_error}")
-        return prepared
-
-    def _infer(self, pipeline: StereoPipeline, frame, prepared):
-        """(prediction, seconds) for the prepared pair; None when it is skipped (counted, logged).
-        The guide is the one set now: a run-time change takes effect on the next frame."""
-        pipeline.guide, pipeline.matcher_scale = self.params["guide"], self.params["matcher_scale"]
-        failures = pipeline.matcher_failures
-        try:
-            (prediction,), inference_s = pipeline.infer([prepared], input_scale=self.params["input_scale"])
-        except ValueError as error:
-            self._error("bad_input", f"frame at stamp {frame.stamp_ns} ns skipped: {error}", frame_failed=True)
-            return None
-        except RuntimeError as error:  # CUDA out of memory and friends: skip this frame, keep going
-            self._error("inference", f"frame at stamp {frame.stamp_ns} ns skipped, inference failed: {error}",
-                        frame_failed=True)
-            _release_cuda_memory()
-            return None
-        if pipeline.matcher_failures > failures:  # the frame was served, by the network alone
-            self.stats.matcher_failures += 1
-            message = (f"frame at stamp {frame.stamp_ns} ns: the guide's matcher failed "
-                       f"({pipeline.last_matcher_failure}); served the network's answer alone")
-            if self.stats.count_error("matcher", message, throttle_s=ERROR_THROTTLE_S):
-                self.get_logger().warning(message)
-        return prediction, inference_s
-
-    def _warn_if_not_rectified(self) -> None:
-        """Once: the images called rectified do not look rectified (pipeline/rectify.py's check)."""
-        if self._input_warned or self.input_check is None or not self.input_check.not_rectified:
-            return
-        self._input_warned = True
-        message = self.input_check.message(f"If {self.input.image_topics['left']} carries raw camera images, start the "
-                                           "node with rectify: true (it subscribes to left/image_raw and "
-                                           "right/image_raw and rectifies them with their camera_info).")
-        self.stats.input_warning = message
-        self.health.warn("input_not_rectified", message)
-        self.get_logger().warning(message)
-
-    def _note_input(self, prepared) -> None:
-        """Remember the input's size (a new model compiles for it) and say when it changes: the
-        network is served at the new size (compiled anew where compiled), without a restart."""
-        current = (prepared.left.shape, prepared.left.dtype, prepared.color_order)
-        if self._last_input is not None and current[0][:2] != self._last_input[0][:2]:
-            (old_h, old_w), (new_h, new_w) = self._last_input[0][:2], current[0][:2]
-            self.stats.size_changes += 1
-            self.get_logger().info(f"input size changed from {old_w}x{old_h} to {new_w}x{new_h}"
-                                   + (" (compiling for it; this frame waits)" if self.params["compile"] else ""))
-        self.stats.input_size = f"{current[0][1]}x{current[0][0]}"
-        self._last_input = current
-
     # ---- reporting ----------------------------------------------------------------------------
     def _error(self, kind: str, message: str, *, frame_failed: bool = False) -> None:
         """Count every error; log each kind at most once per ERROR_THROTTLE_S. frame_failed: the
@@ -415,8 +298,8 @@ class StereoNetNode(Node):
     def stop(self) -> None:
         """Before destroy_node(): the inference thread, a model switch in flight and the adaptation
         (its worker and its switch) end, waited for."""
-        self._mailbox.close()
-        self._worker.join(timeout=10.0)
+        self.mailbox.close()
+        self.worker.join(timeout=10.0)
         self.switch.join()
         self.online.close()
 
@@ -434,16 +317,6 @@ def _startup_predictor(p: dict[str, Any], *, node_name: str, logger) -> tuple[St
     except (CheckpointError, ValueError) as error:
         raise StartupError(f"{error} (parameters: k={p['k']}, refinement_levels={p['refinement_levels']}, "
                            f"weights={p['weights']!r})") from error
-
-
-def _stamp_age_s(node, stamp) -> float:
-    """Camera stamp to now, on the node's clock (sim time aware)."""
-    return (node.get_clock().now().nanoseconds - stamp_to_ns(stamp)) * 1e-9
-
-
-def _release_cuda_memory() -> None:
-    if torch.cuda.is_available():
-        torch.cuda.empty_cache()
 
 
 if __name__ == "__main__":

@@ -211,3 +211,54 @@ def test_a_failing_matcher_serves_the_networks_answer_counts_and_warns_once_a_pe
         assert len(matcher_warnings) == 1 and "served the network's answer" in matcher_warnings[0], warnings
     finally:
         rig.close()
+
+
+def test_pipelined_frames_match_the_next_frame_while_the_network_runs_this_one(context, checkpoint, chair,
+                                                                                 monkeypatch):
+    """The GPU way (ros/node_worker.py), forced on here on the CPU: while the network holds frame 1,
+    frame 2 arrives, is prepared and its matcher runs (on the preparing thread) before frame 1's
+    network returns; frame 2 is then served with those hints (no second match), and both frames
+    are what the serial way publishes."""
+    from stereonet_ros.core import guide
+    from stereonet_ros.ros import node_worker
+    events, busy, release = [], threading.Event(), threading.Event()
+    matcher = guide.guide_hints
+
+    def counted(*args, **kwargs):
+        result = matcher(*args, **kwargs)
+        events.append("matched")
+        return result
+    monkeypatch.setattr(guide, "guide_hints", counted)
+    original = node_worker.InferenceWorker.__init__
+    monkeypatch.setattr(node_worker.InferenceWorker, "__init__",
+                        lambda self, node, pipelined: original(self, node, pipelined=True))
+    rig = Rig(context, checkpoint, guide="sgbm", status_period=0.3)
+    try:
+        assert rig.node.worker.pipelined and len(rig.node.worker._threads) == 2
+        infer = rig.node.pipeline.infer
+
+        def held_infer(prepared, **options):
+            events.append(("infer", options.get("matched") is not None))
+            if not busy.is_set():
+                busy.set()
+                assert release.wait(timeout=30), "the test never released the worker"
+            result = infer(prepared, **options)
+            events.append("inferred")
+            return result
+        rig.node.pipeline.infer = held_infer
+        send_chair(rig, 40_000_000_000, chair)
+        assert busy.wait(timeout=20), "the first pair never reached the model"
+        send_chair(rig, 40_100_000_000, chair)
+        assert wait_until(lambda: events.count("matched") == 2), events  # frame 2 matched, frame 1 still held
+        held = list(events)
+        assert sorted(map(str, held)) == sorted(map(str, ["matched", "matched", ("infer", True)])), held
+        release.set()
+        assert rig.out.wait_for(2)
+        assert events[len(held):] == ["inferred", ("infer", True), "inferred"], events  # frame 2: its early match
+        send_chair(rig, 40_200_000_000, chair)
+        assert rig.out.wait_for(3)
+        np.testing.assert_array_equal(disparity_of(rig, 1), disparity_of(rig, 0))
+        np.testing.assert_array_equal(disparity_of(rig, 2), disparity_of(rig, 0))
+        assert events.count("matched") == 3  # one match per frame, none twice
+    finally:
+        rig.close()
