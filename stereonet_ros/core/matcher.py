@@ -72,13 +72,14 @@ def make_sgbm(num_disparities: int, *, block_size: int = 5, uniqueness: int = 10
 
 
 GUIDES = ("none", "sgbm")  # the guide parameter's values: no matcher, or SGBM's confident pixels
-# The probability that a confident SGBM pixel is within 2 px of the truth: 1 - its bad-2 on the 53
-# labelled training pairs (8.0 %, the model card's teacher section); the confidence of a pixel the
-# guide's hint decides.
-HINT_CONFIDENCE = 0.92
-# The confidence of a pixel the occlusion fill decides: measured within 2 px at 74 % of them on the
-# development set and 53 % on the DrivingStereo frames (docs/guide.md): about a coin's.
-OCCLUSION_CONFIDENCE = 0.5
+# The confidence of a pixel the guide's hint decides: the guide's matcher (pad_left, the band's
+# refusal, range 192) within 2 px of the truth at 93.4 % of its pixels on the 53 labelled training
+# pairs (issue 48; 95.7 % in the left band; the development set and DrivingStereo were not used).
+HINT_CONFIDENCE = 0.93
+# The confidence of a pixel the occlusion fill decides: within 2 px at 73.7 % of them on the same
+# training pairs (75.4 % on the development set, 56.3 % on the DrivingStereo frames: a car camera's
+# occlusions are filled worse; docs/guide.md).
+OCCLUSION_CONFIDENCE = 0.74
 # px: how much longer than the disparity jump a hole may be and still be filled as an occlusion;
 # 2-32 measured within 0.1 point of bad-2 of each other on both sets (docs/guide.md), 8 chosen.
 OCCLUSION_MARGIN_PX = 8.0

@@ -46,6 +46,9 @@ BENCHES = {
               "model-only latency of every variant and option, next to OpenCV SGBM in the same run"),
     "node": ("stereonet_ros.tools.bench.node", ("ros",),
              "the node end to end over loopback DDS (frames/s, latency), next to the model alone"),
+    "guide": ("stereonet_ros.tools.bench.guide", (),
+              "the guided frame's stages (matcher, network, fusion) per input_scale and matcher_scale, next to "
+              "plain SGBM"),
     "replay": ("stereonet_ros.tools.bench.replay", (),
                "frames/s of stereonet_replay next to the model alone; --breakdown: the frame's stages"),
     "train": ("stereonet_ros.tools.bench.train", (), "the trainer's step speed for each option, in one process"),

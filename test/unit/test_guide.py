@@ -149,3 +149,16 @@ def test_the_bench_times_the_frame_with_and_without_the_guide(predictor, scene, 
     assert abs(parts - timing["sgbm"]) <= 0.1 * timing["sgbm"], timing
     assert timing["wait"] >= delay_s * 1e3 - timing["network"] - 50
     assert timing["pipelined"] >= timing["matcher"]  # the slower stage sets the rate
+
+
+def test_the_guide_bench_prints_a_row_per_setting_with_plain_sgbm_beside_it(capsys):
+    """`stereonet_bench guide`: one row per input_scale and matcher_scale (full size once), each
+    with its stages and the plain SGBM frame of the same process."""
+    from stereonet_ros.tools.bench import guide as bench_guide
+    args = bench_guide.build_parser().parse_args(["--sizes", "256x96", "--input-scales", "1,0.5",
+                                                  "--matcher-scales", "0,1", "--repeats", "1", "--precision", "fp32"])
+    assert bench_guide.run(args) == 0
+    rows = [line.split("|") for line in capsys.readouterr().out.splitlines() if line.strip().startswith("256x96")]
+    assert [(float(row[1]), float(row[2])) for row in rows] == [(1.0, 0.0), (0.5, 0.0), (0.5, 1.0)]
+    for row in rows:
+        assert float(row[3]) > 0 and float(row[4]) > 0 and float(row[11]) > 0  # none, sgbm, plain SGBM ms
