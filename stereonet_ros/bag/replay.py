@@ -500,17 +500,27 @@ def _print_summary(summary: Summary, stereo: StereoTopics, final: pathlib.Path, 
     for kind, count in sorted(summary.warnings.items()):
         print(f"  warning {count} x {kind}: e.g. {summary.first_messages.get(kind, '')}")
     frames_per_s = summary.processed / wall_s if wall_s > 0 else 0.0
-    # No frame through the model (every pair skipped): no model time to give, rather than "nan ms".
-    model = f"{statistics.median(summary.model_s) * 1e3:.1f} ms" if summary.model_s else "none (no frame processed)"
     work = "network + confidence calibration" if summary.guide == "none" else \
         f"network + guide {summary.guide}: matcher and fusion + confidence calibration"
-    print(f"frame time (median; {work}; outputs not included): {model}; wall time {wall_s:.1f} s "
+    print(f"frame time ({work}; outputs not included): {_frame_times(summary.model_s)}; wall time {wall_s:.1f} s "
           f"({frames_per_s:.2f} frames/s end to end)")
     if summary.guide != "none":
         matcher = f"{statistics.median(summary.matcher_s) * 1e3:.1f} ms" if summary.matcher_s else "none"
         print(f"guide: {summary.guide} (its confident pixels guide each frame; matcher time per frame (median): "
               f"{matcher})")
     print(f"topics written: {', '.join(stereo.output(name) for name in OUTPUT_TOPICS)}")
+
+
+def _frame_times(seconds: list[float]) -> str:
+    """The frames' median, the first frame apart (it waits for the compilation when compile is on);
+    "none" when no frame went through the model, rather than "nan ms"."""
+    if not seconds:
+        return "none (no frame processed)"
+    if len(seconds) == 1:
+        return f"{seconds[0] * 1e3:.1f} ms (one frame, the first: compilation included when compile is on)"
+    others = "frame 2" if len(seconds) == 2 else f"frames 2-{len(seconds)}"
+    return (f"median {statistics.median(seconds[1:]) * 1e3:.1f} ms over {others}, the first "
+            f"{seconds[0] * 1e3:.1f} ms (compilation included when compile is on)")
 
 
 def _move_into_place(temporary: pathlib.Path, final: pathlib.Path) -> None:

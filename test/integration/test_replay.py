@@ -502,9 +502,17 @@ def test_per_frame_problems_are_counted(tmp_path, weights, capsys):
     assert run_replay(tmp_path / "in", tmp_path / "out", "--weights", weights) == 0
     out = capsys.readouterr().out
     assert "pairs found: 2, processed: 0, skipped: 2" in out and "size_mismatch" in out
-    assert "frame time (median; network + confidence calibration; outputs not included): none (no frame " \
-        "processed)" in out and "nan" not in out
+    assert "frame time (network + confidence calibration; outputs not included): none (no frame processed)" \
+        in out and "nan" not in out
     assert source == 2
+
+
+def test_the_frame_time_keeps_the_first_frame_apart():
+    """The first frame waits for the compilation: the median is over the others, the first shown beside it."""
+    assert replay._frame_times([]) == "none (no frame processed)"
+    assert replay._frame_times([30.0, 1.0, 3.0, 2.0]).startswith(
+        "median 2000.0 ms over frames 2-4, the first 30000.0 ms")
+    assert replay._frame_times([0.5]).startswith("500.0 ms (one frame, the first")
 
 
 # The replay in a process of its own whose model is slow on purpose: after two frames it signals

@@ -73,7 +73,9 @@ def test_guide_sgbm_in_the_yaml_guides_every_frame_and_the_summary_names_it(tmp_
     found = re.search(r"^guide: sgbm .*matcher time per frame \(median\): ([0-9.]+) ms", guided_summary, re.M)
     assert found and float(found.group(1)) > 0, guided_summary
     # The frame time says what it includes: the guide's matcher and fusion with the guide, not without.
-    assert re.search(r"^frame time \(median; network \+ guide sgbm: matcher and fusion \+ confidence calibration; "
-                     r"outputs not included\): [0-9.]+ ms", guided_summary, re.M), guided_summary
-    assert re.search(r"^frame time \(median; network \+ confidence calibration; outputs not included\): [0-9.]+ ms",
+    # (two frames: the second's time is the median, the first, compiled or not, apart)
+    assert re.search(r"^frame time \(network \+ guide sgbm: matcher and fusion \+ confidence calibration; outputs "
+                     r"not included\): median [0-9.]+ ms over frame 2, the first [0-9.]+ ms", guided_summary,
+                     re.M), guided_summary
+    assert re.search(r"^frame time \(network \+ confidence calibration; outputs not included\): median [0-9.]+ ms",
                      unguided_summary, re.M), unguided_summary
