@@ -11,6 +11,15 @@ import numpy as np
 
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data.sample import load_sample_pair
+from stereonet_ros.pipeline.parameters import SPECS
+
+
+def add_node_defaults(parser) -> None:
+    """--k, --refinement-levels and --precision with the node's own defaults (the parameter
+    table's), so a bare benchmark run measures what the node serves."""
+    parser.add_argument("--k", type=int, default=SPECS["k"].default)
+    parser.add_argument("--refinement-levels", type=int, default=SPECS["refinement_levels"].default)
+    parser.add_argument("--precision", default=SPECS["precision"].default)
 
 
 def scaled_sample(width: int, height: int) -> tuple[np.ndarray, np.ndarray, dict]:

@@ -18,8 +18,7 @@ import time
 
 from stereonet_ros.core.checkpoint import shipped_or_random_weights
 from stereonet_ros.core.predictor import StereoPredictor
-from stereonet_ros.pipeline.parameters import SPECS
-from stereonet_ros.tools.bench.common import guide_frame_ms, scaled_sample
+from stereonet_ros.tools.bench.common import add_node_defaults, guide_frame_ms, scaled_sample
 from stereonet_ros.training.baselines import BASELINES
 
 
@@ -27,9 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_bench guide", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="960x540", help="comma-separated WxH list")
-    parser.add_argument("--k", type=int, default=SPECS["k"].default)
-    parser.add_argument("--refinement-levels", type=int, default=SPECS["refinement_levels"].default)
-    parser.add_argument("--precision", default=SPECS["precision"].default)
+    add_node_defaults(parser)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--compile", action="store_true", help="torch.compile the network (the node's compile)")
     parser.add_argument("--input-scales", default="1,0.75,0.5", metavar="S,S,...")

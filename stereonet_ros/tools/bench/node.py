@@ -27,7 +27,7 @@ from stereonet_ros.core.matcher import GUIDES
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.pipeline.parameters import SPECS
 from stereonet_ros.pipeline.resources import fastdds_profile
-from stereonet_ros.tools.bench.common import guide_frame_ms, model_only_ms, scaled_sample
+from stereonet_ros.tools.bench.common import add_node_defaults, guide_frame_ms, model_only_ms, scaled_sample
 from stereonet_ros.tools.node_process import start_node, stop_node
 
 
@@ -35,12 +35,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stereonet_bench node", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="640x480,960x540", help="comma-separated WxH list")
-    # The node's own defaults (the parameter table's), so a bare run measures what the node serves.
-    parser.add_argument("--k", type=int, default=SPECS["k"].default)
-    parser.add_argument("--refinement-levels", type=int, default=SPECS["refinement_levels"].default)
+    add_node_defaults(parser)
     parser.add_argument("--weights", default="", help="checkpoint (default: shipped, else random weights: speed "
                                                        "does not depend on their values)")
-    parser.add_argument("--precision", default=SPECS["precision"].default)
     parser.add_argument("--no-compile", action="store_true", help="node and model-only timing without torch.compile")
     parser.add_argument("--rate", type=float, default=15.0, help="publish rate in Hz")
     parser.add_argument("--seconds", type=float, default=10.0, help="measurement time per size")

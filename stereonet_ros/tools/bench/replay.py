@@ -51,7 +51,7 @@ from stereonet_ros.pipeline.messages import (
 )
 from stereonet_ros.pipeline.parameters import SPECS, load_params_file
 from stereonet_ros.pipeline.sync import StereoFrame
-from stereonet_ros.tools.bench.common import model_only_ms, scaled_sample
+from stereonet_ros.tools.bench.common import add_node_defaults, model_only_ms, scaled_sample
 from stereonet_ros.training.baselines import sgbm_matcher
 
 
@@ -60,10 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", default="640x480,960x540")
     parser.add_argument("--frames", type=int, default=10)
-    # The node's own defaults (the parameter table's), so a bare run measures what the node serves.
-    parser.add_argument("--k", type=int, default=SPECS["k"].default)
-    parser.add_argument("--refinement-levels", type=int, default=SPECS["refinement_levels"].default)
-    parser.add_argument("--precision", default=SPECS["precision"].default)
+    add_node_defaults(parser)
     parser.add_argument("--guide", choices=GUIDES, default=SPECS["guide"].default,
                         help="the replay's guide parameter (default: the node's, %(default)s)")
     parser.add_argument("--no-compile", action="store_true")

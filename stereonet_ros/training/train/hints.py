@@ -6,7 +6,7 @@ served_hints): the guide's matcher with pad_left, its band refusal, its search r
 labelled view, generated scenes included. So the holes a network learns on are the served ones
 (occlusions, textureless surfaces, the crop's left band with no match and no hint, SGBM's speckle
 removals), not random blocks of pixels SGBM got right. A share ``scale_fraction`` of the views
-gets its hints as the node makes them at input_scale ``scale``: matched on the view brought up to
+gets its hints as the node makes them at input_scale SCALED_INPUT: matched on the view brought up to
 the "full" frame (1 / scale), then area-averaged back (core/predictor.py: scaled_hints).
 
 The loss weights the pixels the fusion leaves to the network (core/fusion.py: network_decided)
@@ -26,6 +26,8 @@ from stereonet_ros.core.fusion import network_decided
 from stereonet_ros.core.guide import served_hints
 from stereonet_ros.core.predictor import scaled_hints
 
+SCALED_INPUT = 0.5  # the input_scale a share scale_fraction of the views is given hints at (the node's cheap setting)
+
 
 def as_uint8(image: torch.Tensor) -> np.ndarray:
     """A sample's (3, H, W) image in [-1, 1] -> (H, W, 3) uint8 RGB, as a camera would give it
@@ -44,10 +46,10 @@ class ServedHints:
     hint_free_fraction: float = 0.2
     weight: float = 4.0
     scale_fraction: float = 0.25
-    scale: float = 0.5
 
     def __post_init__(self) -> None:
-        if not self.weight > 0 or not 0.0 <= self.hint_free_fraction <= 1.0 or not 0.0 <= self.scale_fraction <= 1.0:
+        fractions = (self.hint_free_fraction, self.scale_fraction)
+        if self.weight <= 0 or not all(0.0 <= fraction <= 1.0 for fraction in fractions):
             raise ValueError(f"served hints: weight {self.weight} must be above 0, hint_free_fraction "
                              f"{self.hint_free_fraction} and scale_fraction {self.scale_fraction} in [0, 1]")
 
@@ -72,7 +74,7 @@ class ServedHints:
         if bool(view.get("teacher", False)):
             return nothing, torch.ones_like(view["disparity"])
         draws = torch.rand(2, generator=generator)
-        scale = self.scale if float(draws[0]) < self.scale_fraction else 1.0
+        scale = SCALED_INPUT if float(draws[0]) < self.scale_fraction else 1.0
         hints = self.hints(view["left"], view["right"], input_scale=scale)
         weights = 1.0 + (self.weight - 1.0) * network_decided(hints).float()
         return (nothing if float(draws[1]) < self.hint_free_fraction else hints), weights

@@ -91,13 +91,10 @@ def _model_and_schedule_arguments(parser) -> None:
 
 def _hint_arguments(parser) -> None:
     parser.add_argument("--hints", choices=("none", "sgbm", "served"), default="none",
-                        help="sgbm: train a hint-aware network (the guide's third way, docs/guide.md): every real "
-                             "pair also gets the matcher's confident pixels as hints (a teacher pair a random half "
-                             "of them, its loss on the other half); served: every labelled view (generated scenes "
-                             "too) gets the hints the node would serve it with, made from the view itself, the "
-                             "pixels the fusion leaves to the network weighted by --served-weight, and best.pt "
-                             "chosen where the network decides (issue 48); an unguided --finetune file is widened "
-                             "by zero weights first, so step 0 gives its output")
+                        help="a hint-aware network (an unguided --finetune file widened by zero weights): sgbm, "
+                             "each real pair with the matcher's confident pixels (a teacher pair half of them); "
+                             "served, each labelled view with the node's hints for it, the network's pixels weighed "
+                             "by --served-weight and best.pt chosen on them (docs/training.md)")
     parser.add_argument("--served-weight", type=float, default=4.0, metavar="W",
                         help="with --hints served: loss weight of the pixels the guide's fusion leaves to the "
                              "network (the others 1)")
