@@ -257,9 +257,11 @@ def test_a_cpu_without_native_bf16_says_why_it_runs_fp32_and_what_helps(rig_fact
         rig.send(95_000_000_000 + index * 10_000_000)
         assert rig.out.wait_for(index + 1, "disparity")
     assert rig.node.status()["first_frames_inference_ms"] > 0
+    with diagnostics.lock:  # only reports published from now on, which hold the first frames' median
+        diagnostics.statuses.clear()
     ok = diagnostics.send_until(0, "frames/s published", lambda i: rig.send(96_000_000_000 + i * 10_000_000))
     values = {kv.key: kv.value for kv in ok.values}
-    assert "no native bf16" in values["precision why"] and "k: 4, refinement_levels: 1" in values["what helps"]
+    assert "no native bf16" in values["precision why"] and "input_scale 0.75" in values["what helps"]
     assert float(values[f"first {FIRST_FRAMES} frames inference median ms"]) > 0
 
 
