@@ -79,7 +79,7 @@ class StageSeconds:
 class Guide:
     """The guide for one predictor. matcher_scale: the matcher runs on the images resized by this
     factor (1: full resolution; below 1, its hints are brought back to the full size, nearest
-    neighbour); 0: the frame's input_scale, the network's own (MATCHER_SCALES); stages: the last
+    neighbour); 0: the frame's input_scale, the network's own; stages: the last
     predict_batch's StageSeconds; matcher_failures: frames the matcher failed on since this guide
     was made (each one served by the network alone)."""
 

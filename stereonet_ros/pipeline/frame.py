@@ -86,7 +86,6 @@ class StereoPipeline:
         self.delta_d = float(measured) if measured else DEFAULT_DELTA_D
         self.guide = guide
         self._guided = Guide(predictor, matcher_scale=matcher_scale)
-        self.matcher_seconds = 0.0  # the last infer's matcher time (0 without the guide)
         self.stages: StageSeconds | None = None  # the last guided infer's stages (None without the guide)
 
     @classmethod
@@ -189,13 +188,18 @@ class StereoPipeline:
         if self.guide == "none":
             for job in matched or ():
                 job.cancel()
-            self.matcher_seconds, self.stages = 0.0, None
+            self.stages = None
             predictions = self.predictor.predict_batch(lefts, rights, color_order=order, input_scale=input_scale)
         else:
             predictions = self._guided.predict_batch(lefts, rights, color_order=order, input_scale=input_scale,
                                                      matched=matched)
-            self.matcher_seconds, self.stages = self._guided.matcher_seconds, self._guided.stages
+            self.stages = self._guided.stages
         return predictions, time.perf_counter() - start
+
+    @property
+    def matcher_seconds(self) -> float:
+        """The last infer's matcher time (s; 0 without the guide), overlapped or not."""
+        return self.stages.matcher if self.stages is not None else 0.0
 
     @property
     def matcher_failures(self) -> int:

@@ -114,7 +114,7 @@ class InferenceWorker:
         self._note_input(prepared)
         matched = None
         if match:
-            pipeline.guide, pipeline.matcher_scale = node.params["guide"], node.params["matcher_scale"]
+            self._guide_as_set(pipeline)
             matched = pipeline.match([prepared], input_scale=node.params["input_scale"])
         return Begun(frame, queued_at, started, pipeline, prepared, wanted, decode_s, matched)
 
@@ -161,7 +161,7 @@ class InferenceWorker:
         The guide is the one set now: a run-time change takes effect on the next frame. A failed
         matcher leaves the frame to the network alone, counted and warned about once a period."""
         node = self.node
-        pipeline.guide, pipeline.matcher_scale = node.params["guide"], node.params["matcher_scale"]
+        self._guide_as_set(pipeline)
         failures = pipeline.matcher_failures
         try:
             (prediction,), inference_s = pipeline.infer([prepared], input_scale=node.params["input_scale"],
@@ -182,6 +182,10 @@ class InferenceWorker:
             if node.stats.count_error("matcher", message, throttle_s=ERROR_THROTTLE_S):
                 node.get_logger().warning(message)
         return prediction, inference_s
+
+    def _guide_as_set(self, pipeline: StereoPipeline) -> None:
+        """The guide and matcher scale set now: a run-time change takes effect on the next frame."""
+        pipeline.guide, pipeline.matcher_scale = self.node.params["guide"], self.node.params["matcher_scale"]
 
     def _warn_if_not_rectified(self) -> None:
         """Once: the images called rectified do not look rectified (pipeline/rectify.py's check)."""

@@ -60,9 +60,10 @@ def run(args: argparse.Namespace) -> int:
     for size in args.sizes.split(","):
         width, height = (int(v) for v in size.split("x"))
         left, right, _ = scaled_sample(width, height)
+        matcher_scales = [float(v) for v in args.matcher_scales.split(",")]
         for scale in (float(v) for v in args.input_scales.split(",")):
-            for matcher_scale in (float(v) for v in args.matcher_scales.split(",")):
-                if scale >= 1.0 and matcher_scale == 1.0 and "0" in args.matcher_scales.split(","):
+            for matcher_scale in matcher_scales:
+                if scale >= 1.0 and matcher_scale == 1.0 and 0.0 in matcher_scales:
                     continue  # at full size 0 (the network's scale) is 1: measured once
                 t = guide_frame_ms(predictor, left, right, input_scale=scale, matcher_scale=matcher_scale,
                                    repeats=args.repeats)
