@@ -44,13 +44,15 @@ def checkpoint(tmp_path_factory):
 
 def test_the_worker_takes_a_core_from_inference_and_gives_it_back_when_its_budget_is_spent(context, checkpoint,
                                                                                           tmp_path):
-    # A 21 s budget (was 45): the worker starts and adapts within about 10 s on a busy 2-core machine.
-    rig = Rig(context, checkpoint, adapt=True, adapt_output=str(tmp_path / "adapted.pt"), adapt_minutes=0.35,
+    # A 36 s budget, counted from adapt: true (the worker's start-up included): on a busy 2-core CI
+    # machine the spawned worker took 19 s to its first step, so 21 s left the adapting state
+    # nearly unobservable.
+    rig = Rig(context, checkpoint, adapt=True, adapt_output=str(tmp_path / "adapted.pt"), adapt_minutes=0.6,
               adapt_patience=0, status_period=0.2, precision="fp32", **FAST)
     try:
         watcher = Watcher(rig)
         cores = rig.node.threads.cores
-        assert feed_until(rig, lambda: rig.node.adaptation_status().get("state") == "adapting", timeout=40)
+        assert feed_until(rig, lambda: rig.node.adaptation_status().get("state") == "adapting", timeout=60)
         # The frame after adapting began ran on every core but the worker's (one thread).
         assert feed_until(rig, lambda: rig.node.status()["inference_threads"] == max(1, cores - 1), timeout=20)
         assert rig.node.adaptation_status()["worker_pid"] is not None
