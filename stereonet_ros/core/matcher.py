@@ -102,16 +102,20 @@ def sgbm_raw(left: np.ndarray, right: np.ndarray, settings: MatcherSettings) -> 
                         speckle_window=settings.speckle_window, speckle_range=settings.speckle_range)
     if not settings.pad_left:
         return matcher.compute(grey(left), grey(right))
-    views = (cv2.copyMakeBorder(grey(view), 0, 0, search, 0, cv2.BORDER_REPLICATE) for view in (left, right))
+    left, right = grey(left), grey(right)
+    views = (cv2.copyMakeBorder(view, 0, 0, search, 0, cv2.BORDER_REPLICATE) for view in (left, right))
     raw = matcher.compute(*views)[:, search:]
+    # Only the band (x < search) can hold a match in the extension (d < search): the rest is
+    # SGBM's ordinary output, left untouched (full-frame numpy passes cost the matcher ~20 ms).
+    band = raw[:, :search]
     # A match in the extension is no match: the right view's pixel x - d must be in the image.
-    outside = raw.astype(np.int32) > 16 * np.arange(raw.shape[1], dtype=np.int32)[None, :]
-    raw = np.where(outside, np.int16(SGBM_INVALID), raw)
-    return _band_refusal(raw, grey(left), grey(right), matcher, search, settings.left_right_px)
+    band[band.astype(np.int32) > 16 * np.arange(band.shape[1], dtype=np.int32)[None, :]] = SGBM_INVALID
+    _band_refusal(raw, left, right, matcher, search, settings.left_right_px)
+    return raw
 
 
 def _band_refusal(raw: np.ndarray, left: np.ndarray, right: np.ndarray, matcher, search: int,
-                  tolerance_px: int) -> np.ndarray:
+                  tolerance_px: int) -> None:
     """The padded matcher's band (x < search, the columns only the extension lets SGBM match) kept
     only where the right view, matched on its own, agrees: |d_R(x - d) - d| <= tolerance_px.
 
@@ -120,8 +124,8 @@ def _band_refusal(raw: np.ndarray, left: np.ndarray, right: np.ndarray, matcher,
     that the occlusion fill then spreads along the row (issue 48: the bundled bedroom pair's
     streak). d_R comes from the pair mirrored (right view first, both flipped) over the first
     2 * search columns: there the right view's first search columns are SGBM's ordinary columns,
-    the left view's extension out of reach. raw, left, right: (H, W) int16 (1/16 px) and grey uint8 -> raw with
-    the refused band pixels SGBM_INVALID."""
+    the left view's extension out of reach. raw, left, right: (H, W) int16 (1/16 px) and grey uint8;
+    the refused band pixels of raw become SGBM_INVALID, in place."""
     width = min(raw.shape[1], 2 * search)
     # narrower than two search ranges: the mirrored pair gets an extension of its own, so that every
     # one of the right view's first search columns has its candidates
@@ -133,14 +137,12 @@ def _band_refusal(raw: np.ndarray, left: np.ndarray, right: np.ndarray, matcher,
     x_right = np.arange(search)[None, :] - np.rint(band / 16.0).astype(np.int32)
     confirmed = mirrored[np.arange(raw.shape[0])[:, None], np.clip(x_right, 0, width - 1)].astype(np.int32)
     agree = (confirmed > 0) & (np.abs(confirmed - band) <= 16 * tolerance_px)
-    refused = raw.copy()
-    refused[:, :search] = np.where((band > 0) & ~agree, np.int16(SGBM_INVALID), raw[:, :search])
-    return refused
+    raw[:, :search][(band > 0) & ~agree] = SGBM_INVALID
 
 
 def confident_from_raw(raw: np.ndarray) -> np.ndarray:
     """(H, W) float32 px: SGBM's disparity where it kept a positive match, NaN elsewhere."""
-    labels = raw.astype(np.float32) / 16.0
+    labels = np.multiply(raw, np.float32(1 / 16), dtype=np.float32)  # one pass (1/16 is exact)
     labels[raw <= 0] = np.nan
     return labels
 

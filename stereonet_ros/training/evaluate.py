@@ -18,6 +18,8 @@ refinements take the hints, nothing replaced) and aware+fusion; and the served o
 budget by where each pixel came from (hinted: the matcher answered; network: the matcher silent,
 the network decides; occlusion: the occlusion fill decides): each class's share of the
 ground-truth pixels, its EPE and bad-2, and its share of the served bad-2 pixels.
+--confidence-report and --confidence-thresholds measure, guided, the served confidence too (what
+the node's confidence_threshold acts on), over every pixel and where the network decides.
 
 --baseline sgbm and/or stereo_image_proc (training/baselines.py) run in the same process on the
 same pairs. Their invalid pixels are filled from the nearest valid pixel to the left (KITTI devkit
@@ -48,7 +50,7 @@ from stereonet_ros.core.checkpoint import CheckpointError
 from stereonet_ros.core.guide import Guide
 from stereonet_ros.core.matcher import fill_from_left, fuse_with_hints, matcher_fill
 from stereonet_ros.core.model import pad_to_multiple, upsample_disparity
-from stereonet_ros.core.predictor import StereoPredictor, image_to_tensor
+from stereonet_ros.core.predictor import Prediction, StereoPredictor, image_to_tensor
 from stereonet_ros.data import readers
 from stereonet_ros.data.readers import StereoSample
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
@@ -134,12 +136,14 @@ def build_parser() -> argparse.ArgumentParser:
                              "matcher_scale; 0, the default: the network's --input-scale)")
     parser.add_argument("--no-levels", action="store_true", help="skip the per-level figures (one forward pass less)")
     parser.add_argument("--confidence-thresholds", default="", metavar="T,T,...",
-                        help="also the network's figures over the pixels whose confidence is at least T, with the "
-                             "fraction of ground-truth pixels kept (what the node's confidence_threshold buys)")
+                        help="also the network's figures (and, guided, the served output's) over the pixels whose "
+                             "confidence is at least T, with the fraction of ground-truth pixels kept (what the "
+                             "node's confidence_threshold buys)")
     parser.add_argument("--confidence-report", action="store_true",
                         help="also how confidence relates to errors: bad-2 per decile of confidence, the mean "
                              "confidence there (calibrated: the claimed probability of an error <= 2 px), AUROC and "
-                             "the calibration error")
+                             "the calibration error; guided, also for the served confidence, over every pixel and "
+                             "where the network decides")
     parser.add_argument("--device", default="auto")
     parser.add_argument("--precision", default="fp32", choices=("auto", "fp32", "fp16", "bf16"))
     parser.add_argument("--reference", action="store_true", help="the reference implementation (no fast path)")
@@ -195,6 +199,13 @@ class Evaluation:
                         **{f"sgbm:{way}": None for way in ways}, **{name: BASELINES[name]() for name in baselines}}
         # the served output's error by pixel class (with the ways: their hints are the served ones)
         self.budget = {name: Accumulator() for name in BUDGET_CLASSES} if ways else None
+        # What the node's confidence_threshold does under the guide: the served confidence (the
+        # hints', the occlusion fill's, the network's own where it decides) against the errors,
+        # over every pixel and over those the network decides (issue 48 item 4)
+        guided = self.guide is not None
+        self.served_kept = {threshold: Accumulator() for threshold in thresholds} if guided else {}
+        self.served_confidence: dict[str, list] | None = \
+            {"served": [], "network-decided": []} if confidence_report and guided else None
         self.totals = {name: Accumulator() for name in self.methods}
         self.valid_only = {name: Accumulator() for name in baselines}
         self.level_totals: list[Accumulator] = []
@@ -213,7 +224,7 @@ class Evaluation:
             if name == GUIDED:  # ms: the frame as the node serves it, the matcher beside the network
                 (output,) = self.guide.predict_batch([sample.left], [sample.right], input_scale=self.input_scale)
                 prediction, valid, hints = output.disparity, None, None
-                served = prediction
+                served, served_output = prediction, output
             elif name.startswith("sgbm:"):  # the ways: ms of the way's own work, the hints' excluded
                 if hints is None:  # the served frame's hints (the same matcher, the same range)
                     hints = self.guide.hints(sample.left, sample.right, input_scale=self.input_scale)[0]
@@ -244,6 +255,10 @@ class Evaluation:
                 row[name].update(density=self.density[name][-1], epe_valid_only=own.metrics()["epe"])
         if self.budget is not None:
             row["budget"] = self._add_budget(sample, served, hints, bound)
+        if self.served_kept or self.served_confidence is not None:
+            if hints is None:
+                hints = self.guide.hints(sample.left, sample.right, input_scale=self.input_scale)[0]
+            self._add_served_confidence(sample, served_output, hints, bound)
         if self.levels:
             row["levels"] = self._add_levels(sample, bound)
         self.scenes.append(row)
@@ -262,6 +277,19 @@ class Evaluation:
             self.budget[name].merge(scene)
             metrics[name] = scene.metrics()
         return metrics
+
+    def _add_served_confidence(self, sample: StereoSample, output: Prediction, hints: np.ndarray,
+                               bound: float) -> None:
+        for threshold, kept in self.served_kept.items():
+            kept.add(np.where(output.confidence >= threshold, output.disparity, np.nan), sample.disparity,
+                     max_disparity=bound)
+        if self.served_confidence is None:
+            return
+        decided = fusion.network_decided(torch.from_numpy(hints)).numpy()
+        own = Prediction(disparity=np.where(decided, output.disparity, np.nan), confidence=output.confidence)
+        for name, prediction in (("served", output), ("network-decided", own)):
+            self.served_confidence[name].append(calibration.scene_pixels(prediction, sample, max_disparity=bound,
+                                                                         rng=self._pixel_rng))
 
     def budget_table(self) -> dict | None:
         """Per class of the served output: share of its ground-truth pixels (%), EPE (px), bad-2
@@ -318,11 +346,17 @@ class Evaluation:
             overall["levels"] = [total.metrics() for total in self.level_totals]
         if self.budget is not None:
             overall["budget"] = self.budget_table()
-        if self.kept:
-            everything = self.totals["stereonet"].pixels
-            overall["confidence_thresholds"] = [{"threshold": threshold, **kept.metrics(),
-                                                 "kept_fraction": kept.pixels / everything if everything else 0.0}
-                                                for threshold, kept in self.kept.items()]
+        for key, kept_by_threshold, whose in (("confidence_thresholds", self.kept, "stereonet"),
+                                              ("served_confidence_thresholds", self.served_kept, GUIDED)):
+            if kept_by_threshold:
+                everything = self.totals[whose].pixels
+                overall[key] = [{"threshold": threshold, **kept.metrics(),
+                                 "kept_fraction": kept.pixels / everything if everything else 0.0}
+                                for threshold, kept in kept_by_threshold.items()]
+        if self.served_confidence:
+            overall["served_confidence_report"] = {
+                name: dataclasses.asdict(calibration.report(calibration.merge(scenes)))
+                for name, scenes in self.served_confidence.items() if any(scene.error.size for scene in scenes)}
         if self.confidence_pixels:
             overall["confidence_report"] = dataclasses.asdict(calibration.report(calibration.merge(
                 self.confidence_pixels)))
@@ -346,11 +380,17 @@ def evaluate(args) -> dict:
         raise EvaluationError("no scenes found")
     overall = evaluation.overall()
     _print_row({"scene": "OVERALL (pixel-weighted)", **overall}, evaluation.methods)
-    for row in overall.get("confidence_thresholds", []):
-        print(f"confidence >= {row['threshold']:.2f}: keeps {row['kept_fraction'] * 100:5.1f}% of the ground-truth "
-              f"pixels; over them EPE {row['epe']:.2f} bad-2 {row['bad2']:.1f}% bad-1 {row['bad1']:.1f}%")
+    for key, whose in (("confidence_thresholds", "stereonet"), ("served_confidence_thresholds", GUIDED)):
+        for row in overall.get(key, []):
+            print(f"{whose} confidence >= {row['threshold']:.2f}: keeps {row['kept_fraction'] * 100:5.1f}% of the "
+                  f"ground-truth pixels; over them EPE {row['epe']:.2f} bad-2 {row['bad2']:.1f}% "
+                  f"bad-1 {row['bad1']:.1f}%")
     if "confidence_report" in overall:
+        print("the network alone (stereonet):")
         _print_confidence_report(overall["confidence_report"], calibrated=predictor.calibration is not None)
+    for name, report in overall.get("served_confidence_report", {}).items():
+        print(f"what the node serves ({GUIDED}), {'every pixel' if name == 'served' else 'where the network decides'}:")
+        _print_confidence_report(report, calibrated=predictor.calibration is not None)
     if "budget" in overall:
         _print_budget(overall["budget"])
     print(f"weights: {predictor.metadata.get('path')} ({predictor.config.variant_name}, "

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 from ros_helpers import write_constant_checkpoint
 
-from stereonet_ros.core.matcher import confident_disparity, guide_matcher, matcher_fill
+from stereonet_ros.core.matcher import (
+    HINT_CONFIDENCE,
+    OCCLUSION_CONFIDENCE,
+    confident_disparity,
+    guide_matcher,
+    matcher_fill,
+)
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data.readers import StereoSample
 from stereonet_ros.data.synthetic import SceneConfig, generate_pair
@@ -68,10 +74,13 @@ def test_cli_on_synthetic_split_with_sgbm_and_json(tmp_path, capsys):
     result = json.loads(out.read_text())
     assert len(result["scenes"]) == 2 and result["variant"] == "k3_multi"
     assert set(result["overall"]) == {"stereonet", "stereonet+sgbm", "sgbm", "stereo_image_proc", "levels",
-                                      "confidence_thresholds"}
+                                      "confidence_thresholds", "served_confidence_thresholds"}
     low, high = result["overall"]["confidence_thresholds"]  # the constant network is equally sure everywhere
     assert low["kept_fraction"] == 1.0 and low["epe"] == pytest.approx(result["overall"]["stereonet"]["epe"])
-    assert high["kept_fraction"] == 0.0 and "confidence >= 0.99: keeps   0.0%" in printed
+    assert high["kept_fraction"] == 0.0 and "stereonet confidence >= 0.99: keeps   0.0%" in printed
+    # guided, the hints' confidence (0.93) is below 0.99 too: nothing served is kept there either
+    served_low, served_high = result["overall"]["served_confidence_thresholds"]
+    assert served_low["kept_fraction"] == 1.0 and served_high["kept_fraction"] == 0.0
     # The constant network passes the mean candidate through every level unchanged.
     assert len(result["overall"]["levels"]) == 4
     for level in result["overall"]["levels"]:
@@ -189,3 +198,26 @@ def test_the_no_network_row_and_the_error_budget_in_the_evaluation(constant_pred
     assert budget["hinted"]["share_pct"] > 50 and budget["hinted"]["epe"] < 1.0  # the matcher's own pixels
     assert budget["network"]["epe"] > 10  # the constant network's 28 px decides there
     assert budget["occlusion"]["pixels"] > 0 and budget["occlusion"]["epe"] < 2.0  # the background, 6 px
+
+
+def test_the_served_confidence_report_and_thresholds_cover_what_the_node_serves(constant_predictor):
+    """Guided, --confidence-report and --confidence-thresholds measure the served confidence: the
+    hinted pixels carry HINT_CONFIDENCE and are nearly all within 2 px, the constant network's own
+    pixels (28 px everywhere) nearly all wrong; the network-decided report counts exactly the
+    budget's network pixels, and a threshold above the network's confidence keeps the hinted and
+    the occlusion-filled pixels only."""
+    left, right, truth, occluded = _occluding_box_pair()
+    evaluation = evaluate.Evaluation(constant_predictor, [], levels=False, guide="sgbm", guide_rows=True,
+                                     confidence_report=True, thresholds=(0.0, OCCLUSION_CONFIDENCE))
+    evaluation.add(StereoSample(name="box", left=left, right=right, disparity=truth, nonoccluded=~occluded))
+    overall = evaluation.overall()
+    served, network = (overall["served_confidence_report"][name] for name in ("served", "network-decided"))
+    assert sum(row["pixels"] for row in served["deciles"]) == evaluation.totals[evaluate.GUIDED].pixels
+    assert sum(row["pixels"] for row in network["deciles"]) == overall["budget"]["network"]["pixels"] > 0
+    assert max(row["within_px"] for row in network["deciles"]) < 0.1  # 28 px on a 6-16 px scene
+    top = served["deciles"][-1]
+    assert top["low"] == pytest.approx(HINT_CONFIDENCE) and top["within_px"] > 0.9
+    everything, trusted = overall["served_confidence_thresholds"]
+    assert everything["kept_fraction"] == pytest.approx(1.0)
+    budget = overall["budget"]
+    assert trusted["pixels"] == budget["hinted"]["pixels"] + budget["occlusion"]["pixels"]
