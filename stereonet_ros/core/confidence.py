@@ -11,12 +11,17 @@ spreads the saturated end over 0..6. Checkpoints without one give the raw mass, 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import numpy as np
 import torch
 
 METADATA_KEY = "confidence_calibration"
+# A second map, for the pixels the network decides under the guide (core/fusion.py): from the
+# network's calibrated confidence to the probability that the served disparity there is within
+# error_px (issue 48: the first map, fitted on every pixel, is off by a tenth on that class).
+DECIDED_METADATA_KEY = "decided_confidence_calibration"
 SATURATION = 1e-6  # the score's floor: masses closer to 1 than this are one score (6)
 
 
@@ -51,9 +56,10 @@ class ConfidenceCalibration:
             raise ValueError("confidence calibration probabilities must lie in 0..1")
 
     @classmethod
-    def from_metadata(cls, metadata: dict) -> ConfidenceCalibration | None:
-        """The calibration a checkpoint's metadata carries, None if it has none; ValueError if it is malformed."""
-        entry = metadata.get(METADATA_KEY)
+    def from_metadata(cls, metadata: dict, key: str = METADATA_KEY) -> ConfidenceCalibration | None:
+        """The calibration a checkpoint's metadata carries under ``key``, None if it has none;
+        ValueError if it is malformed."""
+        entry = metadata.get(key)
         if entry is None:
             return None
         try:
@@ -61,12 +67,22 @@ class ConfidenceCalibration:
                        probabilities=tuple(float(v) for v in entry["probabilities"]),
                        error_px=float(entry.get("error_px", 2.0)), fitted_on=str(entry.get("fitted_on", "")))
         except (KeyError, TypeError) as error:
-            raise ValueError(f"checkpoint metadata '{METADATA_KEY}' is malformed: {error!r}") from error
+            raise ValueError(f"checkpoint metadata '{key}' is malformed: {error!r}") from error
 
-    def to_metadata(self) -> dict:
-        return {METADATA_KEY: {"scores": list(self.scores), "probabilities": list(self.probabilities),
-                               "error_px": self.error_px, "fitted_on": self.fitted_on,
-                               "score": "-log10(1 - softmax mass within one candidate + 1e-6)"}}
+    def to_metadata(self, key: str = METADATA_KEY) -> dict:
+        source = "softmax mass within one candidate" if key == METADATA_KEY else "calibrated confidence"
+        return {key: {"scores": list(self.scores), "probabilities": list(self.probabilities),
+                      "error_px": self.error_px, "fitted_on": self.fitted_on,
+                      "score": f"-log10(1 - {source} + 1e-6)"}}
+
+    def apply_to_probabilities(self, confidence: torch.Tensor, *, size: int = 4096) -> torch.Tensor:
+        """apply() for inputs that are already probabilities in 0..1 (the second map's inputs),
+        through a lookup table of ``size`` entries over 0..1 (each input rounded to the nearest
+        entry: at most 1 / (2 * (size - 1)) away; the shipped map then within 2.2e-3 of apply, 3e-5
+        on average), at a fifth of apply's cost on a whole frame."""
+        table = _lookup_table(self, size, confidence.device)
+        index = (confidence * (size - 1)).round_().clamp_(0, size - 1).long()
+        return table[index]
 
     def apply(self, mass: torch.Tensor) -> torch.Tensor:
         """Softmax masses (any shape, any device) -> probabilities of the same shape, float32."""
@@ -77,3 +93,9 @@ class ConfidenceCalibration:
         low, high = knots[upper - 1], knots[upper]
         weight = ((score - low) / (high - low)).clamp(0.0, 1.0)
         return values[upper - 1] + weight * (values[upper] - values[upper - 1])
+
+
+@functools.lru_cache(maxsize=8)
+def _lookup_table(calibration: ConfidenceCalibration, size: int, device: torch.device) -> torch.Tensor:
+    """calibration.apply over ``size`` evenly spaced probabilities 0..1, on ``device`` (one per map and device)."""
+    return calibration.apply(torch.linspace(0.0, 1.0, size, device=device))

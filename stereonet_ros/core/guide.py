@@ -9,7 +9,8 @@ the network is unguided, before its refinements when it is hint-aware (they take
 search range covers what the network covers at the frame's input_scale (max_disparity /
 input_scale), so a near object the network can see is not given a false hint (issue 49). Then
 the result is fused on the network's device (core/fusion.py): the matcher's pixels where it has
-them, the background in its occlusion-like holes, the network elsewhere. A pixel a hint decides
+them, the background in its occlusion-like holes, elsewhere the row's nearest hint on the side the
+network's value is nearer to (or that value, where neither is within SNAP_PX). A pixel a hint decides
 has the confidence HINT_CONFIDENCE, one the occlusion fill decides OCCLUSION_CONFIDENCE, the rest
 the network's. A matcher that fails (a cv2.error, anything) leaves that frame to the network.
 """
@@ -179,7 +180,8 @@ class Guide:
         start = time.perf_counter()
         hints = torch.from_numpy(np.stack(found)).to(self.predictor.device, non_blocking=True)
         with torch.inference_mode():
-            disparity, confidence = fusion.fuse(disparity, confidence, hints)
+            disparity, confidence = fusion.fuse(disparity, confidence, hints,
+                                                decided=self.predictor.decided_calibration)
         predictions = [Prediction(disparity=d, confidence=c)
                        for d, c in zip(disparity.cpu().numpy(), confidence.cpu().numpy())]
         self.stages.fusion = time.perf_counter() - start

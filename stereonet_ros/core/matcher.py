@@ -83,6 +83,12 @@ OCCLUSION_CONFIDENCE = 0.74
 # px: how much longer than the disparity jump a hole may be and still be filled as an occlusion;
 # 2-32 measured within 0.1 point of bad-2 of each other on both sets (docs/guide.md), 8 chosen.
 OCCLUSION_MARGIN_PX = 8.0
+# px: where the matcher is silent and the network decides, the row's nearest hint on the side
+# whose value is nearer the network's is served when it is within this of it (the network picks
+# the surface, the matcher gives its value; snap_to_hints). Chosen on the development set and the
+# 53 training pairs (issue 48: 16-64 within 0.05 point of bad-2 of each other there; 24 the best
+# margin over the matcher's own fill), the DrivingStereo frames judging.
+SNAP_PX = 24.0
 
 
 def grey(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
@@ -197,16 +203,37 @@ def occlusion_fill(hints: np.ndarray, *, margin_px: float = OCCLUSION_MARGIN_PX)
     return np.where(occluded, left_value, np.nan).astype(np.float32)
 
 
+def snap_to_hints(disparity: np.ndarray, hints: np.ndarray, *, snap_px: float = SNAP_PX) -> np.ndarray:
+    """The row's nearest known hint to the left or to the right of each pixel, whichever is nearer
+    the network's ``disparity`` there (the left one on a tie), where it is within ``snap_px`` of
+    it; NaN elsewhere. disparity, hints: (H, W) float px (hints NaN where the matcher is silent)
+    -> (H, W) float32 px. The fusion serves it where the network decides (issue 48: there the
+    network's own value was wrong by more than 2 px at 63 % / 42 % of the pixels; its choice of
+    side, with the matcher's value, at 48 % / 28 %)."""
+    known = np.isfinite(hints)
+    left_value, _ = _nearest_known(hints, known)
+    right_value = _nearest_known(hints[:, ::-1], known[:, ::-1])[0][:, ::-1]
+    with np.errstate(invalid="ignore"):
+        to_left = np.nan_to_num(np.abs(left_value - disparity), nan=np.inf)
+        to_right = np.nan_to_num(np.abs(right_value - disparity), nan=np.inf)
+        nearer = np.where(to_left <= to_right, left_value, right_value)
+        return np.where(np.minimum(to_left, to_right) <= snap_px, nearer, np.nan).astype(np.float32)
+
+
 def fuse_with_hints(disparity: np.ndarray, hints: np.ndarray, *, occlusions: bool = True,
-                    background: np.ndarray | None = None) -> np.ndarray:
+                    background: np.ndarray | None = None, snap_px: float | None = SNAP_PX) -> np.ndarray:
     """The guide's fusion (no training): the matcher's confident pixels where it has them, with
     ``occlusions`` the background in its occlusion-like holes (occlusion_fill; ``background`` if
-    already computed), the network's disparity elsewhere. disparity: (H, W) float px, the
+    already computed), with ``snap_px`` the nearer side's hint where the network's value picks one
+    (snap_to_hints; None: not), the network's disparity elsewhere. disparity: (H, W) float px, the
     network's; hints: (H, W) float px, NaN where the matcher is silent (confident_disparity)."""
     if disparity.shape != hints.shape:
         raise ValueError(f"hints {hints.shape[1]}x{hints.shape[0]} do not match the disparity "
                          f"{disparity.shape[1]}x{disparity.shape[0]}")
     fused = np.where(np.isfinite(hints), hints, disparity)
+    if snap_px is not None:
+        snapped = snap_to_hints(disparity, hints, snap_px=snap_px)
+        fused = np.where(np.isfinite(snapped), snapped, fused)
     if occlusions:
         background = occlusion_fill(hints) if background is None else background
         fused = np.where(np.isfinite(background), background, fused)

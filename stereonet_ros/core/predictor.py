@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from stereonet_ros.core.checkpoint import Checkpoint, load_checkpoint, resolve_weights
-from stereonet_ros.core.confidence import ConfidenceCalibration
+from stereonet_ros.core.confidence import DECIDED_METADATA_KEY, ConfidenceCalibration
 from stereonet_ros.core.fast import input_transform, prepare_for_inference
 from stereonet_ros.core.model import StereoNet, pad_to_multiple
 
@@ -189,6 +189,8 @@ class StereoPredictor:
         self.metadata = dict(metadata or {})
         # None: the raw softmax mass (a checkpoint without a fitted calibration, or while fitting one)
         self.calibration = ConfidenceCalibration.from_metadata(self.metadata)
+        # None: where the network decides under the guide its confidence is served as it is
+        self.decided_calibration = ConfidenceCalibration.from_metadata(self.metadata, key=DECIDED_METADATA_KEY)
         self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[precision]
         self._channels_last = optimize
         self.network = (prepare_for_inference(self.model, device=self.device, dtype=self._dtype)

@@ -177,11 +177,10 @@ def _loss_message(losing: list[str], lost: dict[str, int], arrived: dict[str, in
 
 
 FIRST_FRAMES = 5  # the median of the first frames' inference: one compilation does not skew it
-SLOW_CPU_ADVICE = ("what helps on this CPU: input_scale 0.5 with matcher_scale 0.75 (the network sees a quarter of "
-                   "the pixels; with guide: sgbm it still beats SGBM in EPE and bad-2 on both sets measured, the "
-                   "cheapest setting that does: about 3x faster than full size on a 2-core AVX2 CPU), input_scale "
-                   "0.75 (also beats SGBM on both), or a CUDA GPU (device: auto uses it); docs/speed.md has the "
-                   "figures")
+SLOW_CPU_ADVICE = ("what helps on this CPU: input_scale 0.25 with matcher_scale 0.5 (with guide: sgbm it still "
+                   "beats SGBM in EPE and bad-2 on both sets measured, the cheapest setting that does: about 8x "
+                   "faster than full size on a 2-core AVX2 CPU), input_scale 0.5 (also beats SGBM on both, about "
+                   "4x faster), or a CUDA GPU (device: auto uses it); docs/speed.md has the figures")
 BF16_UNUSED_ADVICE = "this CPU computes bf16 natively: precision auto (bf16) runs several times faster than fp32"
 
 

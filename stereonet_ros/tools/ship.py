@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import pathlib
 import platform
@@ -43,7 +44,7 @@ from stereonet_ros.core.checkpoint import (
     save_checkpoint,
     shipped_weights_path,
 )
-from stereonet_ros.core.confidence import ConfidenceCalibration
+from stereonet_ros.core.confidence import DECIDED_METADATA_KEY, ConfidenceCalibration
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data import readers
 from stereonet_ros.training import calibration, evaluate
@@ -104,10 +105,26 @@ def fit_confidence_calibration(checkpoint: Checkpoint, args) -> ConfidenceCalibr
     return calibration.fit(pixels, fitted_on=f"{reader} {pathlib.Path(folder).name}: {pixels.error.size} pixels")
 
 
+def fit_decided_calibration(checkpoint: Checkpoint, args) -> ConfidenceCalibration:
+    """The second map of ``checkpoint`` (which carries its first): where the network decides under
+    the default guide, its calibrated confidence against the served errors, on the same pairs."""
+    reader, _, folder = (args.calibration_data or default_calibration_data()).partition(":")
+    predictor = StereoPredictor(checkpoint.build_model(), device="cpu", precision="fp32", optimize=False,
+                                metadata=checkpoint.metadata)
+    pixels = calibration.collect_decided(predictor, (found.load() for found in
+                                                     readers.READERS[reader](pathlib.Path(folder))))
+    return calibration.fit(pixels, fitted_on=f"{reader} {pathlib.Path(folder).name}, where the network decides "
+                                             f"under the guide: {pixels.error.size} pixels")
+
+
 def with_calibration(checkpoint: Checkpoint, path: pathlib.Path, args) -> pathlib.Path:
-    """``checkpoint`` with its fitted calibration in its metadata, written to ``path``."""
-    fitted = fit_confidence_calibration(checkpoint, args)
-    return save_checkpoint(path, checkpoint.build_model(), metadata={**checkpoint.metadata, **fitted.to_metadata()})
+    """``checkpoint`` with its fitted calibrations in its metadata (the network's, then the second
+    map over the pixels it decides under the guide), written to ``path``."""
+    metadata = {**checkpoint.metadata, **fit_confidence_calibration(checkpoint, args).to_metadata()}
+    first = dataclasses.replace(checkpoint, metadata=metadata)
+    decided = fit_decided_calibration(first, args)
+    return save_checkpoint(path, checkpoint.build_model(),
+                           metadata={**metadata, **decided.to_metadata(DECIDED_METADATA_KEY)})
 
 
 def evaluate_development(model_path: pathlib.Path, args, *options: str) -> dict:

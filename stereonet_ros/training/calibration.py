@@ -4,7 +4,10 @@ ranks errors and whether its values are the probabilities they claim to be.
 The fit: on labelled pairs (the training pairs, never the development set), every ground-truth
 pixel's raw score and whether the network's disparity is within ``error_px`` of the truth; the
 scores are cut into equally populated bins, and isotonic regression (scipy) on the bins' hit rates
-gives the non-decreasing knots that the checkpoint then carries.
+gives the non-decreasing knots that the checkpoint then carries. The second map (issue 48) is
+fitted the same way on the pixels the network decides under the default guide, from its
+calibrated confidence to whether the served disparity there is within ``error_px``
+(collect_decided).
 """
 
 from __future__ import annotations
@@ -13,8 +16,11 @@ import dataclasses
 from collections.abc import Iterable
 
 import numpy as np
+import torch
 
+from stereonet_ros.core import fusion
 from stereonet_ros.core.confidence import ConfidenceCalibration, calibration_score
+from stereonet_ros.core.guide import Guide
 from stereonet_ros.core.loss import valid_ground_truth
 from stereonet_ros.core.predictor import Prediction, StereoPredictor
 from stereonet_ros.data.readers import StereoSample
@@ -44,6 +50,24 @@ def collect(predictor: StereoPredictor, samples: Iterable[StereoSample], *, raw:
                                        pixels_per_scene=pixels_per_scene))
     finally:
         predictor.calibration = calibration
+    return merge(scenes)
+
+
+def collect_decided(predictor: StereoPredictor, samples: Iterable[StereoSample], *,
+                    pixels_per_scene: int = 200_000, seed: int = 0) -> ConfidencePixels:
+    """Under the default guide, where the network decides (core/fusion.py: network_decided): the
+    network's calibrated confidence and the served disparity's error (snap included), at up to
+    ``pixels_per_scene`` ground-truth pixels of each scene: what the second map is fitted on."""
+    rng, guide, scenes = np.random.default_rng(seed), Guide(predictor), []
+    for sample in samples:
+        hints = torch.from_numpy(guide.hints(sample.left, sample.right)[0])[None]
+        output = predictor.predict(sample.left, sample.right)
+        served, _ = fusion.fuse(torch.from_numpy(output.disparity)[None], torch.from_numpy(output.confidence)[None],
+                                hints)
+        decided = fusion.network_decided(hints)[0].numpy()
+        own = Prediction(disparity=np.where(decided, served[0].numpy(), np.nan), confidence=output.confidence)
+        scenes.append(scene_pixels(own, sample, max_disparity=predictor.config.max_disparity, rng=rng,
+                                   pixels_per_scene=pixels_per_scene))
     return merge(scenes)
 
 

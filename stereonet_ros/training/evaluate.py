@@ -10,7 +10,8 @@ serves (core/guide.py: the matcher's confident pixels guide the frame; a hint-aw
 refines with them) and the row stereonet beside it is the network alone; --guide none measures the
 network alone only. --guide-ways adds a row per way of docs/guide.md, from the same hints: fusion
 (a: the network alone, the hints where they are), fill-min (a, in the matcher's holes the smaller
-of the network's value and the hints filled from the left), occlusion-fill (the served rule),
+of the network's value and the hints filled from the left), occlusion-fill (the served rule before
+issue 48's snap: the network's own value where it decides),
 no-network (the guide's matcher alone: its pixels, the occlusion fill, the other holes filled from
 the left, core/matcher.py: matcher_fill), volume and volume+fusion (b: the guided cost volume,
 Poggi et al. 2019, k = 10, c = 1 coarse px), and for a hint-aware checkpoint aware (c: its
@@ -306,9 +307,9 @@ class Evaluation:
     def _way(self, way: str, sample: StereoSample, network: np.ndarray, hints: np.ndarray) -> np.ndarray:
         """One way's disparity of the scene (see the module docstring)."""
         if way == "fusion":
-            return fuse_with_hints(network, hints, occlusions=False)
-        if way == "occlusion-fill":
-            return fuse_with_hints(network, hints)
+            return fuse_with_hints(network, hints, occlusions=False, snap_px=None)
+        if way == "occlusion-fill":  # the issue-43 served rule: the network's own value where it decides
+            return fuse_with_hints(network, hints, snap_px=None)
         if way == "no-network":
             return matcher_fill(hints)
         if way == "fill-min":
@@ -323,7 +324,7 @@ class Evaluation:
                 [sample.left], [sample.right], input_scale=self.input_scale, hints=[hints],
                 volume_guide=volume)[0].disparity)
         output = self._way_outputs[base][1]
-        return fuse_with_hints(output, hints, occlusions=False) if way.endswith("+fusion") else output
+        return fuse_with_hints(output, hints, occlusions=False, snap_px=None) if way.endswith("+fusion") else output
 
     def _add_levels(self, sample: StereoSample, bound: float) -> list[dict]:
         metrics = []

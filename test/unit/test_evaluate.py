@@ -202,10 +202,9 @@ def test_the_no_network_row_and_the_error_budget_in_the_evaluation(constant_pred
 
 def test_the_served_confidence_report_and_thresholds_cover_what_the_node_serves(constant_predictor):
     """Guided, --confidence-report and --confidence-thresholds measure the served confidence: the
-    hinted pixels carry HINT_CONFIDENCE and are nearly all within 2 px, the constant network's own
-    pixels (28 px everywhere) nearly all wrong; the network-decided report counts exactly the
-    budget's network pixels, and a threshold above the network's confidence keeps the hinted and
-    the occlusion-filled pixels only."""
+    hinted pixels carry HINT_CONFIDENCE and are nearly all within 2 px; the network-decided report
+    covers exactly the budget's network pixels with their errors, and a threshold above the
+    network's confidence keeps the hinted and the occlusion-filled pixels only."""
     left, right, truth, occluded = _occluding_box_pair()
     evaluation = evaluate.Evaluation(constant_predictor, [], levels=False, guide="sgbm", guide_rows=True,
                                      confidence_report=True, thresholds=(0.0, OCCLUSION_CONFIDENCE))
@@ -214,7 +213,9 @@ def test_the_served_confidence_report_and_thresholds_cover_what_the_node_serves(
     served, network = (overall["served_confidence_report"][name] for name in ("served", "network-decided"))
     assert sum(row["pixels"] for row in served["deciles"]) == evaluation.totals[evaluate.GUIDED].pixels
     assert sum(row["pixels"] for row in network["deciles"]) == overall["budget"]["network"]["pixels"] > 0
-    assert max(row["within_px"] for row in network["deciles"]) < 0.1  # 28 px on a 6-16 px scene
+    within = sum(row["within_px"] * row["pixels"] for row in network["deciles"]) / \
+        overall["budget"]["network"]["pixels"]
+    assert within == pytest.approx(1 - overall["budget"]["network"]["bad2"] / 100)  # the same pixels, the same errors
     top = served["deciles"][-1]
     assert top["low"] == pytest.approx(HINT_CONFIDENCE) and top["within_px"] > 0.9
     everything, trusted = overall["served_confidence_thresholds"]

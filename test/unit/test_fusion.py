@@ -15,9 +15,11 @@ from stereonet_ros.core.checkpoint import shipped_weights_path
 from stereonet_ros.core.matcher import (
     HINT_CONFIDENCE,
     OCCLUSION_CONFIDENCE,
+    SNAP_PX,
     confident_disparity,
     fuse_with_hints,
     occlusion_fill,
+    snap_to_hints,
 )
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data.sample import load_sample_pair
@@ -36,7 +38,7 @@ def _prepared(left, right):
 
 
 def _numpy_reference(disparity, confidence, hints):
-    """The issue-43 numpy fusion the torch one replaced (core/matcher.py)."""
+    """The numpy fusion the torch one replaced (core/matcher.py), with the snap of issue 48."""
     background = occlusion_fill(hints)
     filled = np.where(np.isfinite(background), np.float32(OCCLUSION_CONFIDENCE), confidence)
     return (fuse_with_hints(disparity, hints, background=background),
@@ -165,3 +167,63 @@ def test_a_frames_matcher_started_early_is_the_one_its_inference_uses(predictor,
     np.testing.assert_array_equal(early.confidence, alone.confidence)
     pipeline.guide = "none"  # turned off in between: the job is dropped, the network serves alone
     assert pipeline.match(prepared) is None
+
+
+def test_the_network_picks_the_side_and_the_matcher_gives_the_value():
+    """snap_to_hints on hand-made rows: the nearer side's hint (the left one on a tie), nothing
+    beyond snap_px or where no hint lies on either side; the torch fusion serves it where the
+    network decides, and the hints and their confidence stay as they were."""
+    nan = np.nan
+    hints = np.array([[30, nan, nan, nan, 10],   # 30 ... 10: the right side farther (a fall), no occlusion
+                      [nan, nan, 5, nan, nan],   # one hint: either side of it takes it where near
+                      [nan, nan, nan, nan, nan]], np.float32)  # nothing to snap to
+    network = np.array([[12, 21, 19, 11, 30],
+                        [40, 6, 5, 4.5, 29.5],
+                        [7, 7, 7, 7, 7]], np.float32)
+    got = snap_to_hints(network, hints, snap_px=SNAP_PX)
+    # 21: 9 px from 30, 11 from 10 -> 30; 19: 11 and 9 -> 10; 40 and 29.5: 35 and 24.5 px from 5, beyond 24
+    expected = np.array([[30, 30, 10, 10, 10], [nan, 5, 5, 5, nan], [nan] * 5], np.float32)
+    np.testing.assert_array_equal(got, expected)
+    tie_network, tie_hints = np.array([[0, 20, 0]], np.float32), np.array([[30, nan, 10]], np.float32)
+    assert snap_to_hints(tie_network, tie_hints)[0, 1] == 30  # 30 and 10 are both 10 px from 20: the left one
+    tied, _ = fusion.fuse(torch.from_numpy(tie_network)[None], torch.zeros(1, 1, 3), torch.from_numpy(tie_hints)[None])
+    assert tied[0, 0, 1] == 30
+    disparity, confidence = torch.from_numpy(network)[None], torch.full((1, 3, 5), 0.5)
+    fused, trust = fusion.fuse(disparity, confidence, torch.from_numpy(hints)[None])
+    np.testing.assert_array_equal(fused[0].numpy(), fuse_with_hints(network, hints))
+    np.testing.assert_array_equal(fused[0].numpy(), np.where(np.isnan(expected), network, expected))
+    np.testing.assert_array_equal(trust[0, 0].numpy(), np.float32([HINT_CONFIDENCE, 0.5, 0.5, 0.5, HINT_CONFIDENCE]))
+    unsnapped, _ = fusion.fuse(disparity, confidence, torch.from_numpy(hints)[None], snap_px=None)
+    np.testing.assert_array_equal(unsnapped[0, 0].numpy(), [30, 21, 19, 11, 10])
+
+
+def test_the_second_map_reaches_only_the_pixels_the_network_decides():
+    """A checkpoint's decided map (core/confidence.py: DECIDED_METADATA_KEY) reaches the served
+    confidence where the network decides, and nowhere else; it round-trips through the metadata."""
+    from stereonet_ros.core.confidence import DECIDED_METADATA_KEY, METADATA_KEY, ConfidenceCalibration
+    decided = ConfidenceCalibration(scores=(0.0, 6.0), probabilities=(0.6, 0.6))  # a flat 0.6
+    metadata = decided.to_metadata(DECIDED_METADATA_KEY)
+    assert METADATA_KEY not in metadata and ConfidenceCalibration.from_metadata(metadata) is None
+    assert ConfidenceCalibration.from_metadata(metadata, key=DECIDED_METADATA_KEY) == decided
+    left, right = _pairs()["synthetic"]
+    hints = torch.from_numpy(confident_disparity(left, right, guide.matcher_settings(192)))[None]
+    disparity, confidence = torch.full_like(hints, 20.0), torch.full_like(hints, 0.3)
+    _, plain = fusion.fuse(disparity, confidence, hints)
+    _, mapped = fusion.fuse(disparity, confidence, hints, decided=decided)
+    own = fusion.network_decided(hints)
+    assert own.any()
+    assert torch.equal(mapped[~own], plain[~own])
+    assert torch.allclose(mapped[own], torch.tensor(0.6)) and torch.allclose(plain[own], torch.tensor(0.3))
+
+
+def test_the_shipped_second_map_through_its_lookup_table_is_the_map():
+    """The fusion applies the decided map through a lookup table (core/confidence.py): within
+    3e-3 of the map itself over 0..1 (1e-4 on average), and the shipped default carries one."""
+    decided = StereoPredictor.from_checkpoint(shipped_weights_path(k=3, refinement_levels=3), device="cpu",
+                                              precision="fp32").decided_calibration
+    assert decided is not None and "where the network decides" in decided.fitted_on
+    values = torch.rand(100_000, generator=torch.Generator().manual_seed(0))
+    exact, looked_up = decided.apply(values), decided.apply_to_probabilities(values)
+    assert float((exact - looked_up).abs().max()) < 3e-3 and float((exact - looked_up).abs().mean()) < 1e-4
+    assert torch.all(looked_up[1:][values[1:] > values[:-1]] >= 0)  # probabilities
+

@@ -15,8 +15,10 @@ from stereonet_ros.core.matcher import (
     HINT_CONFIDENCE,
     OCCLUSION_CONFIDENCE,
     confident_disparity,
+    fuse_with_hints,
     guide_matcher,
     occlusion_fill,
+    snap_to_hints,
 )
 from stereonet_ros.core.model import make_hint_aware
 from stereonet_ros.core.predictor import StereoPredictor
@@ -64,10 +66,18 @@ def test_the_guide_puts_the_matchers_pixels_in_and_changes_at_run_time(predictor
     network_px = ~hinted & ~filled
     np.testing.assert_array_equal(guided.disparity[hinted], hints[hinted])  # exact where the hints are
     np.testing.assert_array_equal(guided.disparity[filled], background[filled])
-    np.testing.assert_array_equal(guided.disparity[network_px], network.disparity[network_px])
+    # where the network decides: the nearer side's hint when one is within SNAP_PX of its value, else its value
+    snapped = snap_to_hints(network.disparity, hints)
+    assert (np.isfinite(snapped) & network_px).any()
+    np.testing.assert_array_equal(guided.disparity[network_px],
+                                  np.where(np.isfinite(snapped), snapped, network.disparity)[network_px])
     np.testing.assert_array_equal(guided.confidence[hinted], np.float32(HINT_CONFIDENCE))
     np.testing.assert_array_equal(guided.confidence[filled], np.float32(OCCLUSION_CONFIDENCE))
-    np.testing.assert_array_equal(guided.confidence[network_px], network.confidence[network_px])
+    # where the network decides, its confidence through the file's second map (core/confidence.py)
+    decided = predictor.decided_calibration
+    own = network.confidence if decided is None else \
+        decided.apply_to_probabilities(torch.from_numpy(network.confidence)).numpy()
+    np.testing.assert_array_equal(guided.confidence[network_px], own[network_px])
     assert pipeline.matcher_seconds > 0
     visible = hinted & ~scene.occlusion_left
     truth = scene.disparity_left
@@ -80,6 +90,9 @@ def test_the_guide_puts_the_matchers_pixels_in_and_changes_at_run_time(predictor
 
 
 def test_a_blank_pair_leaves_the_networks_answer(predictor):
+    """No hint anywhere: the network's disparity and its own confidence (the second map is for the
+    holes of a matched frame; test_fusion.py)."""
+    assert predictor.decided_calibration is not None  # the shipped file has one: this can fail
     blank = np.full((64, 96, 3), 128, np.uint8)
     pipeline = StereoPipeline(predictor, guide="sgbm")
     (guided,), _ = pipeline.infer([_prepared(blank, blank)])
@@ -119,7 +132,7 @@ def test_a_hint_aware_network_gets_the_hints_at_every_input_scale(tmp_path, scen
         assert guided.disparity.shape == scene.left.shape[:2]
         hinted = aware.predict_batch([scene.left], [scene.right], input_scale=scale, hints=[hints])[0].disparity
         hint_free = aware.predict_batch([scene.left], [scene.right], input_scale=scale)[0].disparity
-        np.testing.assert_array_equal(guided.disparity[network_px], hinted[network_px])
+        np.testing.assert_array_equal(guided.disparity[network_px], fuse_with_hints(hinted, hints)[network_px])
         # these weights move the network's pixels by about 1 px on average (measured 0.95 and 0.88)
         assert np.abs(hinted - hint_free)[network_px].mean() > 0.3, scale
 

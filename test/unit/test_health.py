@@ -107,7 +107,7 @@ def test_frames_missing_on_both_sides_show_in_stamp_gaps():
 
 def test_speed_note_explains_the_precision_and_reports_the_first_frames_once():
     slow = SpeedNote(precision="fp32", reason="fp32: auto, this CPU has no native bf16", on_cpu=True, native_bf16=False)
-    assert "input_scale 0.5 with matcher_scale 0.75" in slow.start_message() and "input_scale 0.75" in slow.advice
+    assert "input_scale 0.25 with matcher_scale 0.5" in slow.start_message() and "input_scale 0.5 (" in slow.advice
     lines = [slow.record(seconds) for seconds in (30.0, 0.9, 1.1, 1.0, 1.2, 0.5)]
     assert lines[:FIRST_FRAMES - 1] == [None] * (FIRST_FRAMES - 1) and lines[FIRST_FRAMES] is None
     assert "inference median 1100 ms" in lines[FIRST_FRAMES - 1]  # the compiling first frame does not count
