@@ -261,7 +261,8 @@ def test_a_cpu_without_native_bf16_says_why_it_runs_fp32_and_what_helps(rig_fact
         diagnostics.statuses.clear()
     ok = diagnostics.send_until(0, "frames/s published", lambda i: rig.send(96_000_000_000 + i * 10_000_000))
     values = {kv.key: kv.value for kv in ok.values}
-    assert "no native bf16" in values["precision why"] and "input_scale 0.75" in values["what helps"]
+    assert "no native bf16" in values["precision why"]
+    assert "input_scale 0.25 with matcher_scale 0.5" in values["what helps"]
     assert float(values[f"first {FIRST_FRAMES} frames inference median ms"]) > 0
 
 
