@@ -85,12 +85,13 @@ def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor,
     hinted = _known(hints)
     neighbours = _neighbours(hints, hinted)
     filled, left_value, right_value = _occlusion(neighbours, margin_px), neighbours[2], neighbours[3]
-    fused = torch.where(filled | hinted, left_value, disparity)  # left_value is the hint at a hinted pixel
+    own_px = ~(filled | hinted)  # where the network decides
+    fused = torch.where(own_px, disparity, left_value)  # left_value is the hint at a hinted pixel
     if snap_px is not None:
         # NaN (no hint on that side) is never nearer; a tie takes the left, as the numpy reference
         to_left = (left_value - disparity).abs().nan_to_num(nan=torch.inf)
         to_right = (right_value - disparity).abs().nan_to_num(nan=torch.inf)
-        snapped = ~(filled | hinted) & (torch.minimum(to_left, to_right) <= snap_px)
+        snapped = own_px & (torch.minimum(to_left, to_right) <= snap_px)
         fused = torch.where(snapped, torch.where(to_left <= to_right, left_value, right_value), fused)
     own = confidence
     if decided is not None:  # a frame without any hint (a failed or blank matcher) is the network's alone

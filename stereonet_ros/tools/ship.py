@@ -34,6 +34,7 @@ import pathlib
 import platform
 import shutil
 import sys
+from collections.abc import Iterator
 
 import torch
 
@@ -47,6 +48,7 @@ from stereonet_ros.core.checkpoint import (
 from stereonet_ros.core.confidence import DECIDED_METADATA_KEY, ConfidenceCalibration
 from stereonet_ros.core.predictor import StereoPredictor
 from stereonet_ros.data import readers
+from stereonet_ros.data.readers import StereoSample
 from stereonet_ros.training import calibration, evaluate
 from stereonet_ros.training.train.options import INVOCATION_OPTIONS
 
@@ -93,28 +95,33 @@ def default_calibration_data() -> str:
     return f"pairs_csv:{found}"
 
 
-def fit_confidence_calibration(checkpoint: Checkpoint, args) -> ConfidenceCalibration:
-    """The calibration of ``checkpoint``'s raw confidence on the labelled pairs of --calibration-data."""
+def _calibration_pairs(args) -> tuple[str, Iterator[StereoSample]]:
+    """--calibration-data's name ("READER FOLDER") and its labelled pairs, loaded one by one."""
     reader, _, folder = (args.calibration_data or default_calibration_data()).partition(":")
     if reader not in readers.READERS or not folder:
         raise ValueError(f"--calibration-data {args.calibration_data}: expected READER:FOLDER with a reader of "
                          f"{', '.join(readers.READERS)}")
+    return (f"{reader} {pathlib.Path(folder).name}",
+            (found.load() for found in readers.READERS[reader](pathlib.Path(folder))))
+
+
+def fit_confidence_calibration(checkpoint: Checkpoint, args) -> ConfidenceCalibration:
+    """The calibration of ``checkpoint``'s raw confidence on the labelled pairs of --calibration-data."""
+    name, pairs = _calibration_pairs(args)
     predictor = StereoPredictor(checkpoint.build_model(), device="cpu", precision="fp32", optimize=False)
-    pixels = calibration.collect(predictor, (found.load() for found in readers.READERS[reader](pathlib.Path(folder))),
-                                 raw=True)
-    return calibration.fit(pixels, fitted_on=f"{reader} {pathlib.Path(folder).name}: {pixels.error.size} pixels")
+    pixels = calibration.collect(predictor, pairs, raw=True)
+    return calibration.fit(pixels, fitted_on=f"{name}: {pixels.error.size} pixels")
 
 
 def fit_decided_calibration(checkpoint: Checkpoint, args) -> ConfidenceCalibration:
     """The second map of ``checkpoint`` (which carries its first): where the network decides under
     the default guide, its calibrated confidence against the served errors, on the same pairs."""
-    reader, _, folder = (args.calibration_data or default_calibration_data()).partition(":")
+    name, pairs = _calibration_pairs(args)
     predictor = StereoPredictor(checkpoint.build_model(), device="cpu", precision="fp32", optimize=False,
                                 metadata=checkpoint.metadata)
-    pixels = calibration.collect_decided(predictor, (found.load() for found in
-                                                     readers.READERS[reader](pathlib.Path(folder))))
-    return calibration.fit(pixels, fitted_on=f"{reader} {pathlib.Path(folder).name}, where the network decides "
-                                             f"under the guide: {pixels.error.size} pixels")
+    pixels = calibration.collect_decided(predictor, pairs)
+    return calibration.fit(pixels, fitted_on=f"{name}, where the network decides under the guide: "
+                                             f"{pixels.error.size} pixels")
 
 
 def with_calibration(checkpoint: Checkpoint, path: pathlib.Path, args) -> pathlib.Path:
