@@ -27,9 +27,10 @@ class MatcherSettings:
     speckle_range: blobs of fewer pixels, within that disparity range, are removed. pad_left:
     both views are first extended on the left by the search range (edge replication), so the
     leftmost columns, which SGBM leaves empty (no candidate fits in the image), are matched too;
-    a match that falls in the extension (x - d < 0) is refused, and so is one in that band that
-    the right view, matched on its own, does not confirm (sgbm_raw: the band's refusal) (the guide's
-    matcher; the teacher's labels are without it).
+    a match that falls in the extension (x - d < 0) is refused, and so is one in that band, or
+    landing in the right view's first search columns, that the right view, matched on its own,
+    does not confirm (sgbm_raw: the band's refusal) (the guide's matcher; the teacher's labels are
+    without it).
     """
 
     max_disparity: int = 192
@@ -51,8 +52,9 @@ class MatcherSettings:
         values = dataclasses.asdict(self)
         if not self.pad_left:  # the cache keys of labels computed before the option existed
             del values["pad_left"]
-        else:  # pad_left's answers changed with the band's refusal (issue 48): no cache may mix them
-            values["band_refusal"] = 1
+        else:  # pad_left's answers changed with the band's refusal (issue 48), and again when it
+            # reached the matches landing in the right view's first columns: no cache may mix them
+            values["band_refusal"] = 2
         return json.dumps(values, sort_keys=True)
 
 
@@ -74,7 +76,8 @@ def make_sgbm(num_disparities: int, *, block_size: int = 5, uniqueness: int = 10
 GUIDES = ("none", "sgbm")  # the guide parameter's values: no matcher, or SGBM's confident pixels
 # The confidence of a pixel the guide's hint decides: the guide's matcher (pad_left, the band's
 # refusal, range 192) within 2 px of the truth at 93.4 % of its pixels on the 53 labelled training
-# pairs (issue 48; 95.7 % in the left band; the development set and DrivingStereo were not used).
+# pairs (issue 48; 95.7 % in the left band; the development set and DrivingStereo were not used;
+# 93.5 % since the refusal also checks the matches landing in the right view's first columns).
 HINT_CONFIDENCE = 0.93
 # The confidence of a pixel the occlusion fill decides: within 2 px at 73.7 % of them on the same
 # training pairs (75.4 % on the development set, 56.3 % on the DrivingStereo frames: a car camera's
@@ -111,8 +114,9 @@ def sgbm_raw(left: np.ndarray, right: np.ndarray, settings: MatcherSettings) -> 
     left, right = grey(left), grey(right)
     views = (cv2.copyMakeBorder(view, 0, 0, search, 0, cv2.BORDER_REPLICATE) for view in (left, right))
     raw = matcher.compute(*views)[:, search:]
-    # Only the band (x < search) can hold a match in the extension (d < search): the rest is
-    # SGBM's ordinary output, left untouched (full-frame numpy passes cost the matcher ~20 ms).
+    # Only the band (x < search) can hold a match in the extension (d < search), and only the
+    # first two search ranges a match landing in the right view's first search columns: the rest
+    # is SGBM's ordinary output, left untouched (full-frame numpy passes cost the matcher ~20 ms).
     band = raw[:, :search]
     # A match in the extension is no match: the right view's pixel x - d must be in the image.
     band[band.astype(np.int32) > 16 * np.arange(band.shape[1], dtype=np.int32)[None, :]] = SGBM_INVALID
@@ -122,16 +126,22 @@ def sgbm_raw(left: np.ndarray, right: np.ndarray, settings: MatcherSettings) -> 
 
 def _band_refusal(raw: np.ndarray, left: np.ndarray, right: np.ndarray, matcher, search: int,
                   tolerance_px: int) -> None:
-    """The padded matcher's band (x < search, the columns only the extension lets SGBM match) kept
-    only where the right view, matched on its own, agrees: |d_R(x - d) - d| <= tolerance_px.
+    """The padded matcher's band (x < search, the columns only the extension lets SGBM match),
+    and every match landing in the right view's first search columns (x - d < search), kept only
+    where the right view, matched on its own, agrees: |d_R(x - d) - d| <= tolerance_px.
 
-    In the band SGBM's own left-right check shares the extension's costs, and a pixel whose true
+    There SGBM's own left-right check shares the extension's costs. In the band a pixel whose true
     match lies outside the right view (x < its disparity) takes a false match, often near zero,
     that the occlusion fill then spreads along the row (issue 48: the bundled bedroom pair's
-    streak). d_R comes from the pair mirrored (right view first, both flipped) over the first
+    streak); just right of the band, a bare wall takes false matches at the far end of the range
+    (the same pair: a column of 191 px hints at x = 192, rows 160-196, which the snap then spread
+    as a bar). d_R comes from the pair mirrored (right view first, both flipped) over the first
     2 * search columns: there the right view's first search columns are SGBM's ordinary columns,
-    the left view's extension out of reach. raw, left, right: (H, W) int16 (1/16 px) and grey uint8;
-    the refused band pixels of raw become SGBM_INVALID, in place."""
+    the left view's extension out of reach. Checking the matches that land there as well as the
+    band's: served EPE / bad-2 1.454 / 9.15 -> 1.446 / 9.14 on the development set, 2.447 / 14.04
+    -> 2.436 / 14.03 on the training pairs, 1.439 / 9.52 -> 1.423 / 9.41 on the DrivingStereo
+    frames (docs/guide.md). raw, left, right: (H, W) int16 (1/16 px) and grey uint8; the refused
+    pixels of raw become SGBM_INVALID, in place."""
     width = min(raw.shape[1], 2 * search)
     # narrower than two search ranges: the mirrored pair gets an extension of its own, so that every
     # one of the right view's first search columns has its candidates
@@ -139,11 +149,14 @@ def _band_refusal(raw: np.ndarray, left: np.ndarray, right: np.ndarray, matcher,
     views = (cv2.copyMakeBorder(np.ascontiguousarray(view[:, width - 1::-1]), 0, 0, pad, 0, cv2.BORDER_REPLICATE)
              for view in (right, left))
     mirrored = matcher.compute(*views)[:, pad:][:, ::-1]  # (H, width): d_R (1/16 px) by the right view's column
-    band = raw[:, :search].astype(np.int32)
-    x_right = np.arange(search)[None, :] - np.rint(band / 16.0).astype(np.int32)
+    # d < search, so a match landing in the right view's first search columns lies in x < width
+    region = raw[:, :width].astype(np.int32)
+    columns = np.arange(width)[None, :]
+    x_right = columns - np.rint(region / 16.0).astype(np.int32)
     confirmed = mirrored[np.arange(raw.shape[0])[:, None], np.clip(x_right, 0, width - 1)].astype(np.int32)
-    agree = (confirmed > 0) & (np.abs(confirmed - band) <= 16 * tolerance_px)
-    raw[:, :search][(band > 0) & ~agree] = SGBM_INVALID
+    agree = (confirmed > 0) & (np.abs(confirmed - region) <= 16 * tolerance_px)
+    checked = (region > 0) & ((columns < search) | (x_right < search))
+    raw[:, :width][checked & ~agree] = SGBM_INVALID
 
 
 def confident_from_raw(raw: np.ndarray) -> np.ndarray:

@@ -105,3 +105,31 @@ def test_the_band_refuses_matches_the_right_view_does_not_confirm():
     np.testing.assert_array_equal(teacher, confident_from_raw(make_sgbm(48, uniqueness=15).compute(left, right)))
     assert MatcherSettings().key() == ('{"block_size": 5, "left_right_px": 1, "max_disparity": 192, '
                                        '"speckle_range": 2, "speckle_window": 100, "uniqueness": 15}')
+
+
+def test_a_match_landing_in_the_right_views_first_columns_is_refused_unless_the_right_view_confirms():
+    """Just right of the band (x >= search), a false match whose right-view pixel lies in the right
+    view's first columns (x - d < search) shares the extension's costs as the band's do: the left
+    view's columns 48..67 repeat the right view's 2..21 (a match at 46 px the right view does not
+    confirm: its own pixels there are the wall's, at 24 px). Before the refusal reached these
+    matches about 620 of the 1280 were kept; the wall beside them stays."""
+    from stereonet_ros.core.matcher import guide_matcher
+    left, right = _pair_with_a_false_band_match()  # the band's own false match, as above
+    left[:, 48:68] = right[:, 2:22]
+    hints = confident_disparity(left, right, guide_matcher(48))
+    assert not (np.abs(hints[:, 48:68] - 46) < 1).any()
+    wall = hints[:, 70:]
+    assert np.isfinite(wall).mean() > 0.8 and (np.abs(wall[np.isfinite(wall)] - 24) < 1).mean() > 0.99
+
+
+def test_the_bundled_pair_has_no_far_end_hints_beside_the_band():
+    """The bundled bedroom pair (640x480, the guide's range 192): SGBM matched a bare wall at 191 px,
+    the far end of its range, in a column at x = 192 (rows 160-196); the snap spread those rows'
+    network values as a bar across the README's picture. The right view does not confirm them."""
+    from stereonet_ros.core.guide import served_hints
+    from stereonet_ros.data.sample import load_sample_pair
+    sample = load_sample_pair()
+    hints = served_hints(sample.left, sample.right, max_disparity=192)
+    assert 0.55 < np.isfinite(hints).mean() < 0.65  # 60.3 % of the pair hinted
+    near_end = hints[:, 192:200] > 180
+    assert not near_end.any(), np.argwhere(near_end)[:5]
