@@ -27,10 +27,12 @@ def test_demo_pair_only_runs_without_ament_prefix_path(tmp_path):
     demo = BIN / "stereonet_demo"
     if not demo.is_file():
         pytest.skip(f"{demo} is not installed (run scripts/setup_env.sh)")
-    # cwd outside the checkout: the installed package, not the source tree, is what runs. Once (it
-    # compiles the shipped model): unset and empty AMENT_PREFIX_PATH take the same lookup, checked
-    # for both below.
-    result = subprocess.run([str(demo), "--pair-only", "--output", str(tmp_path / "out")], env=_without_ros(),
+    # cwd outside the checkout: the installed package, not the source tree, is what runs. Once:
+    # unset and empty AMENT_PREFIX_PATH take the same lookup, checked for both below. TorchDynamo
+    # off: the shipped YAML's compile (test_fast.py's and test_warm_up.py's subject) cost this test
+    # 20-35 s of the suite's 15 minutes, and the lookup is what it checks.
+    result = subprocess.run([str(demo), "--pair-only", "--output", str(tmp_path / "out")],
+                            env=_without_ros({"TORCHDYNAMO_DISABLE": "1"}),
                             cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert "AMENT_PREFIX_PATH" not in result.stderr
