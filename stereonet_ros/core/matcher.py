@@ -137,11 +137,10 @@ def _band_refusal(raw: np.ndarray, left: np.ndarray, right: np.ndarray, matcher,
     (the same pair: a column of 191 px hints at x = 192, rows 160-196, which the snap then spread
     as a bar). d_R comes from the pair mirrored (right view first, both flipped) over the first
     2 * search columns: there the right view's first search columns are SGBM's ordinary columns,
-    the left view's extension out of reach. Checking the matches that land there as well as the
-    band's: served EPE / bad-2 1.454 / 9.15 -> 1.446 / 9.14 on the development set, 2.447 / 14.04
-    -> 2.436 / 14.03 on the training pairs, 1.439 / 9.52 -> 1.423 / 9.41 on the DrivingStereo
-    frames (docs/guide.md). raw, left, right: (H, W) int16 (1/16 px) and grey uint8; the refused
-    pixels of raw become SGBM_INVALID, in place."""
+    the left view's extension out of reach; checking the matches that land there too lowered the
+    served EPE and bad-2 on all three sets (docs/guide.md, "The refusal beside the band"). raw,
+    left, right: (H, W) int16 (1/16 px) and grey uint8; the refused pixels of raw become
+    SGBM_INVALID, in place."""
     width = min(raw.shape[1], 2 * search)
     # narrower than two search ranges: the mirrored pair gets an extension of its own, so that every
     # one of the right view's first search columns has its candidates
