@@ -22,7 +22,7 @@ import re
 import torch
 from torch.utils.data import Dataset
 
-from stereonet_ros.core.fusion import network_decided
+from stereonet_ros.core.fusion import fuse, network_decided
 from stereonet_ros.core.loss import valid_ground_truth
 from stereonet_ros.core.model import StereoNet, pad_to_multiple, upsample_disparity
 
@@ -132,7 +132,9 @@ def validate_groups(model: StereoNet, groups: list[tuple[str, Dataset]], *, devi
     the group's pairs (pixels whose target, ground truth or the teacher's label, is in (0, D]).
     ``autocast``: a callable giving the context to run the network in. The model's mode is restored.
     ``served`` (--hints served): each pair gets the hints the node serves it with (core/guide.py:
-    served_hints; a hint-aware network takes them), and only the pixels the fusion leaves to the
+    served_hints; a hint-aware network takes them), each level is fused with them as the node
+    fuses (core/fusion.py: fuse, the snap included: where the network decides the node serves the
+    nearer side's hint, not the network's value), and only the pixels the fusion leaves to the
     network count: the served output's error where the network decides (issue 48)."""
     was_training = model.training
     model.eval()
@@ -153,8 +155,10 @@ def validate_groups(model: StereoNet, groups: list[tuple[str, Dataset]], *, devi
                 mask &= network_decided(hints)
             if not bool(mask.any()):
                 continue
-            errors.append([(upsample_disparity(level.float(), tuple(target.shape[-2:])) - target).abs()[mask]
-                           .mean().item() for level in levels])
+            outputs = [upsample_disparity(level.float(), tuple(target.shape[-2:])) for level in levels]
+            if served:  # the confidence plays no part in the served disparity
+                outputs = [fuse(output, torch.zeros_like(output), hints.float())[0] for output in outputs]
+            errors.append([(output - target).abs()[mask].mean().item() for output in outputs])
         figures[label] = ([float(sum(column) / len(column)) for column in zip(*errors)] if errors
                           else [float("nan")] * (model.config.refinement_levels + 1))
     model.train(was_training)

@@ -677,8 +677,9 @@ def test_teacher_pairs_give_half_their_labels_as_hints_and_keep_the_rest_for_the
 
 def test_a_served_hints_run_trains_on_the_nodes_hints_and_selects_where_the_network_decides(tmp_path):
     """--hints served (issue 48): the step's views carry the node's hints (generated scenes too) and
-    loss weights, the run trains, and its validation counts only the pixels the fusion leaves to
-    the network (fewer than all of them: the figure differs from the all-pixel one)."""
+    loss weights, the run trains, and its validation scores the served output (the snap
+    included) on only the pixels the fusion leaves to the network (fewer than all of them: the
+    figure differs from the all-pixel one, and from the network's own value there)."""
     from stereonet_ros.training.validation import validate_groups
     root = tmp_path / "train"
     _write_pairs_csv(root, count=2)
@@ -692,23 +693,26 @@ def test_a_served_hints_run_trains_on_the_nodes_hints_and_selects_where_the_netw
     assert set(torch.unique(weights).tolist()) == {1.0, 4.0}
     trainer.run()
     assert (tmp_path / "served" / "best.pt").is_file()
-    from stereonet_ros.core.fusion import network_decided
+    from stereonet_ros.core.fusion import fuse, network_decided
     from stereonet_ros.core.loss import valid_ground_truth
     from stereonet_ros.core.model import pad_to_multiple
     from stereonet_ros.training.train.hints import ServedHints
     decided = validate_groups(trainer.model, trainer.validation, served=True, device=torch.device("cpu"),
                               autocast=contextlib.nullcontext, max_disparity=31)
     label, dataset = trainer.validation[0]
-    errors, shares = [], []
+    errors, own_errors, shares = [], [], []
     model = trainer.model.eval()
-    for index in range(len(dataset)):  # the figure by hand: the node's hints in, the network's pixels counted
+    for index in range(len(dataset)):  # the figure by hand: the node's hints in, fused, the network's pixels counted
         sample = dataset[index]
         hints = ServedHints(max_disparity=31).hints(sample["left"], sample["right"])
         with torch.no_grad():
             out = model(*(pad_to_multiple(sample[key][None], 8) for key in ("left", "right")),
                         pad_to_multiple(hints[None], 8, value=float("nan")))["disparity"][0, :, :48, :96]
         mask = valid_ground_truth(sample["disparity"], 31) & network_decided(hints)
-        errors.append((out - sample["disparity"]).abs()[mask].mean().item())
+        served = fuse(out, torch.zeros_like(out), hints)[0]
+        errors.append((served - sample["disparity"]).abs()[mask].mean().item())
+        own_errors.append((out - sample["disparity"]).abs()[mask].mean().item())
         shares.append(mask.float().mean().item() / valid_ground_truth(sample["disparity"], 31).float().mean().item())
     assert 0.0 < np.mean(shares) < 0.9  # the pixels counted are a part of the labelled ones
     assert decided[label][-1] == pytest.approx(np.mean(errors), rel=1e-4)
+    assert abs(np.mean(errors) - np.mean(own_errors)) > 1e-3  # the snap changed what is scored
