@@ -157,7 +157,7 @@ def validate_groups(model: StereoNet, groups: list[tuple[str, Dataset]], *, devi
                 continue
             outputs = [upsample_disparity(level.float(), tuple(target.shape[-2:])) for level in levels]
             if served:  # the confidence plays no part in the served disparity
-                outputs = [fuse(output, torch.zeros_like(output), hints.float())[0] for output in outputs]
+                outputs = [fuse(output, torch.zeros_like(output), hints)[0] for output in outputs]
             errors.append([(output - target).abs()[mask].mean().item() for output in outputs])
         figures[label] = ([float(sum(column) / len(column)) for column in zip(*errors)] if errors
                           else [float("nan")] * (model.config.refinement_levels + 1))
