@@ -27,6 +27,7 @@ from ros_helpers import (
 from std_msgs.msg import String
 
 from stereonet_ros.data.sample import load_sample_pair
+from stereonet_ros.ros import node_worker
 from stereonet_ros.ros.node_status import status_line
 
 WIDTH, HEIGHT = 320, 240  # the bundled 640 x 480 pair, halved: a real textured scene, quick to match
@@ -194,6 +195,9 @@ def test_a_failing_matcher_serves_the_networks_answer_counts_and_warns_once_a_pe
     def broken(*args, **kwargs):
         raise cv2.error("OpenCV(4.x) stereosgbm.cpp:1504: error: (-215:Assertion failed) in function 'compute'")
     monkeypatch.setattr(guide, "guide_hints", broken)
+    # one throttle period longer than the three frames take on a slow machine (the 2 s default let a
+    # second warning through once in CI): the count then says "once a period" without timing luck
+    monkeypatch.setattr(node_worker, "ERROR_THROTTLE_S", 60.0)
     rig = Rig(context, checkpoint, guide="sgbm", status_period=0.3)
     try:
         warnings = []
