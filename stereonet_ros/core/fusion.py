@@ -3,9 +3,9 @@ not capped by serial numpy work after the network (~50 ms a frame at 960x540 in 
 
 The same rules as core/matcher.py's numpy reference (occlusion_fill, snap_to_hints,
 fuse_with_hints), which the tests hold this code to: the matcher's confident pixels where it has
-them, the background in its occlusion-like holes, elsewhere the network's choice between the
-nearest hints left and right of the pixel (or its own value where neither is near it); the
-confidence of each pixel follows who decided it.
+them, the background in its occlusion-like holes, left of each row's first hint the band line,
+elsewhere the network's choice between the nearest hints left and right of the pixel (or its own
+value where neither is near it); the confidence of each pixel follows who decided it.
 On the CPU this is the same code (torch on the CPU): no second implementation to keep in step.
 """
 
@@ -14,7 +14,18 @@ from __future__ import annotations
 import torch
 
 from stereonet_ros.core.confidence import ConfidenceCalibration
-from stereonet_ros.core.matcher import HINT_CONFIDENCE, OCCLUSION_CONFIDENCE, OCCLUSION_MARGIN_PX, SNAP_PX
+from stereonet_ros.core.matcher import (
+    BAND_LINE_CONFIDENCE,
+    BAND_LINE_REACH_PX,
+    BAND_LINE_RESIDUAL_PX,
+    BAND_LINE_ROWS,
+    BAND_LINE_SPREAD,
+    BAND_LINE_WINDOW_PX,
+    HINT_CONFIDENCE,
+    OCCLUSION_CONFIDENCE,
+    OCCLUSION_MARGIN_PX,
+    SNAP_PX,
+)
 
 
 def _check(name: str, tensor: torch.Tensor, shape: torch.Size) -> None:
@@ -58,16 +69,70 @@ def occlusion_fill(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_P
     return torch.where(_occlusion(neighbours, margin_px), neighbours[2], torch.nan)
 
 
+def _band_strip(hints: torch.Tensor, neighbours: tuple[torch.Tensor, ...], reach_px: int) -> torch.Tensor:
+    """The band line over the columns it can reach: (B, H, W) hints and their _neighbours ->
+    (B, H, L) float32 px, NaN where the rule does not apply, L the rightmost first hint among the
+    rows it serves (0 where it serves none). Only those columns get full-frame passes: the
+    fusion's budget is a few milliseconds a frame (issue 49)."""
+    width = hints.shape[-1]
+    # the nearest hint at or right of column 0 is the row's first (a row without any: NaN there)
+    first, has_hint = neighbours[1][..., 0].long(), neighbours[3][..., 0] == neighbours[3][..., 0]
+    first = torch.where(has_hint, first, width)
+    offsets = torch.arange(BAND_LINE_WINDOW_PX, device=hints.device)
+    columns = first[..., None] + offsets
+    values = hints.gather(-1, columns.clamp(max=width - 1)).double()
+    inside = (columns < width) & (values == values)
+    count = inside.sum(dim=-1).double()
+    x = torch.where(inside, offsets.double(), 0.0)
+    d = torch.where(inside, values, 0.0)
+    sum_x, sum_xx, sum_d, sum_xd = x.sum(-1), (x * x).sum(-1), d.sum(-1), (x * d).sum(-1)
+    slope = (count * sum_xd - sum_x * sum_d) / (count * sum_xx - sum_x ** 2)
+    intercept = (sum_d - slope * sum_x) / count
+    residual = torch.where(inside, (intercept[..., None] + slope[..., None] * offsets - d).abs(), 0.0).sum(-1) / count
+    fits = has_hint & (count >= 0.75 * BAND_LINE_WINDOW_PX) & (residual <= BAND_LINE_RESIDUAL_PX)
+    rows = BAND_LINE_ROWS
+    padded = torch.nn.functional.pad(torch.where(fits, slope, torch.nan), (rows, rows), value=float("nan"))
+    window = padded.unfold(-1, 2 * rows + 1, 1)  # (B, H, 2 * rows + 1): the rows around each row
+    low, median, high = torch.nanquantile(window, torch.tensor([0.25, 0.5, 0.75], dtype=window.dtype,
+                                                                device=window.device), dim=-1)
+    agreeing = fits & ((window == window).sum(dim=-1) >= rows) & (high - low <= BAND_LINE_SPREAD)
+    start = torch.where(agreeing, first, 0).to(torch.int32)
+    limit = int(start.max()) if start.numel() else 0
+    distance = start[..., None] - torch.arange(limit, device=hints.device, dtype=torch.int32)
+    inside_reach = (distance > 0) & (distance <= reach_px)
+    # the row fits in float64, the line in float32: as the numpy reference computes them
+    line = (intercept.float()[..., None] - median.float()[..., None] * distance.float()).clamp_(min=0.0)
+    return torch.where(inside_reach, line, torch.nan)
+
+
+def band_line(hints: torch.Tensor, *, reach_px: int = BAND_LINE_REACH_PX) -> torch.Tensor:
+    """The band line (core/matcher.py: band_line's rule): left of each row's first hint, up to
+    ``reach_px`` from it, the line through the row's first hints with the slope its neighbouring
+    rows agree on. hints: (..., H, W) float32 px, NaN where the matcher is silent -> the same shape,
+    float32 px, NaN where the rule does not apply. The row fits are in float64: one window per
+    row, cheap on any device."""
+    flat = hints.reshape(-1, *hints.shape[-2:])
+    strip = _band_strip(flat, _neighbours(flat, _known(flat)), reach_px)
+    line = torch.full_like(flat, torch.nan)
+    line[..., :strip.shape[-1]] = strip
+    return line.reshape(hints.shape)
+
+
 def network_decided(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_PX) -> torch.Tensor:
-    """Where the served output is the network's own: neither hinted nor occlusion-filled.
-    hints: (..., H, W) float px, NaN where the matcher is silent -> bool of the same shape. What
-    the trainer weights up and its model selection scores (issue 48)."""
-    known = _known(hints)
-    return ~known & ~_occlusion(_neighbours(hints, known), margin_px)
+    """Where the served output is the network's own: neither hinted nor occlusion-filled nor on
+    the band line. hints: (..., H, W) float px, NaN where the matcher is silent -> bool of the same
+    shape. What the trainer weights up and its model selection scores (issue 48)."""
+    flat = hints.reshape(-1, *hints.shape[-2:])
+    known = _known(flat)
+    neighbours = _neighbours(flat, known)
+    decided = ~known & ~_occlusion(neighbours, margin_px)
+    strip = _band_strip(flat, neighbours, BAND_LINE_REACH_PX)
+    decided[..., :strip.shape[-1]] &= ~_known(strip)
+    return decided.reshape(hints.shape)
 
 
 def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor, *,
-         margin_px: float = OCCLUSION_MARGIN_PX, snap_px: float | None = SNAP_PX,
+         margin_px: float = OCCLUSION_MARGIN_PX, snap_px: float | None = SNAP_PX, band: bool = True,
          decided: ConfidenceCalibration | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The served output of a guided batch. disparity, confidence: (B, H, W) float32, the
     network's (px; probability within 2 px); hints: (B, H, W) float32 px, NaN where the matcher is
@@ -75,7 +140,8 @@ def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor,
     its hint and HINT_CONFIDENCE, an occlusion-filled one the background and OCCLUSION_CONFIDENCE;
     where the network decides, the row's nearest hint on the side nearer the network's value when
     within ``snap_px`` (core/matcher.py: snap_to_hints; None: not), else the network's value, with
-    the network's confidence either way, through ``decided`` where the checkpoint carries that map
+    the network's confidence either way; with ``band`` the band line left of each row's first hint
+    (band_line) and BAND_LINE_CONFIDENCE there; through ``decided`` where the checkpoint carries that map
     (core/confidence.py: DECIDED_METADATA_KEY; the confidence ranks the snapped pixels too, within
     2 px at 39 % of its lowest fifth and 75 % of its highest on the training pairs), except in a
     frame without any hint, which is the network's alone (its confidence as it is)."""
@@ -93,9 +159,19 @@ def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor,
         to_right = (right_value - disparity).abs().nan_to_num(nan=torch.inf)
         snapped = own_px & (torch.minimum(to_left, to_right) <= snap_px)
         fused = torch.where(snapped, torch.where(to_left <= to_right, left_value, right_value), fused)
+    if band:  # left of the row's first hint: never hinted, never occlusion-filled
+        size = hints.shape[-2:]
+        strip = _band_strip(hints.reshape(-1, *size), tuple(n.reshape(-1, *size) for n in neighbours),
+                            BAND_LINE_REACH_PX)
+        lined, columns = _known(strip), strip.shape[-1]
+        served = fused.reshape(-1, *size)  # a view: fused is this function's own tensor
+        served[..., :columns] = torch.where(lined, strip, served[..., :columns])
     own = confidence
     if decided is not None:  # a frame without any hint (a failed or blank matcher) is the network's alone
         matched = hinted.flatten(1).any(dim=1).view(-1, *([1] * (hinted.dim() - 1)))
         own = torch.where(matched, decided.apply_to_probabilities(confidence), confidence)
     trust = torch.where(hinted, HINT_CONFIDENCE, torch.where(filled, OCCLUSION_CONFIDENCE, own))
+    if band:  # the band line's pixels are neither hinted nor filled
+        view = trust.reshape(-1, *size)
+        view[..., :columns] = torch.where(lined, BAND_LINE_CONFIDENCE, view[..., :columns])
     return fused, trust.to(torch.float32)

@@ -9,10 +9,12 @@ the network is unguided, before its refinements when it is hint-aware (they take
 search range covers what the network covers at the frame's input_scale (max_disparity /
 input_scale), so a near object the network can see is not given a false hint (issue 49). Then
 the result is fused on the network's device (core/fusion.py): the matcher's pixels where it has
-them, the background in its occlusion-like holes, elsewhere the row's nearest hint on the side the
-network's value is nearer to (or that value, where neither is within SNAP_PX). A pixel a hint decides
-has the confidence HINT_CONFIDENCE, one the occlusion fill decides OCCLUSION_CONFIDENCE, the rest
-the network's. A matcher that fails (a cv2.error, anything) leaves that frame to the network.
+them, the background in its occlusion-like holes, left of each row's first hint the band line
+(the line of that row's first hints, where the rows around agree on it), elsewhere the row's
+nearest hint on the side the network's value is nearer to (or that value, where neither is within
+SNAP_PX). A pixel a hint decides has the confidence HINT_CONFIDENCE, one the occlusion fill decides
+OCCLUSION_CONFIDENCE, one the band line decides BAND_LINE_CONFIDENCE, the rest the network's. A
+matcher that fails (a cv2.error, anything) leaves that frame to the network.
 """
 
 from __future__ import annotations

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 
 import cv2
 import numpy as np
@@ -92,6 +93,21 @@ OCCLUSION_MARGIN_PX = 8.0
 # 53 training pairs (issue 48: 16-64 within 0.05 point of bad-2 of each other there; 24 the best
 # margin over the matcher's own fill), the DrivingStereo frames judging.
 SNAP_PX = 24.0
+# The band line (band_line): where a row's first hint is, the line through its next
+# BAND_LINE_WINDOW_PX columns of hints is carried up to BAND_LINE_REACH_PX px to its left, when the
+# window is at least three-quarters hinted, the line fits it within BAND_LINE_RESIDUAL_PX px (mean),
+# and the rows within BAND_LINE_ROWS above and below agree on its slope (at least BAND_LINE_ROWS of
+# them fit, their slopes' interquartile range at most BAND_LINE_SPREAD px/px; their median is used).
+# Chosen on the development set and the 53 training pairs (issue 48: a reach of 48-96 px, windows of
+# 16-64 px and looser fits measured, docs/guide.md), the DrivingStereo frames judging.
+BAND_LINE_WINDOW_PX = 32
+BAND_LINE_REACH_PX = 64
+BAND_LINE_RESIDUAL_PX = 0.3
+BAND_LINE_ROWS = 16
+BAND_LINE_SPREAD = 0.05
+# The confidence of a pixel the band line decides: within 2 px at 72.1 % of them on the 53 training
+# pairs (79.1 % on the development set, 80.4 % on the DrivingStereo frames).
+BAND_LINE_CONFIDENCE = 0.72
 
 
 def grey(image: np.ndarray, color_order: str = "rgb") -> np.ndarray:
@@ -232,13 +248,56 @@ def snap_to_hints(disparity: np.ndarray, hints: np.ndarray, *, snap_px: float = 
         return np.where(np.minimum(to_left, to_right) <= snap_px, nearer, np.nan).astype(np.float32)
 
 
+def band_line(hints: np.ndarray, *, reach_px: int = BAND_LINE_REACH_PX) -> np.ndarray:
+    """The band line: the pixels left of each row's first hint (the left band, where the match
+    often lies outside the right view and the matcher has nothing to say), up to ``reach_px`` from
+    it, take the line through the row's first BAND_LINE_WINDOW_PX columns of hints, with the
+    slope its neighbouring rows agree on (the thresholds: BAND_LINE_* above), clipped at 0.
+    A slanted surface keeps its slant into the band, where the snap would hold the first hint's
+    value (issue 48). hints: (H, W) float px, NaN where the matcher is silent -> (H, W) float32 px,
+    NaN where the rule does not apply. core/fusion.py: band_line is the same rule in torch."""
+    height, width = hints.shape
+    known = np.isfinite(hints)
+    has_hint = known.any(axis=1)
+    first = np.where(has_hint, known.argmax(axis=1), width)
+    offsets = np.arange(BAND_LINE_WINDOW_PX)
+    columns = first[:, None] + offsets[None, :]
+    values = hints[np.arange(height)[:, None], np.minimum(columns, width - 1)].astype(np.float64)
+    inside = (columns < width) & np.isfinite(values)
+    count = inside.sum(axis=1)
+    x = np.where(inside, offsets[None, :], 0.0)
+    d = np.where(inside, values, 0.0)
+    sum_x, sum_xx, sum_d, sum_xd = x.sum(1), (x * x).sum(1), d.sum(1), (x * d).sum(1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slope = (count * sum_xd - sum_x * sum_d) / (count * sum_xx - sum_x ** 2)
+        intercept = (sum_d - slope * sum_x) / count
+        fitted = intercept[:, None] + slope[:, None] * offsets[None, :]
+        residual = np.where(inside, np.abs(fitted - d), 0.0).sum(1) / count
+    fits = has_hint & (count >= 0.75 * BAND_LINE_WINDOW_PX) & (residual <= BAND_LINE_RESIDUAL_PX)
+    padded = np.pad(np.where(fits, slope, np.nan), BAND_LINE_ROWS, constant_values=np.nan)
+    window = np.lib.stride_tricks.sliding_window_view(padded, 2 * BAND_LINE_ROWS + 1)  # (H, 2 * rows + 1)
+    agreeing = np.isfinite(window).sum(axis=1) >= BAND_LINE_ROWS
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows: refused below
+        low, median, high = np.nanpercentile(window, (25, 50, 75), axis=1)
+    agreeing &= fits & (high - low <= BAND_LINE_SPREAD)
+    distance = np.where(agreeing, first, 0)[:, None] - np.arange(width)[None, :]
+    inside_reach = (distance > 0) & (distance <= reach_px)
+    # the line in float32, the row fits in float64: as core/fusion.py computes it, to the bit
+    line = np.maximum(intercept.astype(np.float32)[:, None]
+                      - median.astype(np.float32)[:, None] * distance.astype(np.float32), np.float32(0))
+    return np.where(inside_reach, line, np.float32(np.nan)).astype(np.float32)
+
+
 def fuse_with_hints(disparity: np.ndarray, hints: np.ndarray, *, occlusions: bool = True,
-                    background: np.ndarray | None = None, snap_px: float | None = SNAP_PX) -> np.ndarray:
+                    background: np.ndarray | None = None, snap_px: float | None = SNAP_PX,
+                    band: bool = True) -> np.ndarray:
     """The guide's fusion (no training): the matcher's confident pixels where it has them, with
     ``occlusions`` the background in its occlusion-like holes (occlusion_fill; ``background`` if
     already computed), with ``snap_px`` the nearer side's hint where the network's value picks one
-    (snap_to_hints; None: not), the network's disparity elsewhere. disparity: (H, W) float px, the
-    network's; hints: (H, W) float px, NaN where the matcher is silent (confident_disparity)."""
+    (snap_to_hints; None: not), with ``band`` the band line left of each row's first hint
+    (band_line), the network's disparity elsewhere. disparity: (H, W) float px, the network's;
+    hints: (H, W) float px, NaN where the matcher is silent (confident_disparity)."""
     if disparity.shape != hints.shape:
         raise ValueError(f"hints {hints.shape[1]}x{hints.shape[0]} do not match the disparity "
                          f"{disparity.shape[1]}x{disparity.shape[0]}")
@@ -246,6 +305,9 @@ def fuse_with_hints(disparity: np.ndarray, hints: np.ndarray, *, occlusions: boo
     if snap_px is not None:
         snapped = snap_to_hints(disparity, hints, snap_px=snap_px)
         fused = np.where(np.isfinite(snapped), snapped, fused)
+    if band:  # left of the row's first hint: never hinted, never occlusion-filled
+        line = band_line(hints)
+        fused = np.where(np.isfinite(line), line, fused)
     if occlusions:
         background = occlusion_fill(hints) if background is None else background
         fused = np.where(np.isfinite(background), background, fused)

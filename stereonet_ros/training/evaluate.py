@@ -11,13 +11,14 @@ refines with them) and the row stereonet beside it is the network alone; --guide
 network alone only. --guide-ways adds a row per way of docs/guide.md, from the same hints: fusion
 (a: the network alone, the hints where they are), fill-min (a, in the matcher's holes the smaller
 of the network's value and the hints filled from the left), occlusion-fill (the served rule before
-issue 48's snap: the network's own value where it decides),
+issue 48's snap and band line: the network's own value where it decides),
 no-network (the guide's matcher alone: its pixels, the occlusion fill, the other holes filled from
 the left, core/matcher.py: matcher_fill), volume and volume+fusion (b: the guided cost volume,
 Poggi et al. 2019, k = 10, c = 1 coarse px), and for a hint-aware checkpoint aware (c: its
 refinements take the hints, nothing replaced) and aware+fusion; and the served output's error
 budget by where each pixel came from (hinted: the matcher answered; network: the matcher silent,
-the network decides; occlusion: the occlusion fill decides): each class's share of the
+the network decides; occlusion: the occlusion fill decides; band: the band line left of a row's
+first hint decides, core/matcher.py: band_line): each class's share of the
 ground-truth pixels, its EPE and bad-2, and its share of the served bad-2 pixels.
 --confidence-report and --confidence-thresholds measure, guided, the served confidence too (what
 the node's confidence_threshold acts on), over every pixel and where the network decides.
@@ -64,8 +65,8 @@ GUIDED = "stereonet+sgbm"  # --guide sgbm's row: what the node serves
 # import; a test holds the two equal): with no flag the evaluator measures what the node serves.
 NODE_GUIDE = "sgbm"
 # The served output's pixel classes (Evaluation.budget): the matcher answered, the network alone
-# decided, the occlusion fill decided.
-BUDGET_CLASSES = ("hinted", "network", "occlusion")
+# decided, the occlusion fill decided, the band line decided.
+BUDGET_CLASSES = ("hinted", "network", "occlusion", "band")
 VOLUME_GUIDE = (10.0, 1.0)  # (k, c) of the guided cost volume: Guided Stereo Matching's demo values
 TEST_SEED = 20_000_000  # synthetic test split; training uses seed + index from 0, validation 10,000,000
 
@@ -270,7 +271,8 @@ class Evaluation:
         the classes partition the image, so their pixels and bad pixels sum to the served row's."""
         hinted = np.isfinite(hints)
         network = fusion.network_decided(torch.from_numpy(hints)).numpy()  # the served rule itself
-        masks = {"hinted": hinted, "network": network, "occlusion": ~hinted & ~network}
+        band = np.isfinite(fusion.band_line(torch.from_numpy(hints)).numpy())
+        masks = {"hinted": hinted, "network": network, "occlusion": ~hinted & ~network & ~band, "band": band}
         metrics = {}
         for name, mask in masks.items():
             scene = Accumulator()
@@ -307,9 +309,9 @@ class Evaluation:
     def _way(self, way: str, sample: StereoSample, network: np.ndarray, hints: np.ndarray) -> np.ndarray:
         """One way's disparity of the scene (see the module docstring)."""
         if way == "fusion":
-            return fuse_with_hints(network, hints, occlusions=False, snap_px=None)
+            return fuse_with_hints(network, hints, occlusions=False, snap_px=None, band=False)
         if way == "occlusion-fill":  # the issue-43 served rule: the network's own value where it decides
-            return fuse_with_hints(network, hints, snap_px=None)
+            return fuse_with_hints(network, hints, snap_px=None, band=False)
         if way == "no-network":
             return matcher_fill(hints)
         if way == "fill-min":
@@ -324,7 +326,9 @@ class Evaluation:
                 [sample.left], [sample.right], input_scale=self.input_scale, hints=[hints],
                 volume_guide=volume)[0].disparity)
         output = self._way_outputs[base][1]
-        return fuse_with_hints(output, hints, occlusions=False, snap_px=None) if way.endswith("+fusion") else output
+        if way.endswith("+fusion"):
+            return fuse_with_hints(output, hints, occlusions=False, snap_px=None, band=False)
+        return output
 
     def _add_levels(self, sample: StereoSample, bound: float) -> list[dict]:
         metrics = []
@@ -415,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _print_budget(budget: dict) -> None:
     names = {"hinted": "hinted (the matcher answered)", "network": "network (the matcher silent)",
-             "occlusion": "occlusion fill"}
+             "occlusion": "occlusion fill", "band": "band line (left of the first hint)"}
     print(f"error budget of the served output ({GUIDED}), by where each pixel came from:")
     print(f"  {'class':32} {'share of pixels':>15} {'EPE':>6} {'bad-2':>7} {'share of the served bad-2':>26}")
     for name, m in budget.items():

@@ -7,6 +7,7 @@ import pytest
 from ros_helpers import write_constant_checkpoint
 
 from stereonet_ros.core.matcher import (
+    BAND_LINE_CONFIDENCE,
     HINT_CONFIDENCE,
     OCCLUSION_CONFIDENCE,
     confident_disparity,
@@ -221,4 +222,5 @@ def test_the_served_confidence_report_and_thresholds_cover_what_the_node_serves(
     everything, trusted = overall["served_confidence_thresholds"]
     assert everything["kept_fraction"] == pytest.approx(1.0)
     budget = overall["budget"]
+    assert BAND_LINE_CONFIDENCE < OCCLUSION_CONFIDENCE  # the band line's pixels fall below this threshold
     assert trusted["pixels"] == budget["hinted"]["pixels"] + budget["occlusion"]["pixels"]

@@ -13,9 +13,12 @@ import torch
 from stereonet_ros.core import fusion, guide
 from stereonet_ros.core.checkpoint import shipped_weights_path
 from stereonet_ros.core.matcher import (
+    BAND_LINE_CONFIDENCE,
+    BAND_LINE_REACH_PX,
     HINT_CONFIDENCE,
     OCCLUSION_CONFIDENCE,
     SNAP_PX,
+    band_line,
     confident_disparity,
     fuse_with_hints,
     occlusion_fill,
@@ -38,9 +41,11 @@ def _prepared(left, right):
 
 
 def _numpy_reference(disparity, confidence, hints):
-    """The numpy fusion the torch one replaced (core/matcher.py), with the snap of issue 48."""
+    """The numpy fusion the torch one replaced (core/matcher.py), with the snap and the band line
+    of issue 48."""
     background = occlusion_fill(hints)
-    filled = np.where(np.isfinite(background), np.float32(OCCLUSION_CONFIDENCE), confidence)
+    lined = np.where(np.isfinite(band_line(hints)), np.float32(BAND_LINE_CONFIDENCE), confidence)
+    filled = np.where(np.isfinite(background), np.float32(OCCLUSION_CONFIDENCE), lined)
     return (fuse_with_hints(disparity, hints, background=background),
             np.where(np.isfinite(hints), np.float32(HINT_CONFIDENCE), filled).astype(np.float32))
 
@@ -60,6 +65,7 @@ def test_the_torch_fusion_equals_the_numpy_one(name):
     confidence = rng.random(hints.shape).astype(np.float32)
     background = occlusion_fill(hints)
     assert np.isfinite(hints).mean() > 0.3 and np.isfinite(background).sum() > 50  # every rule has pixels to act on
+    assert name != "bedroom" or np.isfinite(band_line(hints)).sum() > 500  # the band line too
     want_d, want_c = _numpy_reference(disparity, confidence, hints)
     # a batch of two, the second frame's hints flipped: each frame fused with its own hints
     batch = [torch.from_numpy(np.stack([a, a[:, ::-1].copy()])) for a in (disparity, confidence, hints)]
@@ -195,6 +201,42 @@ def test_the_network_picks_the_side_and_the_matcher_gives_the_value():
     np.testing.assert_array_equal(trust[0, 0].numpy(), np.float32([HINT_CONFIDENCE, 0.5, 0.5, 0.5, HINT_CONFIDENCE]))
     unsnapped, _ = fusion.fuse(disparity, confidence, torch.from_numpy(hints)[None], snap_px=None)
     np.testing.assert_array_equal(unsnapped[0, 0].numpy(), [30, 21, 19, 11, 10])
+
+
+def _slanted_rows(height=40, width=160, first=48, slope=0.25):
+    """A slanted plane d = 60 - slope * x, its hints from column ``first`` on (the band silent)."""
+    truth = np.broadcast_to(60.0 - slope * np.arange(width, dtype=np.float32), (height, width)).astype(np.float32)
+    hints = truth.copy()
+    hints[:, :first] = np.nan
+    return truth, hints
+
+
+def test_the_band_line_carries_a_slanted_surface_into_the_band():
+    """Left of the row's first hint the band line serves the plane the hints lie on (the snap would
+    hold the first hint's value: 12 px short at the image edge here), up to BAND_LINE_REACH_PX from
+    it; a row whose first hints hold a step, or whose neighbours disagree on the slope, gets none;
+    torch gives what numpy gives, and the pixels it serves are not the network's."""
+    truth, hints = _slanted_rows()
+    network = np.full(hints.shape, 45.0, np.float32)
+    np.testing.assert_allclose(fuse_with_hints(network, hints)[:, :48], truth[:, :48], atol=1e-4)
+    assert np.abs(fuse_with_hints(network, hints, band=False)[:, 0] - truth[:, 0]).min() == pytest.approx(12.0)
+    far = _slanted_rows(first=100)[1]  # beyond the reach: the band line stops 64 px left of the first hint
+    line = band_line(far)
+    reached = 100 - BAND_LINE_REACH_PX
+    assert np.isnan(line[:, :reached]).all() and np.isfinite(line[:, reached:100]).all()
+    stepped = hints.copy()
+    stepped[:, 58:] += 5.0  # a step 10 px into the window: no line fits it
+    assert np.isnan(band_line(stepped)).all()
+    zigzag = hints.copy()  # every other row falls the other way: the neighbours disagree on the slope
+    zigzag[1::2, 48:] = 48.0 + 0.25 * np.arange(160 - 48, dtype=np.float32)
+    assert np.isnan(band_line(zigzag)).all()
+    for case in (hints, far, stepped, zigzag):
+        np.testing.assert_array_equal(fusion.band_line(torch.from_numpy(case)[None])[0].numpy(), band_line(case))
+    fused, trust = fusion.fuse(torch.from_numpy(network)[None], torch.full((1, *hints.shape), 0.5),
+                               torch.from_numpy(hints)[None])
+    np.testing.assert_array_equal(fused[0].numpy(), fuse_with_hints(network, hints))
+    assert (trust[0, :, :48] == np.float32(BAND_LINE_CONFIDENCE)).all()
+    assert not fusion.network_decided(torch.from_numpy(hints))[:, :48].any()
 
 
 def test_the_second_map_reaches_only_the_pixels_the_network_decides():

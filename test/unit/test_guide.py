@@ -12,8 +12,10 @@ import torch
 from stereonet_ros.core.checkpoint import load_checkpoint, save_checkpoint, shipped_weights_path
 from stereonet_ros.core.guide import Guide
 from stereonet_ros.core.matcher import (
+    BAND_LINE_CONFIDENCE,
     HINT_CONFIDENCE,
     OCCLUSION_CONFIDENCE,
+    band_line,
     confident_disparity,
     fuse_with_hints,
     guide_matcher,
@@ -63,9 +65,14 @@ def test_the_guide_puts_the_matchers_pixels_in_and_changes_at_run_time(predictor
     background = occlusion_fill(hints)
     filled = np.isfinite(background)
     assert filled.any() and not (filled & hinted).any()
-    network_px = ~hinted & ~filled
+    line = band_line(hints)
+    lined = np.isfinite(line)
+    assert not (lined & (hinted | filled)).any()
+    network_px = ~hinted & ~filled & ~lined
     np.testing.assert_array_equal(guided.disparity[hinted], hints[hinted])  # exact where the hints are
     np.testing.assert_array_equal(guided.disparity[filled], background[filled])
+    np.testing.assert_array_equal(guided.disparity[lined], line[lined])
+    np.testing.assert_array_equal(guided.confidence[lined], np.float32(BAND_LINE_CONFIDENCE))
     # where the network decides: the nearer side's hint when one is within SNAP_PX of its value, else its value
     snapped = snap_to_hints(network.disparity, hints)
     assert (np.isfinite(snapped) & network_px).any()
