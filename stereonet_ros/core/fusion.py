@@ -69,12 +69,13 @@ def occlusion_fill(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_P
     return torch.where(_occlusion(neighbours, margin_px), neighbours[2], torch.nan)
 
 
-def _band_strip(hints: torch.Tensor, neighbours: tuple[torch.Tensor, ...], reach_px: int) -> torch.Tensor:
-    """The band line over the columns it can reach: (B, H, W) hints and their _neighbours ->
-    (B, H, L) float32 px, NaN where the rule does not apply, L the rightmost first hint among the
-    rows it serves (0 where it serves none). Only those columns get full-frame passes: the
-    fusion's budget is a few milliseconds a frame (issue 49)."""
-    width = hints.shape[-1]
+def _band_pixels(hints: torch.Tensor, neighbours: tuple[torch.Tensor, ...],
+                 reach_px: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pixels the band line serves and their values: (B, H, W) hints and their _neighbours ->
+    (flat indices into the (B, H, W) frame, float32 px), each of up to B * H * reach_px entries.
+    The line is computed over each row's reach only and written with index_put: the fusion's
+    budget is a few milliseconds a frame (issue 49)."""
+    batch, height, width = hints.shape
     # the nearest hint at or right of column 0 is the row's first (a row without any: NaN there)
     first, has_hint = neighbours[1][..., 0].long(), neighbours[3][..., 0] == neighbours[3][..., 0]
     first = torch.where(has_hint, first, width)
@@ -96,13 +97,13 @@ def _band_strip(hints: torch.Tensor, neighbours: tuple[torch.Tensor, ...], reach
     low, median, high = torch.nanquantile(window, torch.tensor([0.25, 0.5, 0.75], dtype=window.dtype,
                                                                 device=window.device), dim=-1)
     agreeing = fits & ((window == window).sum(dim=-1) >= rows) & (high - low <= BAND_LINE_SPREAD)
-    start = torch.where(agreeing, first, 0).to(torch.int32)
-    limit = int(start.max()) if start.numel() else 0
-    distance = start[..., None] - torch.arange(limit, device=hints.device, dtype=torch.int32)
-    inside_reach = (distance > 0) & (distance <= reach_px)
+    distance = torch.arange(1, reach_px + 1, device=hints.device)  # px left of the row's first hint
+    target = first[..., None] - distance  # (B, H, reach_px) columns
+    served = agreeing[..., None] & (target >= 0)
     # the row fits in float64, the line in float32: as the numpy reference computes them
     line = (intercept.float()[..., None] - median.float()[..., None] * distance.float()).clamp_(min=0.0)
-    return torch.where(inside_reach, line, torch.nan)
+    row_start = torch.arange(batch * height, device=hints.device).view(batch, height, 1) * width
+    return (row_start + target)[served], line[served]
 
 
 def band_line(hints: torch.Tensor, *, reach_px: int = BAND_LINE_REACH_PX) -> torch.Tensor:
@@ -112,9 +113,9 @@ def band_line(hints: torch.Tensor, *, reach_px: int = BAND_LINE_REACH_PX) -> tor
     float32 px, NaN where the rule does not apply. The row fits are in float64: one window per
     row, cheap on any device."""
     flat = hints.reshape(-1, *hints.shape[-2:])
-    strip = _band_strip(flat, _neighbours(flat, _known(flat)), reach_px)
+    index, values = _band_pixels(flat, _neighbours(flat, _known(flat)), reach_px)
     line = torch.full_like(flat, torch.nan)
-    line[..., :strip.shape[-1]] = strip
+    line.view(-1)[index] = values
     return line.reshape(hints.shape)
 
 
@@ -126,8 +127,7 @@ def network_decided(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_
     known = _known(flat)
     neighbours = _neighbours(flat, known)
     decided = ~known & ~_occlusion(neighbours, margin_px)
-    strip = _band_strip(flat, neighbours, BAND_LINE_REACH_PX)
-    decided[..., :strip.shape[-1]] &= ~_known(strip)
+    decided.view(-1)[_band_pixels(flat, neighbours, BAND_LINE_REACH_PX)[0]] = False
     return decided.reshape(hints.shape)
 
 
@@ -154,24 +154,23 @@ def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor,
     own_px = ~(filled | hinted)  # where the network decides
     fused = torch.where(own_px, disparity, left_value)  # left_value is the hint at a hinted pixel
     if snap_px is not None:
-        # NaN (no hint on that side) is never nearer; a tie takes the left, as the numpy reference
-        to_left = (left_value - disparity).abs().nan_to_num(nan=torch.inf)
-        to_right = (right_value - disparity).abs().nan_to_num(nan=torch.inf)
-        snapped = own_px & (torch.minimum(to_left, to_right) <= snap_px)
-        fused = torch.where(snapped, torch.where(to_left <= to_right, left_value, right_value), fused)
+        # NaN (no hint on that side) is never nearer (fmin skips it; a NaN right side leaves the
+        # left); a tie takes the left, as the numpy reference. No nan_to_num: two passes fewer.
+        to_left = (left_value - disparity).abs_()
+        to_right = (right_value - disparity).abs_()
+        snapped = own_px & (torch.fmin(to_left, to_right) <= snap_px)
+        nearer = torch.where((to_left <= to_right) | (to_right != to_right), left_value, right_value)
+        fused = torch.where(snapped, nearer, fused)
     if band:  # left of the row's first hint: never hinted, never occlusion-filled
         size = hints.shape[-2:]
-        strip = _band_strip(hints.reshape(-1, *size), tuple(n.reshape(-1, *size) for n in neighbours),
-                            BAND_LINE_REACH_PX)
-        lined, columns = _known(strip), strip.shape[-1]
-        served = fused.reshape(-1, *size)  # a view: fused is this function's own tensor
-        served[..., :columns] = torch.where(lined, strip, served[..., :columns])
+        lined, line = _band_pixels(hints.reshape(-1, *size), tuple(n.reshape(-1, *size) for n in neighbours),
+                                   BAND_LINE_REACH_PX)
+        fused.view(-1)[lined] = line  # fused is this function's own tensor
     own = confidence
     if decided is not None:  # a frame without any hint (a failed or blank matcher) is the network's alone
         matched = hinted.flatten(1).any(dim=1).view(-1, *([1] * (hinted.dim() - 1)))
         own = torch.where(matched, decided.apply_to_probabilities(confidence), confidence)
     trust = torch.where(hinted, HINT_CONFIDENCE, torch.where(filled, OCCLUSION_CONFIDENCE, own))
     if band:  # the band line's pixels are neither hinted nor filled
-        view = trust.reshape(-1, *size)
-        view[..., :columns] = torch.where(lined, BAND_LINE_CONFIDENCE, view[..., :columns])
+        trust.view(-1)[lined] = BAND_LINE_CONFIDENCE
     return fused, trust.to(torch.float32)
