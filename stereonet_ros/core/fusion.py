@@ -165,12 +165,14 @@ def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor,
         size = hints.shape[-2:]
         lined, line = _band_pixels(hints.reshape(-1, *size), tuple(n.reshape(-1, *size) for n in neighbours),
                                    BAND_LINE_REACH_PX)
-        fused.view(-1)[lined] = line  # fused is this function's own tensor
+        fused = fused.contiguous()  # this function's own tensor (a no-op unless strided): written in place
+        fused.view(-1)[lined] = line
     own = confidence
     if decided is not None:  # a frame without any hint (a failed or blank matcher) is the network's alone
         matched = hinted.flatten(1).any(dim=1).view(-1, *([1] * (hinted.dim() - 1)))
         own = torch.where(matched, decided.apply_to_probabilities(confidence), confidence)
     trust = torch.where(hinted, HINT_CONFIDENCE, torch.where(filled, OCCLUSION_CONFIDENCE, own))
     if band:  # the band line's pixels are neither hinted nor filled
+        trust = trust.contiguous()
         trust.view(-1)[lined] = BAND_LINE_CONFIDENCE
     return fused, trust.to(torch.float32)
