@@ -154,13 +154,14 @@ def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor,
     own_px = ~(filled | hinted)  # where the network decides
     fused = torch.where(own_px, disparity, left_value)  # left_value is the hint at a hinted pixel
     if snap_px is not None:
-        # NaN (no hint on that side) is never nearer (fmin skips it; a NaN right side leaves the
-        # left); a tie takes the left, as the numpy reference. No nan_to_num: two passes fewer.
+        # NaN (no hint on that side) is never near, and never nearer: its comparisons are false;
+        # a tie takes the left, as the numpy reference (no nan_to_num or fmin: fewer slow passes)
         to_left = (left_value - disparity).abs_()
         to_right = (right_value - disparity).abs_()
-        snapped = own_px & (torch.fmin(to_left, to_right) <= snap_px)
-        nearer = torch.where((to_left <= to_right) | (to_right != to_right), left_value, right_value)
-        fused = torch.where(snapped, nearer, fused)
+        near_left = to_left <= snap_px
+        snapped = own_px & (near_left | (to_right <= snap_px))
+        take_left = near_left & ~(to_right < to_left)
+        fused = torch.where(snapped, torch.where(take_left, left_value, right_value), fused)
     if band:  # left of the row's first hint: never hinted, never occlusion-filled
         size = hints.shape[-2:]
         lined, line = _band_pixels(hints.reshape(-1, *size), tuple(n.reshape(-1, *size) for n in neighbours),
