@@ -11,6 +11,8 @@ On the CPU this is the same code (torch on the CPU): no second implementation to
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from stereonet_ros.core.confidence import ConfidenceCalibration
@@ -131,12 +133,44 @@ def network_decided(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_
     return decided.reshape(hints.shape)
 
 
-def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor, *,
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """What the fusion needs of a batch's hints alone (prepare): everything but the network's
+    output, so the guide computes it on the matcher's thread while the network still runs, and
+    only the rest (fuse) follows the network (issue 49). Tensors (B, H, W) on the hints' device,
+    except the band line's pixels (flat indices and values, core/fusion.py: _band_pixels)."""
+
+    hints: torch.Tensor
+    hinted: torch.Tensor
+    filled: torch.Tensor
+    left_value: torch.Tensor
+    right_value: torch.Tensor
+    matched: torch.Tensor  # (B,) bool: the frame has at least one hint
+    band: tuple[torch.Tensor, torch.Tensor] | None
+    margin_px: float
+
+
+def prepare(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_PX, band: bool = True) -> Prepared:
+    """The hints' part of the fusion: (B, H, W) float32 px, NaN where the matcher is silent ->
+    Prepared (the hinted and occlusion-filled pixels, the row's nearest hints, the band line)."""
+    if hints.dim() != 3:
+        raise ValueError(f"expected hints of shape (B, H, W), got {tuple(hints.shape)}")
+    hinted = _known(hints)
+    neighbours = _neighbours(hints, hinted)
+    return Prepared(hints=hints, hinted=hinted, filled=_occlusion(neighbours, margin_px),
+                    left_value=neighbours[2], right_value=neighbours[3], matched=hinted.flatten(1).any(dim=1),
+                    band=_band_pixels(hints, neighbours, BAND_LINE_REACH_PX) if band else None,
+                    margin_px=margin_px)
+
+
+def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor | None = None, *,
          margin_px: float = OCCLUSION_MARGIN_PX, snap_px: float | None = SNAP_PX, band: bool = True,
-         decided: ConfidenceCalibration | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+         decided: ConfidenceCalibration | None = None,
+         prepared: Prepared | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The served output of a guided batch. disparity, confidence: (B, H, W) float32, the
     network's (px; probability within 2 px); hints: (B, H, W) float32 px, NaN where the matcher is
-    silent; all on one device. -> (disparity, confidence), (B, H, W) float32: a hinted pixel takes
+    silent, or ``prepared``: prepare(hints) made earlier (then margin_px and band are its own);
+    all on one device. -> (disparity, confidence), (B, H, W) float32: a hinted pixel takes
     its hint and HINT_CONFIDENCE, an occlusion-filled one the background and OCCLUSION_CONFIDENCE;
     where the network decides, the row's nearest hint on the side nearer the network's value when
     within ``snap_px`` (core/matcher.py: snap_to_hints; None: not), else the network's value, with
@@ -144,13 +178,20 @@ def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor,
     (band_line) and BAND_LINE_CONFIDENCE there; through ``decided`` where the checkpoint carries that map
     (core/confidence.py: DECIDED_METADATA_KEY; the confidence ranks the snapped pixels too, within
     2 px at 39 % of its lowest fifth and 75 % of its highest on the training pairs), except in a
-    frame without any hint, which is the network's alone (its confidence as it is)."""
+    frame without any hint, which is the network's alone (its confidence as it is). Other shapes
+    (..., H, W) are taken as a batch of H x W frames."""
+    if prepared is None:
+        if hints is None:
+            raise ValueError("fuse needs the hints or their prepare()")
+        _check("hints", hints, disparity.shape)
+        prepared = prepare(hints.to(disparity.dtype).reshape(-1, *hints.shape[-2:]), margin_px=margin_px, band=band)
     _check("confidence", confidence, disparity.shape)
-    _check("hints", hints, disparity.shape)
-    hints = hints.to(disparity.dtype)
-    hinted = _known(hints)
-    neighbours = _neighbours(hints, hinted)
-    filled, left_value, right_value = _occlusion(neighbours, margin_px), neighbours[2], neighbours[3]
+    shape = disparity.shape
+    if prepared.hints.numel() != disparity.numel() or prepared.hints.shape[-2:] != shape[-2:]:
+        raise ValueError(f"hints of shape {tuple(prepared.hints.shape)} do not match the disparity's {tuple(shape)}")
+    disparity, confidence = disparity.reshape(prepared.hints.shape), confidence.reshape(prepared.hints.shape)
+    hinted, filled = prepared.hinted, prepared.filled
+    left_value, right_value = prepared.left_value, prepared.right_value
     own_px = ~(filled | hinted)  # where the network decides
     fused = torch.where(own_px, disparity, left_value)  # left_value is the hint at a hinted pixel
     if snap_px is not None:
@@ -162,18 +203,15 @@ def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor,
         snapped = own_px & (near_left | (to_right <= snap_px))
         take_left = near_left & ~(to_right < to_left)
         fused = torch.where(snapped, torch.where(take_left, left_value, right_value), fused)
-    if band:  # left of the row's first hint: never hinted, never occlusion-filled
-        size = hints.shape[-2:]
-        lined, line = _band_pixels(hints.reshape(-1, *size), tuple(n.reshape(-1, *size) for n in neighbours),
-                                   BAND_LINE_REACH_PX)
+    if prepared.band is not None:  # left of the row's first hint: never hinted, never occlusion-filled
+        lined, line = prepared.band
         fused = fused.contiguous()  # this function's own tensor (a no-op unless strided): written in place
         fused.view(-1)[lined] = line
     own = confidence
     if decided is not None:  # a frame without any hint (a failed or blank matcher) is the network's alone
-        matched = hinted.flatten(1).any(dim=1).view(-1, *([1] * (hinted.dim() - 1)))
-        own = torch.where(matched, decided.apply_to_probabilities(confidence), confidence)
+        own = torch.where(prepared.matched.view(-1, 1, 1), decided.apply_to_probabilities(confidence), confidence)
     trust = torch.where(hinted, HINT_CONFIDENCE, torch.where(filled, OCCLUSION_CONFIDENCE, own))
-    if band:  # the band line's pixels are neither hinted nor filled
+    if prepared.band is not None:  # the band line's pixels are neither hinted nor filled
         trust = trust.contiguous()
         trust.view(-1)[lined] = BAND_LINE_CONFIDENCE
-    return fused, trust.to(torch.float32)
+    return fused.reshape(shape), trust.to(torch.float32).reshape(shape)

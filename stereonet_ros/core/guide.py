@@ -71,7 +71,9 @@ class StageSeconds:
     """One guided batch's time, by stage (s). matcher: the matcher's own time, summed over the
     batch's pairs (on its own thread, beside the network); network: the predictor's call; wait:
     how long the frame waited for the matcher after the network (the matcher's share that did
-    not hide behind it); fusion: the fusion on the network's device, with the copy back."""
+    not hide behind it; the matcher's time includes its hints' part of the fusion, fusion.prepare,
+    done on its thread); fusion: the rest of the fusion on the network's device, after the
+    network, with the copy back."""
 
     matcher: float = 0.0
     network: float = 0.0
@@ -127,28 +129,42 @@ class Guide:
                                  color_order=color_order)
         return found, time.perf_counter() - start
 
-    def _collect(self, jobs: Sequence[Future], shapes: Sequence[tuple[int, int]]) -> list[np.ndarray]:
-        """The jobs' hints; a failed one is all NaN (the network serves that frame), counted."""
-        found, self.stages.matcher = [], 0.0
+    def _job(self, left: np.ndarray, right: np.ndarray, color_order: str,
+             input_scale: float) -> tuple[np.ndarray, float, fusion.Prepared]:
+        """One matcher job: the frame's hints and, while the network still runs, their part of
+        the fusion on the network's device (fusion.prepare), so that only the rest follows the
+        network (issue 49). The seconds count both: the matcher's thread is busy that long."""
+        found, seconds = self.hints(left, right, color_order, input_scale=input_scale)
+        start = time.perf_counter()
+        with torch.inference_mode():
+            prepared = fusion.prepare(torch.from_numpy(found)[None].to(self.predictor.device))
+        return found, seconds + time.perf_counter() - start, prepared
+
+    def _collect(self, jobs: Sequence[Future],
+                 shapes: Sequence[tuple[int, int]]) -> tuple[list[np.ndarray], list[fusion.Prepared | None]]:
+        """The jobs' hints and their prepared fusion; a failed job's hints are all NaN (the
+        network serves that frame) and it has none prepared, counted."""
+        found, prepared, self.stages.matcher = [], [], 0.0
         for job, shape in zip(jobs, shapes):
             try:
-                hints, seconds = job.result()
+                hints, seconds, ready = job.result()
             except Exception as error:  # any matcher failure costs the frame its hints, not its output
                 self.matcher_failures += 1
                 lines = str(error).strip().splitlines()  # cv2.error's last line holds the reason
                 self.last_failure = f"{type(error).__name__}: {lines[-1] if lines else ''}"
                 LOGGER.debug("matcher failed: %s", self.last_failure)
-                hints, seconds = np.full(shape, np.nan, dtype=np.float32), 0.0
+                hints, seconds, ready = np.full(shape, np.nan, dtype=np.float32), 0.0, None
             found.append(hints)
+            prepared.append(ready)
             self.stages.matcher += seconds
-        return found
+        return found, prepared
 
     def match(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str = "rgb",
               input_scale: float = 1.0) -> list[Future]:
         """Start the matcher on frames (one job each, on the matcher's thread) and return at once:
         predict_batch(matched=...) takes them up. A pipelined caller starts frame N+1's while the
         network runs frame N."""
-        return [_matcher_pool().submit(self.hints, left, right, color_order, input_scale=input_scale)
+        return [_matcher_pool().submit(self._job, left, right, color_order, input_scale)
                 for left, right in zip(lefts, rights)]
 
     def predict_batch(self, lefts: Sequence[np.ndarray], rights: Sequence[np.ndarray], *, color_order: str = "rgb",
@@ -163,7 +179,7 @@ class Guide:
         shapes = [left.shape[:2] for left in lefts]
         try:
             start = time.perf_counter()
-            found = self._collect(jobs, shapes) if self.predictor.hint_aware else None
+            found, prepared = self._collect(jobs, shapes) if self.predictor.hint_aware else (None, None)
             waited = time.perf_counter()
             disparity, confidence = self.predictor.predict_tensors(lefts, rights, color_order=color_order,
                                                                    input_scale=input_scale, hints=found)
@@ -171,7 +187,7 @@ class Guide:
                 torch.cuda.synchronize(self.predictor.device)  # the network's time, not its launch
             ran = time.perf_counter()
             if found is None:
-                found = self._collect(jobs, shapes)
+                found, prepared = self._collect(jobs, shapes)
                 self.stages.wait = time.perf_counter() - ran
             else:
                 self.stages.wait = waited - start
@@ -180,9 +196,12 @@ class Guide:
             for job in jobs:
                 job.cancel()
         start = time.perf_counter()
-        hints = torch.from_numpy(np.stack(found)).to(self.predictor.device, non_blocking=True)
         with torch.inference_mode():
-            disparity, confidence = fusion.fuse(disparity, confidence, hints,
+            if len(prepared) == 1 and prepared[0] is not None:  # one frame, its hints' part done already
+                ready = prepared[0]
+            else:  # a batch (or a failed matcher): the hints' part here, batched
+                ready = fusion.prepare(torch.from_numpy(np.stack(found)).to(self.predictor.device, non_blocking=True))
+            disparity, confidence = fusion.fuse(disparity, confidence, prepared=ready,
                                                 decided=self.predictor.decided_calibration)
         predictions = [Prediction(disparity=d, confidence=c)
                        for d, c in zip(disparity.cpu().numpy(), confidence.cpu().numpy())]

@@ -175,6 +175,32 @@ def test_a_frames_matcher_started_early_is_the_one_its_inference_uses(predictor,
     assert pipeline.match(prepared) is None
 
 
+def test_the_hints_part_of_the_fusion_runs_on_the_matchers_thread(predictor, monkeypatch):
+    """fusion.prepare (everything the fusion needs of the hints alone) runs in the matcher's job,
+    beside the network, and the frame's fusion after the network takes it up instead of preparing
+    again; a batch, or a frame whose matcher failed, prepares after the network. The output is
+    the one fuse() gives from the hints."""
+    scene = generate_pair(5, SceneConfig(height=64, width=192, max_disparity=20))
+    threads, prepare = [], fusion.prepare
+
+    def watched(*args, **kwargs):
+        threads.append(threading.current_thread().name)
+        return prepare(*args, **kwargs)
+    monkeypatch.setattr(fusion, "prepare", watched)
+    served = guide.Guide(predictor)
+    (one,) = served.predict_batch([scene.left], [scene.right])
+    assert len(threads) == 1 and threads[0].startswith("stereonet_matcher")
+    hints = served.hints(scene.left, scene.right)[0]
+    network = predictor.predict(scene.left, scene.right)
+    want_d, want_c = fusion.fuse(torch.from_numpy(network.disparity)[None], torch.from_numpy(network.confidence)[None],
+                                 torch.from_numpy(hints)[None], decided=predictor.decided_calibration)
+    np.testing.assert_array_equal(one.disparity, want_d[0].numpy())
+    np.testing.assert_array_equal(one.confidence, want_c[0].numpy())
+    threads.clear()
+    served.predict_batch([scene.left] * 2, [scene.right] * 2)
+    assert threads[-1] == threading.current_thread().name  # the batch's own, after the network
+
+
 def test_the_network_picks_the_side_and_the_matcher_gives_the_value():
     """snap_to_hints on hand-made rows: the nearer side's hint (the left one on a tie), nothing
     beyond snap_px or where no hint lies on either side; the torch fusion serves it where the
