@@ -133,6 +133,20 @@ def network_decided(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_
     return decided.reshape(hints.shape)
 
 
+def _snap(fused: torch.Tensor, disparity: torch.Tensor, own_px: torch.Tensor, left_value: torch.Tensor,
+          right_value: torch.Tensor, snap_px: float) -> torch.Tensor:
+    """The served disparity with the snap where the network decides (core/matcher.py:
+    snap_to_hints). A NaN side (no hint there) is never near, and never nearer: its comparisons
+    are false; a tie takes the left, as the numpy reference (no nan_to_num or fmin: fewer slow
+    passes)."""
+    to_left = (left_value - disparity).abs_()
+    to_right = (right_value - disparity).abs_()
+    near_left = to_left <= snap_px
+    snapped = own_px & (near_left | (to_right <= snap_px))
+    take_left = near_left & ~(to_right < to_left)
+    return torch.where(snapped, torch.where(take_left, left_value, right_value), fused)
+
+
 @dataclasses.dataclass(frozen=True)
 class Prepared:
     """What the fusion needs of a batch's hints alone (prepare): everything but the network's
@@ -195,14 +209,7 @@ def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor 
     own_px = ~(filled | hinted)  # where the network decides
     fused = torch.where(own_px, disparity, left_value)  # left_value is the hint at a hinted pixel
     if snap_px is not None:
-        # NaN (no hint on that side) is never near, and never nearer: its comparisons are false;
-        # a tie takes the left, as the numpy reference (no nan_to_num or fmin: fewer slow passes)
-        to_left = (left_value - disparity).abs_()
-        to_right = (right_value - disparity).abs_()
-        near_left = to_left <= snap_px
-        snapped = own_px & (near_left | (to_right <= snap_px))
-        take_left = near_left & ~(to_right < to_left)
-        fused = torch.where(snapped, torch.where(take_left, left_value, right_value), fused)
+        fused = _snap(fused, disparity, own_px, left_value, right_value, snap_px)
     if prepared.band is not None:  # left of the row's first hint: never hinted, never occlusion-filled
         lined, line = prepared.band
         fused = fused.contiguous()  # this function's own tensor (a no-op unless strided): written in place
