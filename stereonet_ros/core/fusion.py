@@ -125,12 +125,7 @@ def network_decided(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_
     """Where the served output is the network's own: neither hinted nor occlusion-filled nor on
     the band line. hints: (..., H, W) float px, NaN where the matcher is silent -> bool of the same
     shape. What the trainer weights up and its model selection scores (issue 48)."""
-    flat = hints.reshape(-1, *hints.shape[-2:])
-    known = _known(flat)
-    neighbours = _neighbours(flat, known)
-    decided = ~known & ~_occlusion(neighbours, margin_px)
-    decided.view(-1)[_band_pixels(flat, neighbours, BAND_LINE_REACH_PX)[0]] = False
-    return decided.reshape(hints.shape)
+    return prepare(hints.reshape(-1, *hints.shape[-2:]), margin_px=margin_px).decided().reshape(hints.shape)
 
 
 def _snap(fused: torch.Tensor, disparity: torch.Tensor, own_px: torch.Tensor, left_value: torch.Tensor,
@@ -161,7 +156,17 @@ class Prepared:
     right_value: torch.Tensor
     matched: torch.Tensor  # (B,) bool: the frame has at least one hint
     band: tuple[torch.Tensor, torch.Tensor] | None
-    margin_px: float
+
+    def lined(self) -> torch.Tensor:
+        """(B, H, W) bool: the pixels the band line serves."""
+        mask = torch.zeros_like(self.hinted)
+        if self.band is not None:
+            mask.view(-1)[self.band[0]] = True
+        return mask
+
+    def decided(self) -> torch.Tensor:
+        """(B, H, W) bool: the pixels the network decides (network_decided)."""
+        return ~(self.hinted | self.filled | self.lined())
 
 
 def prepare(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_PX, band: bool = True) -> Prepared:
@@ -173,8 +178,7 @@ def prepare(hints: torch.Tensor, *, margin_px: float = OCCLUSION_MARGIN_PX, band
     neighbours = _neighbours(hints, hinted)
     return Prepared(hints=hints, hinted=hinted, filled=_occlusion(neighbours, margin_px),
                     left_value=neighbours[2], right_value=neighbours[3], matched=hinted.flatten(1).any(dim=1),
-                    band=_band_pixels(hints, neighbours, BAND_LINE_REACH_PX) if band else None,
-                    margin_px=margin_px)
+                    band=_band_pixels(hints, neighbours, BAND_LINE_REACH_PX) if band else None)
 
 
 def fuse(disparity: torch.Tensor, confidence: torch.Tensor, hints: torch.Tensor | None = None, *,

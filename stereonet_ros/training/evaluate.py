@@ -269,9 +269,8 @@ class Evaluation:
     def _add_budget(self, sample: StereoSample, served: np.ndarray, hints: np.ndarray, bound: float) -> dict:
         """The scene's served output split by pixel class (BUDGET_CLASSES), each class's metrics;
         the classes partition the image, so their pixels and bad pixels sum to the served row's."""
-        hinted = np.isfinite(hints)
-        network = fusion.network_decided(torch.from_numpy(hints)).numpy()  # the served rule itself
-        band = np.isfinite(fusion.band_line(torch.from_numpy(hints)).numpy())
+        ready = fusion.prepare(torch.from_numpy(hints)[None])  # the served rule itself
+        hinted, network, band = (mask[0].numpy() for mask in (ready.hinted, ready.decided(), ready.lined()))
         masks = {"hinted": hinted, "network": network, "occlusion": ~hinted & ~network & ~band, "band": band}
         metrics = {}
         for name, mask in masks.items():

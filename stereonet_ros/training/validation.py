@@ -22,7 +22,7 @@ import re
 import torch
 from torch.utils.data import Dataset
 
-from stereonet_ros.core.fusion import fuse, network_decided
+from stereonet_ros.core.fusion import fuse, prepare
 from stereonet_ros.core.loss import valid_ground_truth
 from stereonet_ros.core.model import StereoNet, pad_to_multiple, upsample_disparity
 
@@ -151,13 +151,14 @@ def validate_groups(model: StereoNet, groups: list[tuple[str, Dataset]], *, devi
             with autocast():
                 levels = model(left, right, hints if model.config.hints else None)["disparities"]
             mask = valid_ground_truth(target, max_disparity)
-            if served:
-                mask &= network_decided(hints)
+            if served:  # the hints' part of the fusion once, for every level
+                ready = prepare(hints.reshape(-1, *hints.shape[-2:]))
+                mask &= ready.decided().reshape(mask.shape)
             if not bool(mask.any()):
                 continue
             outputs = [upsample_disparity(level.float(), tuple(target.shape[-2:])) for level in levels]
             if served:  # the confidence plays no part in the served disparity
-                outputs = [fuse(output, torch.zeros_like(output), hints)[0] for output in outputs]
+                outputs = [fuse(output, torch.zeros_like(output), prepared=ready)[0] for output in outputs]
             errors.append([(output - target).abs()[mask].mean().item() for output in outputs])
         figures[label] = ([float(sum(column) / len(column)) for column in zip(*errors)] if errors
                           else [float("nan")] * (model.config.refinement_levels + 1))
